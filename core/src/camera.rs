@@ -1,0 +1,93 @@
+//! Pinhole and thin-lens cameras, following `shared/scenes/cornell-box.md`:
+//! for pixel (px, py) with sub-pixel offset (sx, sy), u = (px+sx)/W,
+//! v = (py+sy)/H, t = tan(fov/2), dir = normalize(((2u−1)·t·W/H, (1−2v)·t, −1))
+//! in camera space (looking down −z, +y up, +x right).
+
+use glam::{Vec2, Vec3};
+
+use crate::sampling::concentric_disk;
+use crate::scene::CameraDesc;
+
+#[derive(Clone, Debug)]
+pub(crate) struct Camera {
+    origin: Vec3,
+    /// Camera-to-world basis: right, up, backward (camera looks down −z).
+    right: Vec3,
+    up: Vec3,
+    back: Vec3,
+    tan_half_fov: f32,
+    aspect: f32,
+    width: f32,
+    height: f32,
+    lens_radius: f32,
+    focus_distance: f32,
+}
+
+impl Camera {
+    pub(crate) fn new(desc: &CameraDesc, width: u32, height: u32) -> Camera {
+        let origin = Vec3::from(desc.position);
+        let target = Vec3::from(desc.look_at);
+        let back = (origin - target).normalize();
+        let right = Vec3::from(desc.up).cross(back).normalize();
+        let up = back.cross(right);
+        Camera {
+            origin,
+            right,
+            up,
+            back,
+            tan_half_fov: (desc.fov_y_degrees.to_radians() * 0.5).tan(),
+            aspect: width as f32 / height as f32,
+            width: width as f32,
+            height: height as f32,
+            lens_radius: desc.aperture_radius,
+            focus_distance: desc.focus_distance.unwrap_or((target - origin).length()),
+        }
+    }
+
+    /// Primary ray (origin, unit direction) through `pixel + offset`; `lens`
+    /// is used only by a thin-lens camera.
+    #[inline]
+    pub(crate) fn ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3) {
+        let u = (px as f32 + offset.x) / self.width;
+        let v = (py as f32 + offset.y) / self.height;
+        let local = Vec3::new(
+            (2.0 * u - 1.0) * self.tan_half_fov * self.aspect,
+            (1.0 - 2.0 * v) * self.tan_half_fov,
+            -1.0,
+        );
+        if self.lens_radius <= 0.0 {
+            let dir = self.to_world(local).normalize();
+            return (self.origin, dir);
+        }
+        // Thin lens: the point at depth `focus_distance` along the pinhole ray
+        // stays sharp; the ray starts from a uniform point on the lens disk.
+        let focus = local * self.focus_distance;
+        let d = concentric_disk(lens) * self.lens_radius;
+        let start = Vec3::new(d.x, d.y, 0.0);
+        let dir = self.to_world(focus - start).normalize();
+        (self.origin + self.right * d.x + self.up * d.y, dir)
+    }
+
+    #[inline]
+    fn to_world(&self, v: Vec3) -> Vec3 {
+        self.right * v.x + self.up * v.y + self.back * v.z
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centre_pixel_looks_at_target_and_red_wall_is_left() {
+        let desc = crate::scene::SceneDesc::builtin("cornell-box").unwrap().camera;
+        let cam = Camera::new(&desc, 256, 256);
+        let (o, d) = cam.ray(128, 128, Vec2::ZERO, Vec2::ZERO);
+        assert_eq!(o, Vec3::new(0.0, 0.0, 3.9));
+        assert!((d - Vec3::new(0.0, 0.0, -1.0)).length() < 1e-6);
+        let (_, left) = cam.ray(0, 128, Vec2::ZERO, Vec2::ZERO);
+        assert!(left.x < 0.0, "column 0 must look towards −x (red wall)");
+        let (_, top) = cam.ray(128, 0, Vec2::ZERO, Vec2::ZERO);
+        assert!(top.y > 0.0, "row 0 must look up");
+    }
+}

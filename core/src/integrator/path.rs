@@ -1,0 +1,198 @@
+//! The unidirectional path tracer (Kajiya 1986) with next-event estimation
+//! and multiple importance sampling (Veach 1997, ch. 9; pbrt-v4 §13.4).
+//!
+//! Path vertices are counted in Mitsuba's convention: the camera ray is
+//! segment 1, so `max_depth = 1` sees only emitters and `max_depth = 2` is
+//! direct lighting. Russian roulette starts once `rr_depth` scattering
+//! events have happened, with survival q = min(max(β)·η², 0.95) and β /= q:
+//! unbiased, since E[β·[survive]/q] = β.
+//!
+//! Sample dimensions: 0–1 pixel position, 2–3 lens, then eight per vertex
+//! v starting at 4 + 8v: light position (2), BSDF direction (2), light
+//! choice, BSDF lobe, roulette, spare.
+
+use glam::Vec3;
+
+use super::{Params, Strategy};
+use crate::bsdf::Material;
+use crate::light::LightDistribution;
+use crate::sampler::Sampler;
+use crate::sampling::{Frame, power_heuristic};
+use crate::scene::Scene;
+use crate::shape::{NO_LIGHT, Primitive, Shape};
+
+pub(crate) const CAMERA_DIMS: u32 = 4;
+const DIMS_PER_VERTEX: u32 = 8;
+
+/// Offset that keeps a spawned ray from re-hitting its own surface,
+/// relative to the magnitude of the coordinates.
+#[inline]
+fn spawn_origin(p: Vec3, n: Vec3, dir: Vec3) -> Vec3 {
+    let eps = 1e-4 * (1.0 + p.abs().max_element());
+    if dir.dot(n) >= 0.0 { p + n * eps } else { p - n * eps }
+}
+
+/// The surface point and geometric normal of a hit.
+#[inline]
+fn surface(prim: &Primitive, t: f32, b1: f32, b2: f32, org: Vec3, dir: Vec3) -> (Vec3, Vec3) {
+    match prim.shape {
+        Shape::Triangle(tri) => {
+            let p = (1.0 - b1 - b2) * tri.p[0] + b1 * tri.p[1] + b2 * tri.p[2];
+            (p, tri.n)
+        }
+        Shape::Sphere(s) => {
+            let n = (org + t * dir - s.center).normalize();
+            // Re-project onto the surface: the hit distance carries rounding error.
+            (s.center + n * s.radius, n)
+        }
+    }
+}
+
+/// One light-sampling estimate of direct light at a vertex (`wo` local).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn sample_direct(
+    scene: &Scene,
+    params: &Params,
+    choice: &LightDistribution,
+    mat: &Material,
+    frame: &Frame,
+    p: Vec3,
+    wo: Vec3,
+    sampler: &Sampler,
+    base: u32,
+    rays: &mut u64,
+) -> Vec3 {
+    let Some((index, pmf)) = choice.sample(sampler.get(base + 4)) else {
+        return Vec3::ZERO;
+    };
+    let light = &scene.lights[index as usize];
+    let Some(ls) = light.sample(p, sampler.get2(base), params.rect) else {
+        return Vec3::ZERO;
+    };
+    if ls.li.max_element() <= 0.0 || !(ls.pdf > 0.0) || !ls.wi.is_finite() {
+        return Vec3::ZERO;
+    }
+    let wi = frame.to_local(ls.wi);
+    let f = mat.eval(wo, wi);
+    if f.max_element() <= 0.0 {
+        return Vec3::ZERO;
+    }
+    let origin = spawn_origin(p, frame.n, ls.wi);
+    let tmax = if ls.dist.is_finite() {
+        let target = p + ls.wi * ls.dist;
+        (target - origin).length() * (1.0 - 1e-4)
+    } else {
+        f32::INFINITY
+    };
+    *rays += 1;
+    if scene.geometry.occluded(origin, ls.wi, tmax) {
+        return Vec3::ZERO;
+    }
+    let light_pdf = pmf * ls.pdf;
+    let weight = if ls.delta || params.strategy != Strategy::Mis {
+        1.0
+    } else {
+        power_heuristic(light_pdf, mat.pdf(wo, wi))
+    };
+    f * ls.li * (wi.z.abs() * weight / light_pdf)
+}
+
+/// Radiance arriving at the camera along `org + t·dir` for one sample.
+pub(crate) fn radiance(
+    scene: &Scene,
+    params: &Params,
+    mut org: Vec3,
+    mut dir: Vec3,
+    sampler: &Sampler,
+    rays: &mut u64,
+) -> Vec3 {
+    let mut l = Vec3::ZERO;
+    let mut beta = Vec3::ONE;
+    let mut eta_scale = 1.0f32;
+    // State of the previous vertex, for MIS on emitters a BSDF sample hits.
+    let mut specular = true;
+    let mut prev_pdf = 0.0f32;
+    let mut prev_p = org;
+    let mut depth = 1u32; // segments traced, including the current ray
+    let mut vertex = 0u32; // scattering vertices so far
+    let mut last_segment = false;
+    let choice = if params.strategy == Strategy::Bsdf {
+        &scene.delta_light_choice
+    } else {
+        &scene.light_choice
+    };
+    let emitter_weight = |specular: bool, prev_pdf: f32, light_pdf: &dyn Fn() -> f32| match params.strategy {
+        Strategy::Bsdf => 1.0,
+        Strategy::Nee => {
+            if specular { 1.0 } else { 0.0 }
+        }
+        Strategy::Mis => {
+            if specular { 1.0 } else { power_heuristic(prev_pdf, light_pdf()) }
+        }
+    };
+    loop {
+        *rays += 1;
+        let Some(hit) = scene.geometry.intersect(org, dir, f32::INFINITY) else {
+            if let Some(env) = scene.environment {
+                let light = &scene.lights[env as usize];
+                let w = emitter_weight(specular, prev_pdf, &|| {
+                    scene.light_choice.pmf(env) * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
+                });
+                l += beta * light.radiance() * w;
+            }
+            break;
+        };
+        let prim = &scene.geometry.primitives()[hit.prim as usize];
+        let (p, n) = surface(prim, hit.t, hit.b1, hit.b2, org, dir);
+        let front = dir.dot(n) < 0.0;
+        if prim.light != NO_LIGHT && front {
+            let light = &scene.lights[prim.light as usize];
+            let w = emitter_weight(specular, prev_pdf, &|| {
+                scene.light_choice.pmf(prim.light) * light.pdf(prev_p, dir, hit.t, n, params.rect)
+            });
+            l += beta * light.radiance() * w;
+        }
+        if depth >= params.max_depth || last_segment {
+            break;
+        }
+        let mat = &scene.materials[prim.material as usize];
+        if mat.one_sided() && !front {
+            break; // the back of a one-sided surface is a black absorber
+        }
+        let frame = Frame::new(n);
+        let wo = frame.to_local(-dir);
+        let base = CAMERA_DIMS + vertex * DIMS_PER_VERTEX;
+        if !mat.is_delta() {
+            l += beta * sample_direct(scene, params, choice, mat, &frame, p, wo, sampler, base, rays);
+            last_segment = params.first_vertex_only;
+        }
+        let Some(bs) = mat.sample(wo, sampler.get(base + 5), sampler.get2(base + 2)) else {
+            break;
+        };
+        beta *= bs.weight();
+        if !beta.is_finite() || beta.max_element() <= 0.0 {
+            break;
+        }
+        eta_scale *= bs.eta * bs.eta;
+        specular = bs.delta;
+        prev_pdf = bs.pdf;
+        prev_p = p;
+        vertex += 1;
+        if vertex >= params.rr_depth {
+            let q = (beta.max_element() * eta_scale).min(0.95);
+            if !(sampler.get(base + 6) < q) {
+                break;
+            }
+            beta /= q;
+        }
+        let wi = frame.to_world(bs.wi);
+        org = spawn_origin(p, n, wi);
+        dir = wi.normalize();
+        depth += 1;
+    }
+    // Every estimator above is guarded (zero pdfs, grazing angles, degenerate
+    // geometry); a non-finite value here is a bug, caught loudly in tests.
+    debug_assert!(l.is_finite(), "non-finite radiance {l}");
+    l
+}

@@ -1,0 +1,25 @@
+//! `farm-core`: a physically based CPU path tracer.
+//!
+//! It knows no network, no async runtime and no protobuf: the farm's
+//! services call [`render::render_tile`] and move [`TileSums`] around.
+//! A pixel's value depends only on (scene, [`RenderSettings`], pixel,
+//! sample index) — see `ARCHITECTURE.md` and `shared/design.md`.
+
+pub mod accum;
+mod bsdf;
+mod bvh;
+mod camera;
+mod integrator;
+mod light;
+pub mod output;
+pub mod render;
+mod sampler;
+mod sampling;
+pub mod scene;
+pub mod settings;
+mod shape;
+
+pub use accum::{AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
+pub use render::{ImageJob, RenderStats, render_image, render_tile, render_tile_cancellable};
+pub use scene::{Scene, SceneDesc, SceneError};
+pub use settings::{IntegratorKind, Limits, RectLightSampling, RenderSettings, SettingsError};

@@ -1,0 +1,429 @@
+//! Light sources and next-event estimation: each light samples a direction
+//! from a reference point and reports the solid-angle pdf of that sample,
+//! so BSDF-sampled hits can be weighted by MIS against the same density.
+
+use std::f32::consts::PI;
+
+use glam::{Vec2, Vec3};
+
+use crate::accum::LUMINANCE;
+use crate::sampling::{Frame, uniform_cone, uniform_sphere, uniform_triangle};
+use crate::settings::RectLightSampling;
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Light {
+    /// Radiant intensity `intensity` from a point.
+    Point { position: Vec3, intensity: Vec3 },
+    /// Irradiance `irradiance` arriving along `direction` (unit, direction of travel).
+    Distant { direction: Vec3, irradiance: Vec3 },
+    /// Uniform radiance from all directions.
+    Environment { radiance: Vec3 },
+    /// One-sided rectangle `corner + s·ex + t·ey`, s,t ∈ [0,1], ex ⟂ ey, emitting along `normal`.
+    Rect {
+        corner: Vec3,
+        ex: Vec3,
+        ey: Vec3,
+        normal: Vec3,
+        radiance: Vec3,
+    },
+    /// One-sided triangle emitting along `normal`.
+    Triangle {
+        p: [Vec3; 3],
+        normal: Vec3,
+        radiance: Vec3,
+    },
+    /// Sphere emitting outward.
+    Sphere {
+        center: Vec3,
+        radius: f32,
+        radiance: Vec3,
+    },
+}
+
+/// A direction towards a light.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct LightSample {
+    pub wi: Vec3,
+    /// Distance to the sampled point; infinite for lights at infinity.
+    pub dist: f32,
+    /// Incident radiance (for delta lights: the delta's weight, e.g. I/r²).
+    pub li: Vec3,
+    /// Solid-angle density; 1 for delta lights.
+    pub pdf: f32,
+    pub delta: bool,
+}
+
+fn luminance(v: Vec3) -> f32 {
+    v.x * LUMINANCE[0] + v.y * LUMINANCE[1] + v.z * LUMINANCE[2]
+}
+
+/// Converts an area density at a point at distance `dist` seen under
+/// `cos_light` into a solid-angle density: pdf_ω = pdf_A · r² / |cos θ'|.
+#[inline]
+fn area_to_solid_angle(pdf_area: f32, dist: f32, cos_light: f32) -> f32 {
+    if cos_light <= 0.0 {
+        return 0.0;
+    }
+    pdf_area * dist * dist / cos_light
+}
+
+/// Spherical rectangle seen from a point (Ureña, Fajardo & King 2013,
+/// "An Area-Preserving Parametrization for Spherical Rectangles").
+struct SphericalRect {
+    o: Vec3,
+    x: Vec3,
+    y: Vec3,
+    z: Vec3,
+    z0: f32,
+    x0: f32,
+    y0: f32,
+    x1: f32,
+    y1: f32,
+    b0: f32,
+    b1: f32,
+    k: f32,
+    /// Solid angle.
+    s: f32,
+}
+
+/// Below this solid angle the spherical-rectangle map loses precision and
+/// area sampling is used instead (the pdf follows the same rule).
+const MIN_SOLID_ANGLE: f32 = 1e-4;
+
+impl SphericalRect {
+    fn new(corner: Vec3, ex: Vec3, ey: Vec3, o: Vec3) -> SphericalRect {
+        let exl = ex.length();
+        let eyl = ey.length();
+        let x = ex / exl;
+        let y = ey / eyl;
+        let mut z = x.cross(y);
+        let d = corner - o;
+        let mut z0 = d.dot(z);
+        if z0 > 0.0 {
+            z = -z;
+            z0 = -z0;
+        }
+        let x0 = d.dot(x);
+        let y0 = d.dot(y);
+        let x1 = x0 + exl;
+        let y1 = y0 + eyl;
+        let n0 = Vec3::new(0.0, z0, -y0).normalize();
+        let n1 = Vec3::new(-z0, 0.0, x1).normalize();
+        let n2 = Vec3::new(0.0, -z0, y1).normalize();
+        let n3 = Vec3::new(z0, 0.0, -x0).normalize();
+        let g0 = (-n0.dot(n1)).clamp(-1.0, 1.0).acos();
+        let g1 = (-n1.dot(n2)).clamp(-1.0, 1.0).acos();
+        let g2 = (-n2.dot(n3)).clamp(-1.0, 1.0).acos();
+        let g3 = (-n3.dot(n0)).clamp(-1.0, 1.0).acos();
+        let k = 2.0 * PI - g2 - g3;
+        SphericalRect {
+            o,
+            x,
+            y,
+            z,
+            z0,
+            x0,
+            y0,
+            x1,
+            y1,
+            b0: n0.z,
+            b1: n2.z,
+            k,
+            s: g0 + g1 - k,
+        }
+    }
+
+    fn sample(&self, u: Vec2) -> Vec3 {
+        let au = u.x * self.s + self.k;
+        let fu = (au.cos() * self.b0 - self.b1) / au.sin();
+        let cu = ((1.0 / (fu * fu + self.b0 * self.b0).sqrt()).copysign(fu)).clamp(-1.0, 1.0);
+        let xu = (-(cu * self.z0) / (1.0 - cu * cu).max(1e-12).sqrt()).clamp(self.x0, self.x1);
+        let d = (xu * xu + self.z0 * self.z0).sqrt();
+        let h0 = self.y0 / (d * d + self.y0 * self.y0).sqrt();
+        let h1 = self.y1 / (d * d + self.y1 * self.y1).sqrt();
+        let hv = h0 + u.y * (h1 - h0);
+        let hv2 = hv * hv;
+        let yv = if hv2 < 1.0 - 1e-6 {
+            (hv * d) / (1.0 - hv2).sqrt()
+        } else {
+            self.y1
+        };
+        self.o + xu * self.x + yv.clamp(self.y0, self.y1) * self.y + self.z0 * self.z
+    }
+}
+
+impl Light {
+    pub(crate) fn is_delta(&self) -> bool {
+        matches!(self, Light::Point { .. } | Light::Distant { .. })
+    }
+
+    /// Radiance emitted towards a point that sees the emitting side.
+    pub(crate) fn radiance(&self) -> Vec3 {
+        match *self {
+            Light::Environment { radiance }
+            | Light::Rect { radiance, .. }
+            | Light::Triangle { radiance, .. }
+            | Light::Sphere { radiance, .. } => radiance,
+            Light::Point { .. } | Light::Distant { .. } => Vec3::ZERO,
+        }
+    }
+
+    /// Emitted power (luminance), for light selection ∝ power. `scene_radius`
+    /// bounds the scene for lights at infinity (pbrt-v4 §12.5).
+    pub(crate) fn power(&self, scene_radius: f32) -> f32 {
+        let r2 = scene_radius * scene_radius;
+        match *self {
+            Light::Point { intensity, .. } => 4.0 * PI * luminance(intensity),
+            Light::Distant { irradiance, .. } => PI * r2 * luminance(irradiance),
+            Light::Environment { radiance } => 4.0 * PI * PI * r2 * luminance(radiance),
+            Light::Rect {
+                ex, ey, radiance, ..
+            } => PI * ex.cross(ey).length() * luminance(radiance),
+            Light::Triangle { p, radiance, .. } => {
+                PI * 0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length() * luminance(radiance)
+            }
+            Light::Sphere {
+                radius, radiance, ..
+            } => PI * 4.0 * PI * radius * radius * luminance(radiance),
+        }
+    }
+
+    /// Samples a direction from `p` towards the light.
+    pub(crate) fn sample(&self, p: Vec3, u: Vec2, rect: RectLightSampling) -> Option<LightSample> {
+        match *self {
+            Light::Point {
+                position,
+                intensity,
+            } => {
+                let d = position - p;
+                let dist2 = d.length_squared();
+                if dist2 == 0.0 {
+                    return None;
+                }
+                let dist = dist2.sqrt();
+                Some(LightSample {
+                    wi: d / dist,
+                    dist,
+                    li: intensity / dist2,
+                    pdf: 1.0,
+                    delta: true,
+                })
+            }
+            Light::Distant {
+                direction,
+                irradiance,
+            } => Some(LightSample {
+                wi: -direction,
+                dist: f32::INFINITY,
+                li: irradiance,
+                pdf: 1.0,
+                delta: true,
+            }),
+            Light::Environment { radiance } => Some(LightSample {
+                wi: uniform_sphere(u),
+                dist: f32::INFINITY,
+                li: radiance,
+                pdf: 1.0 / (4.0 * PI),
+                delta: false,
+            }),
+            Light::Rect {
+                corner,
+                ex,
+                ey,
+                normal,
+                radiance,
+            } => {
+                if (p - corner).dot(normal) <= 0.0 {
+                    return None; // behind a one-sided emitter
+                }
+                let sph = (rect == RectLightSampling::SolidAngle)
+                    .then(|| SphericalRect::new(corner, ex, ey, p))
+                    .filter(|s| s.s > MIN_SOLID_ANGLE);
+                let (target, solid_pdf) = match sph {
+                    Some(s) => (s.sample(u), Some(1.0 / s.s)),
+                    None => (corner + u.x * ex + u.y * ey, None),
+                };
+                let d = target - p;
+                let dist = d.length();
+                if dist == 0.0 {
+                    return None;
+                }
+                let wi = d / dist;
+                let cos_l = -wi.dot(normal);
+                let pdf = match solid_pdf {
+                    Some(pdf) => pdf,
+                    None => area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, cos_l),
+                };
+                (cos_l > 0.0 && pdf > 0.0).then_some(LightSample {
+                    wi,
+                    dist,
+                    li: radiance,
+                    pdf,
+                    delta: false,
+                })
+            }
+            Light::Triangle {
+                p: tri,
+                normal,
+                radiance,
+            } => {
+                let (b0, b1, b2) = uniform_triangle(u);
+                let target = b0 * tri[0] + b1 * tri[1] + b2 * tri[2];
+                let d = target - p;
+                let dist = d.length();
+                if dist == 0.0 {
+                    return None;
+                }
+                let wi = d / dist;
+                let cos_l = -wi.dot(normal);
+                let area = 0.5 * (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
+                let pdf = area_to_solid_angle(1.0 / area, dist, cos_l);
+                (pdf > 0.0).then_some(LightSample {
+                    wi,
+                    dist,
+                    li: radiance,
+                    pdf,
+                    delta: false,
+                })
+            }
+            Light::Sphere {
+                center,
+                radius,
+                radiance,
+            } => {
+                // Uniform in the cone the sphere subtends (pbrt-v4 §6.2.4).
+                let dc2 = (center - p).length_squared();
+                let r2 = radius * radius;
+                if dc2 <= r2 {
+                    return None; // inside: only the non-emitting side is visible
+                }
+                let (cos_max, one_minus) = cone_of(r2, dc2);
+                let frame = Frame::new((center - p) / dc2.sqrt());
+                let local = uniform_cone(u, cos_max);
+                let wi = frame.to_world(local);
+                // Distance to the near intersection of the sampled direction.
+                let b = (center - p).dot(wi);
+                let disc = (r2 - (dc2 - b * b)).max(0.0);
+                let dist = b - disc.sqrt();
+                Some(LightSample {
+                    wi,
+                    dist: dist.max(0.0),
+                    li: radiance,
+                    pdf: 1.0 / (2.0 * PI * one_minus),
+                    delta: false,
+                })
+            }
+        }
+    }
+
+    /// Solid-angle density with which [`sample`](Self::sample) from `p`
+    /// produces the direction `wi` that hits the light at `hit` (distance
+    /// `dist`, surface normal `n`).
+    pub(crate) fn pdf(&self, p: Vec3, wi: Vec3, dist: f32, n: Vec3, rect: RectLightSampling) -> f32 {
+        match *self {
+            Light::Point { .. } | Light::Distant { .. } => 0.0,
+            Light::Environment { .. } => 1.0 / (4.0 * PI),
+            Light::Rect {
+                corner,
+                ex,
+                ey,
+                normal,
+                ..
+            } => {
+                if (p - corner).dot(normal) <= 0.0 {
+                    return 0.0;
+                }
+                if rect == RectLightSampling::SolidAngle {
+                    let s = SphericalRect::new(corner, ex, ey, p);
+                    if s.s > MIN_SOLID_ANGLE {
+                        return 1.0 / s.s;
+                    }
+                }
+                area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, -wi.dot(normal))
+            }
+            Light::Triangle { p: tri, .. } => {
+                let area = 0.5 * (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
+                area_to_solid_angle(1.0 / area, dist, -wi.dot(n))
+            }
+            Light::Sphere { center, radius, .. } => {
+                let dc2 = (center - p).length_squared();
+                let r2 = radius * radius;
+                if dc2 <= r2 {
+                    return 0.0;
+                }
+                let (_, one_minus) = cone_of(r2, dc2);
+                1.0 / (2.0 * PI * one_minus)
+            }
+        }
+    }
+}
+
+/// cos θmax of the cone a sphere subtends and 1 − cos θmax, the latter by
+/// a Taylor expansion when the sphere is tiny (avoids cancellation).
+fn cone_of(r2: f32, dc2: f32) -> (f32, f32) {
+    let sin2 = r2 / dc2;
+    let cos_max = (1.0 - sin2).max(0.0).sqrt();
+    let one_minus = if sin2 < 0.00068523 {
+        sin2 / 2.0
+    } else {
+        1.0 - cos_max
+    };
+    (cos_max, one_minus)
+}
+
+/// A discrete distribution over lights ∝ their power.
+#[derive(Clone, Debug, Default)]
+pub(crate) struct LightDistribution {
+    /// Indices of the lights it can choose.
+    lights: Vec<u32>,
+    /// Inclusive cumulative probabilities, last = 1.
+    cdf: Vec<f32>,
+    /// pmf by light index (0 for lights it never chooses).
+    pmf: Vec<f32>,
+}
+
+impl LightDistribution {
+    pub(crate) fn new(lights: &[Light], scene_radius: f32, filter: impl Fn(&Light) -> bool) -> Self {
+        let powers: Vec<f32> = lights
+            .iter()
+            .map(|l| if filter(l) { l.power(scene_radius).max(0.0) } else { 0.0 })
+            .collect();
+        let total: f64 = powers.iter().map(|&p| p as f64).sum();
+        let mut dist = LightDistribution {
+            pmf: vec![0.0; lights.len()],
+            ..Default::default()
+        };
+        if !(total > 0.0) || !total.is_finite() {
+            return dist;
+        }
+        let mut acc = 0.0f64;
+        for (i, &p) in powers.iter().enumerate() {
+            if p > 0.0 {
+                acc += p as f64;
+                dist.lights.push(i as u32);
+                dist.cdf.push((acc / total) as f32);
+                dist.pmf[i] = (p as f64 / total) as f32;
+            }
+        }
+        if let Some(last) = dist.cdf.last_mut() {
+            *last = 1.0;
+        }
+        dist
+    }
+
+    /// A light index and its probability; `None` when there is nothing to sample.
+    #[inline]
+    pub(crate) fn sample(&self, u: f32) -> Option<(u32, f32)> {
+        if self.lights.is_empty() {
+            return None;
+        }
+        let i = self.cdf.partition_point(|&c| c <= u).min(self.lights.len() - 1);
+        let light = self.lights[i];
+        Some((light, self.pmf[light as usize]))
+    }
+
+    #[inline]
+    pub(crate) fn pmf(&self, light: u32) -> f32 {
+        self.pmf.get(light as usize).copied().unwrap_or(0.0)
+    }
+}

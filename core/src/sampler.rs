@@ -1,0 +1,174 @@
+//! Counter-based sampling: every random number is a pure function of
+//! (seed, pixel, sample index, dimension) — the determinism contract.
+//!
+//! Dimensions come in groups of four. Each group is a 4-D Sobol sequence,
+//! Owen-scrambled and index-shuffled with hash-based nested uniform
+//! scrambling (Burley 2020, "Practical Hash-based Owen Scrambling", JCGT 9(4)),
+//! seeded by (seed, pixel, group). Prefixes of any power-of-two length are
+//! stratified nets, yet nothing depends on a total sample count declared up
+//! front: sample 1000 of a pixel is the same number whether the job asked for
+//! 1024 samples at once or was extended to them later.
+
+/// Sobol direction numbers for dimensions 0–3 (Joe & Kuo 2008 primitive
+/// polynomials; dimension 0 is van der Corput), built at compile time.
+const DIRECTIONS: [[u32; 32]; 4] = {
+    let mut v = [[0u32; 32]; 4];
+    let mut k = 0;
+    while k < 32 {
+        v[0][k] = 1 << (31 - k);
+        k += 1;
+    }
+    // (degree s, coefficients a, initial m) for Joe–Kuo dimensions 2, 3, 4.
+    let params: [(usize, u32, [u32; 3]); 3] = [(1, 0, [1, 0, 0]), (2, 1, [1, 3, 0]), (3, 1, [1, 3, 1])];
+    let mut d = 0;
+    while d < 3 {
+        let (s, a, m) = params[d];
+        let mut k = 0;
+        while k < 32 {
+            if k < s {
+                v[d + 1][k] = m[k] << (31 - k);
+            } else {
+                let mut x = v[d + 1][k - s] ^ (v[d + 1][k - s] >> s);
+                let mut j = 1;
+                while j < s {
+                    if (a >> (s - 1 - j)) & 1 == 1 {
+                        x ^= v[d + 1][k - j];
+                    }
+                    j += 1;
+                }
+                v[d + 1][k] = x;
+            }
+            k += 1;
+        }
+        d += 1;
+    }
+    v
+};
+
+#[inline]
+fn sobol(mut index: u32, dim: usize) -> u32 {
+    let mut x = 0;
+    let mut bit = 0;
+    while index != 0 {
+        if index & 1 != 0 {
+            x ^= DIRECTIONS[dim][bit];
+        }
+        index >>= 1;
+        bit += 1;
+    }
+    x
+}
+
+/// Laine–Karras-style hash permutation (constants from Vegdahl's improved
+/// variant): only lower bits affect higher ones, so after bit reversal it is
+/// a nested uniform (Owen) scramble.
+#[inline]
+fn lk_permutation(mut x: u32, seed: u32) -> u32 {
+    x ^= x.wrapping_mul(0x3d20adea);
+    x = x.wrapping_add(seed);
+    x = x.wrapping_mul((seed >> 16) | 1);
+    x ^= x.wrapping_mul(0x05526c56);
+    x ^= x.wrapping_mul(0x53a22864);
+    x
+}
+
+#[inline]
+fn owen_scramble(x: u32, seed: u32) -> u32 {
+    lk_permutation(x.reverse_bits(), seed).reverse_bits()
+}
+
+/// 64-bit finaliser of MurmurHash3: a strong avalanche for seed mixing.
+#[inline]
+fn mix64(mut x: u64) -> u64 {
+    x ^= x >> 33;
+    x = x.wrapping_mul(0xff51afd7ed558ccd);
+    x ^= x >> 33;
+    x = x.wrapping_mul(0xc4ceb9fe1a85ec53);
+    x ^= x >> 33;
+    x
+}
+
+#[inline]
+fn to_unit(x: u32) -> f32 {
+    // 24 bits: every value is exactly representable and < 1.
+    (x >> 8) as f32 * (1.0 / (1u32 << 24) as f32)
+}
+
+/// The random numbers of one sample of one pixel.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Sampler {
+    /// Hash of (seed, pixel): what makes pixels decorrelated.
+    pixel_key: u64,
+    /// The sample index within the pixel.
+    index: u32,
+}
+
+impl Sampler {
+    #[inline]
+    pub(crate) fn new(seed: u64, x: u32, y: u32, index: u32) -> Sampler {
+        let pixel = ((x as u64) << 32) | y as u64;
+        Sampler {
+            pixel_key: mix64(mix64(seed ^ 0x9e3779b97f4a7c15).wrapping_add(pixel)),
+            index,
+        }
+    }
+
+    /// Dimension `dim` of this sample, in [0, 1).
+    #[inline]
+    pub(crate) fn get(&self, dim: u32) -> f32 {
+        let group = dim >> 2;
+        let key = mix64(self.pixel_key ^ (group as u64).wrapping_mul(0xd1b54a32d192ed03));
+        let shuffled = owen_scramble(self.index, key as u32);
+        let d = (dim & 3) as usize;
+        let dim_seed = mix64(key ^ (d as u64 + 1)) as u32;
+        to_unit(owen_scramble(sobol(shuffled, d), dim_seed))
+    }
+
+    #[inline]
+    pub(crate) fn get2(&self, dim: u32) -> glam::Vec2 {
+        glam::Vec2::new(self.get(dim), self.get(dim + 1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sobol_dimension_1_matches_published_direction_numbers() {
+        let expected = [0x80000000u32, 0xc0000000, 0xa0000000, 0xf0000000, 0x88000000];
+        assert_eq!(&DIRECTIONS[1][..5], &expected);
+    }
+
+    #[test]
+    fn values_are_a_pure_function_of_their_coordinates() {
+        let a = Sampler::new(7, 3, 4, 100).get(9);
+        let b = Sampler::new(7, 3, 4, 100).get(9);
+        assert_eq!(a.to_bits(), b.to_bits());
+        assert_ne!(a, Sampler::new(8, 3, 4, 100).get(9));
+        assert_ne!(a, Sampler::new(7, 4, 3, 100).get(9));
+    }
+
+    #[test]
+    fn first_16_samples_stratify_every_4x4_cell_of_each_pair() {
+        for pair in [0u32, 2, 4, 6] {
+            let mut cells = [0u32; 16];
+            for i in 0..16 {
+                let s = Sampler::new(42, 10, 20, i);
+                let (u, v) = (s.get(pair), s.get(pair + 1));
+                assert!((0.0..1.0).contains(&u) && (0.0..1.0).contains(&v));
+                cells[(u * 4.0) as usize * 4 + (v * 4.0) as usize] += 1;
+            }
+            assert!(cells.iter().all(|&c| c == 1), "dims {pair},{}: {cells:?}", pair + 1);
+        }
+    }
+
+    #[test]
+    fn mean_over_many_samples_is_one_half() {
+        for dim in 0..12 {
+            let n = 4096;
+            let mean: f64 = (0..n).map(|i| Sampler::new(1, 5, 6, i).get(dim) as f64).sum::<f64>() / n as f64;
+            assert!((mean - 0.5).abs() < 0.01, "dim {dim}: {mean}");
+        }
+    }
+}

@@ -1,0 +1,447 @@
+//! The JSON scene format (`docs/scene-format.md`), version [`FORMAT`].
+//!
+//! These types are what a person writes by hand and what importers produce;
+//! [`crate::scene::Scene::build`] compiles them into the renderer's form.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::SceneError;
+
+/// The scene format version this build reads and writes.
+pub const FORMAT: u32 = 1;
+
+pub type Vec3Desc = [f32; 3];
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneDesc {
+    /// Format version; must be [`FORMAT`].
+    pub format: u32,
+    pub camera: CameraDesc,
+    /// Materials by name; shapes refer to them by name.
+    pub materials: BTreeMap<String, MaterialDesc>,
+    #[serde(default)]
+    pub shapes: Vec<ShapeDesc>,
+    /// Lights without geometry (area lights are shapes with `emission`).
+    #[serde(default)]
+    pub lights: Vec<LightDesc>,
+}
+
+/// Pinhole or thin-lens camera.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraDesc {
+    pub position: Vec3Desc,
+    pub look_at: Vec3Desc,
+    #[serde(default = "up_y")]
+    pub up: Vec3Desc,
+    /// Full vertical field of view in degrees.
+    pub fov_y_degrees: f32,
+    /// Lens radius; 0 is a pinhole.
+    #[serde(default)]
+    pub aperture_radius: f32,
+    /// Distance of the plane in focus; defaults to |look_at − position|.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub focus_distance: Option<f32>,
+}
+
+fn up_y() -> Vec3Desc {
+    [0.0, 1.0, 0.0]
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum MaterialDesc {
+    /// Lambertian, `albedo / π`, one-sided.
+    Diffuse { albedo: Vec3Desc },
+    /// GGX microfacet metal with complex index of refraction `eta + i·k`, one-sided.
+    /// `roughness` 0 is a perfect mirror; GGX α = roughness².
+    Conductor {
+        eta: Vec3Desc,
+        k: Vec3Desc,
+        #[serde(default)]
+        roughness: f32,
+    },
+    /// Glass-like interface with index `ior` inside (1 outside); `roughness` 0 is smooth.
+    Dielectric {
+        ior: f32,
+        #[serde(default)]
+        roughness: f32,
+    },
+}
+
+/// An affine transform: either `matrix` (row-major 4×4, last row 0 0 0 1)
+/// or `translate · rotate · scale` (each optional).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct TransformDesc {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub matrix: Option<[[f32; 4]; 4]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub translate: Option<Vec3Desc>,
+    /// Rotation about `axis` by `degrees`, right-handed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotate: Option<RotateDesc>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale: Option<Vec3Desc>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RotateDesc {
+    pub axis: Vec3Desc,
+    pub degrees: f32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum ShapeDesc {
+    /// A planar quad; corners counter-clockwise about its normal. Emissive
+    /// rectangles become rectangle lights (solid-angle sampled).
+    Quad {
+        corners: [Vec3Desc; 4],
+        material: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        emission: Option<Vec3Desc>,
+    },
+    /// Analytic sphere, normals outward. Emissive spheres are sphere lights.
+    Sphere {
+        center: Vec3Desc,
+        radius: f32,
+        material: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        emission: Option<Vec3Desc>,
+    },
+    /// Triangle mesh; each triangle counter-clockwise about its normal.
+    Mesh {
+        positions: Vec<Vec3Desc>,
+        triangles: Vec<[u32; 3]>,
+        material: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        emission: Option<Vec3Desc>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        transform: Option<TransformDesc>,
+    },
+    /// The cube [−1, 1]³ (12 triangles, outward normals) under `transform`.
+    Cube {
+        material: String,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        emission: Option<Vec3Desc>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        transform: Option<TransformDesc>,
+    },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum LightDesc {
+    /// Isotropic point light of radiant intensity `intensity` (E = I·cosθ/r²).
+    Point {
+        position: Vec3Desc,
+        intensity: Vec3Desc,
+    },
+    /// Light from infinitely far away travelling along `direction`, irradiance `irradiance`.
+    Distant {
+        direction: Vec3Desc,
+        irradiance: Vec3Desc,
+    },
+    /// Uniform radiance from every direction (a constant dome).
+    Environment { radiance: Vec3Desc },
+}
+
+impl SceneDesc {
+    /// Parses and validates a scene file. Errors name the offending field.
+    pub fn from_json(bytes: &[u8]) -> Result<SceneDesc, SceneError> {
+        let de = &mut serde_json::Deserializer::from_slice(bytes);
+        let desc: SceneDesc = serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            SceneError::Parse {
+                path: if path == "." { "(root)".into() } else { path },
+                message: e.into_inner().to_string(),
+            }
+        })?;
+        desc.validate()?;
+        Ok(desc)
+    }
+
+    /// Pretty JSON in the documented format.
+    pub fn to_json(&self) -> Vec<u8> {
+        let mut out = serde_json::to_vec_pretty(self).expect("scene serialises");
+        out.push(b'\n');
+        out
+    }
+
+    /// Checks every value a parser cannot: finiteness, ranges, references.
+    pub fn validate(&self) -> Result<(), SceneError> {
+        if self.format != FORMAT {
+            return Err(SceneError::Format(self.format));
+        }
+        self.camera
+            .validate()
+            .map_err(|m| SceneError::invalid("camera", m))?;
+        for (name, m) in &self.materials {
+            m.validate()
+                .map_err(|msg| SceneError::invalid(format!("materials.{name}"), msg))?;
+        }
+        for (i, s) in self.shapes.iter().enumerate() {
+            s.validate(&self.materials)
+                .map_err(|(field, msg)| SceneError::invalid(format!("shapes[{i}]{field}"), msg))?;
+        }
+        for (i, l) in self.lights.iter().enumerate() {
+            l.validate()
+                .map_err(|(field, msg)| SceneError::invalid(format!("lights[{i}]{field}"), msg))?;
+        }
+        Ok(())
+    }
+}
+
+fn finite(v: &[f32]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+fn check_vec(field: &str, v: &Vec3Desc) -> Result<(), (String, String)> {
+    if finite(v) {
+        Ok(())
+    } else {
+        Err((format!(".{field}"), format!("{v:?} is not finite")))
+    }
+}
+
+fn check_color(field: &str, v: &Vec3Desc, max: Option<f32>) -> Result<(), (String, String)> {
+    check_vec(field, v)?;
+    if v.iter().any(|&c| c < 0.0) {
+        return Err((format!(".{field}"), format!("{v:?} has a negative component")));
+    }
+    if let Some(max) = max
+        && v.iter().any(|&c| c > max)
+    {
+        return Err((
+            format!(".{field}"),
+            format!("{v:?} exceeds {max} (energy would not be conserved)"),
+        ));
+    }
+    Ok(())
+}
+
+impl CameraDesc {
+    pub fn validate(&self) -> Result<(), String> {
+        for (name, v) in [
+            ("position", &self.position),
+            ("look_at", &self.look_at),
+            ("up", &self.up),
+        ] {
+            if !finite(v) {
+                return Err(format!("{name} {v:?} is not finite"));
+            }
+        }
+        let pos = glam::Vec3::from(self.position);
+        let forward = glam::Vec3::from(self.look_at) - pos;
+        if forward.length_squared() <= 1e-12 {
+            return Err("look_at must differ from position".into());
+        }
+        let up = glam::Vec3::from(self.up);
+        if forward.normalize().cross(up).length_squared() <= 1e-12 {
+            return Err("up must not be parallel to the viewing direction".into());
+        }
+        if !(self.fov_y_degrees > 0.0 && self.fov_y_degrees < 180.0) {
+            return Err(format!(
+                "fov_y_degrees must be in (0, 180), got {}",
+                self.fov_y_degrees
+            ));
+        }
+        if !(self.aperture_radius >= 0.0 && self.aperture_radius.is_finite()) {
+            return Err(format!(
+                "aperture_radius must be ≥ 0 and finite, got {}",
+                self.aperture_radius
+            ));
+        }
+        if let Some(d) = self.focus_distance
+            && !(d > 0.0 && d.is_finite())
+        {
+            return Err(format!("focus_distance must be > 0 and finite, got {d}"));
+        }
+        Ok(())
+    }
+}
+
+impl MaterialDesc {
+    fn validate(&self) -> Result<(), String> {
+        let rough = |r: f32| {
+            if (0.0..=1.0).contains(&r) {
+                Ok(())
+            } else {
+                Err(format!("roughness must be in [0, 1], got {r}"))
+            }
+        };
+        match self {
+            MaterialDesc::Diffuse { albedo } => {
+                check_color("albedo", albedo, Some(1.0)).map_err(|(f, m)| format!("{f}: {m}"))
+            }
+            MaterialDesc::Conductor { eta, k, roughness } => {
+                check_color("eta", eta, None).map_err(|(f, m)| format!("{f}: {m}"))?;
+                check_color("k", k, None).map_err(|(f, m)| format!("{f}: {m}"))?;
+                rough(*roughness)
+            }
+            MaterialDesc::Dielectric { ior, roughness } => {
+                if !(ior.is_finite() && *ior >= 1.0 / 8.0 && *ior <= 8.0) {
+                    return Err(format!(".ior must be in [0.125, 8], got {ior}"));
+                }
+                rough(*roughness)
+            }
+        }
+    }
+}
+
+impl ShapeDesc {
+    pub fn material(&self) -> &str {
+        match self {
+            ShapeDesc::Quad { material, .. }
+            | ShapeDesc::Sphere { material, .. }
+            | ShapeDesc::Mesh { material, .. }
+            | ShapeDesc::Cube { material, .. } => material,
+        }
+    }
+
+    pub fn emission(&self) -> Option<Vec3Desc> {
+        match self {
+            ShapeDesc::Quad { emission, .. }
+            | ShapeDesc::Sphere { emission, .. }
+            | ShapeDesc::Mesh { emission, .. }
+            | ShapeDesc::Cube { emission, .. } => *emission,
+        }
+    }
+
+    fn validate(
+        &self,
+        materials: &BTreeMap<String, MaterialDesc>,
+    ) -> Result<(), (String, String)> {
+        if !materials.contains_key(self.material()) {
+            return Err((
+                ".material".into(),
+                format!(
+                    "unknown material `{}` (defined: {})",
+                    self.material(),
+                    materials.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+            ));
+        }
+        if let Some(e) = self.emission() {
+            check_color("emission", &e, None)?;
+        }
+        match self {
+            ShapeDesc::Quad { corners, .. } => {
+                for (i, c) in corners.iter().enumerate() {
+                    check_vec(&format!("corners[{i}]"), c)?;
+                }
+            }
+            ShapeDesc::Sphere { center, radius, .. } => {
+                check_vec("center", center)?;
+                if !(radius.is_finite() && *radius > 0.0) {
+                    return Err((".radius".into(), format!("must be > 0 and finite, got {radius}")));
+                }
+            }
+            ShapeDesc::Mesh {
+                positions,
+                triangles,
+                transform,
+                ..
+            } => {
+                for (i, p) in positions.iter().enumerate() {
+                    check_vec(&format!("positions[{i}]"), p)?;
+                }
+                for (i, t) in triangles.iter().enumerate() {
+                    if let Some(&bad) = t.iter().find(|&&v| v as usize >= positions.len()) {
+                        return Err((
+                            format!(".triangles[{i}]"),
+                            format!(
+                                "index {bad} is out of range: the mesh has {} positions",
+                                positions.len()
+                            ),
+                        ));
+                    }
+                }
+                if let Some(t) = transform {
+                    t.validate().map_err(|m| (".transform".to_string(), m))?;
+                }
+            }
+            ShapeDesc::Cube { transform, .. } => {
+                if let Some(t) = transform {
+                    t.validate().map_err(|m| (".transform".to_string(), m))?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl TransformDesc {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.matrix.is_some()
+            && (self.translate.is_some() || self.rotate.is_some() || self.scale.is_some())
+        {
+            return Err("give either `matrix` or translate/rotate/scale, not both".into());
+        }
+        let m = self.to_mat4();
+        if !m.is_finite() {
+            return Err("transform is not finite".into());
+        }
+        if m.row(3) != glam::Vec4::new(0.0, 0.0, 0.0, 1.0) {
+            return Err("matrix must be affine (last row 0 0 0 1)".into());
+        }
+        if m.determinant().abs() <= 1e-12 {
+            return Err("transform is singular (determinant 0)".into());
+        }
+        if let Some(r) = &self.rotate
+            && glam::Vec3::from(r.axis).length_squared() <= 1e-12
+        {
+            return Err("rotate.axis must be non-zero".into());
+        }
+        Ok(())
+    }
+
+    /// The matrix, `translate · rotate · scale` when composed.
+    pub fn to_mat4(&self) -> glam::Mat4 {
+        if let Some(m) = self.matrix {
+            return glam::Mat4::from_cols_array_2d(&m).transpose();
+        }
+        let t = glam::Mat4::from_translation(self.translate.unwrap_or([0.0; 3]).into());
+        let r = match &self.rotate {
+            Some(r) if glam::Vec3::from(r.axis).length_squared() > 1e-12 => {
+                glam::Mat4::from_axis_angle(
+                    glam::Vec3::from(r.axis).normalize(),
+                    r.degrees.to_radians(),
+                )
+            }
+            _ => glam::Mat4::IDENTITY,
+        };
+        let s = glam::Mat4::from_scale(self.scale.unwrap_or([1.0; 3]).into());
+        t * r * s
+    }
+}
+
+impl LightDesc {
+    fn validate(&self) -> Result<(), (String, String)> {
+        match self {
+            LightDesc::Point {
+                position,
+                intensity,
+            } => {
+                check_vec("position", position)?;
+                check_color("intensity", intensity, None)
+            }
+            LightDesc::Distant {
+                direction,
+                irradiance,
+            } => {
+                check_vec("direction", direction)?;
+                if glam::Vec3::from(*direction).length_squared() <= 1e-12 {
+                    return Err((".direction".into(), "must be non-zero".into()));
+                }
+                check_color("irradiance", irradiance, None)
+            }
+            LightDesc::Environment { radiance } => check_color("radiance", radiance, None),
+        }
+    }
+}

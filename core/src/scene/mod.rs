@@ -1,0 +1,411 @@
+//! Scenes: the JSON description ([`SceneDesc`]), the built-in scenes, and
+//! the compiled [`Scene`] the renderer traverses (BVH, materials, lights).
+
+mod builtin;
+mod desc;
+
+use glam::{Mat4, Vec3};
+use sha2::{Digest, Sha256};
+use thiserror::Error;
+
+pub use builtin::BUILTIN_NAMES;
+pub use desc::*;
+
+use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
+use crate::bvh::Geometry;
+use crate::light::{Light, LightDistribution};
+use crate::shape::{NO_LIGHT, Primitive, Shape, Sphere, Triangle};
+
+#[derive(Debug, Error, Clone, PartialEq, Eq)]
+pub enum SceneError {
+    #[error("scene is not valid JSON for format {FORMAT} at `{path}`: {message}")]
+    Parse { path: String, message: String },
+    #[error("`{path}`: {message}")]
+    Invalid { path: String, message: String },
+    #[error("unsupported scene format {0}: this build reads format {FORMAT}")]
+    Format(u32),
+}
+
+impl SceneError {
+    pub(crate) fn invalid(path: impl Into<String>, message: impl Into<String>) -> Self {
+        SceneError::Invalid {
+            path: path.into(),
+            message: message.into(),
+        }
+    }
+}
+
+/// Lowercase hex SHA-256 of a scene's bytes: its content address.
+pub fn content_hash(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// A scene compiled for rendering. Immutable and `Send + Sync`: build once,
+/// share (e.g. in an `Arc`) across threads and tasks.
+pub struct Scene {
+    pub(crate) camera: CameraDesc,
+    pub(crate) geometry: Geometry,
+    pub(crate) materials: Vec<Material>,
+    pub(crate) lights: Vec<Light>,
+    /// Light selection ∝ power over all lights (NEE).
+    pub(crate) light_choice: LightDistribution,
+    /// The same over delta lights only: what `path-bsdf` must still sample explicitly.
+    pub(crate) delta_light_choice: LightDistribution,
+    /// The environment light, seen by rays that leave the scene.
+    pub(crate) environment: Option<u32>,
+    triangle_count: usize,
+}
+
+/// A quad whose edges from corner 0 are orthogonal and whose corner 2
+/// closes the parallelogram: sampled as a rectangle light.
+fn as_rectangle(c: &[Vec3; 4]) -> Option<(Vec3, Vec3, Vec3)> {
+    let ex = c[1] - c[0];
+    let ey = c[3] - c[0];
+    let scale = ex.length().max(ey.length());
+    let closes = (c[0] + ex + ey - c[2]).length() <= 1e-5 * scale;
+    let orthogonal = ex.dot(ey).abs() <= 1e-5 * ex.length() * ey.length();
+    (closes && orthogonal && scale > 0.0).then_some((c[0], ex, ey))
+}
+
+fn triangle(p0: Vec3, p1: Vec3, p2: Vec3) -> Option<Triangle> {
+    let n = (p1 - p0).cross(p2 - p0);
+    let len = n.length();
+    // Degenerate triangles can never be hit by the watertight test; drop them.
+    (len > 0.0 && len.is_finite()).then(|| Triangle {
+        p: [p0, p1, p2],
+        n: n / len,
+    })
+}
+
+/// The unit cube's 12 triangles, as quads of corner indices
+/// `4·(x>0) + 2·(y>0) + (z>0)` in cyclic order.
+const CUBE_FACES: [[usize; 4]; 6] = [
+    [0, 1, 3, 2],
+    [4, 6, 7, 5],
+    [0, 4, 5, 1],
+    [2, 3, 7, 6],
+    [0, 2, 6, 4],
+    [1, 5, 7, 3],
+];
+
+fn cube_triangles(m: &Mat4) -> Vec<Triangle> {
+    let corner = |i: usize| {
+        let s = |bit: usize| if i & bit != 0 { 1.0 } else { -1.0 };
+        m.transform_point3(Vec3::new(s(4), s(2), s(1)))
+    };
+    let center = m.transform_point3(Vec3::ZERO);
+    let mut out = Vec::new();
+    for f in CUBE_FACES {
+        let q = f.map(corner);
+        for (a, b, c) in [(q[0], q[1], q[2]), (q[0], q[2], q[3])] {
+            // Wind each triangle so its normal points away from the centre
+            // (robust to transforms with a negative determinant).
+            let mut t = (a, b, c);
+            if (b - a).cross(c - a).dot((a + b + c) / 3.0 - center) < 0.0 {
+                t = (a, c, b);
+            }
+            out.extend(triangle(t.0, t.1, t.2));
+        }
+    }
+    out
+}
+
+/// How the triangles of one shape emit.
+enum Emitter {
+    None,
+    /// Each triangle is its own triangle light of this radiance.
+    PerTriangle(Vec3),
+    /// All triangles belong to this (already created) light.
+    Shared(u32),
+}
+
+impl From<Option<Vec3>> for Emitter {
+    fn from(e: Option<Vec3>) -> Self {
+        e.map_or(Emitter::None, Emitter::PerTriangle)
+    }
+}
+
+fn push_triangles(prims: &mut Vec<Primitive>, lights: &mut Vec<Light>, tris: Vec<Triangle>, material: u32, emitter: Emitter) {
+    for t in tris {
+        let light = match emitter {
+            Emitter::None => NO_LIGHT,
+            Emitter::Shared(light) => light,
+            Emitter::PerTriangle(radiance) => {
+                lights.push(Light::Triangle {
+                    p: t.p,
+                    normal: t.n,
+                    radiance,
+                });
+                lights.len() as u32 - 1
+            }
+        };
+        prims.push(Primitive {
+            shape: Shape::Triangle(t),
+            material,
+            light,
+        });
+    }
+}
+
+fn emission_of(e: Option<Vec3Desc>) -> Option<Vec3> {
+    e.map(Vec3::from).filter(|e| e.max_element() > 0.0)
+}
+
+impl Scene {
+    /// Compiles a validated description: flattens shapes to primitives,
+    /// builds the BVH, creates lights for emissive shapes.
+    pub fn build(desc: &SceneDesc) -> Result<Scene, SceneError> {
+        desc.validate()?;
+        let names: Vec<&String> = desc.materials.keys().collect();
+        let materials = desc
+            .materials
+            .values()
+            .map(|m| match *m {
+                MaterialDesc::Diffuse { albedo } => Material::Diffuse(Diffuse {
+                    albedo: albedo.into(),
+                }),
+                MaterialDesc::Conductor { eta, k, roughness } => Material::Conductor(Conductor {
+                    eta: eta.into(),
+                    k: k.into(),
+                    ggx: Ggx::from_roughness(roughness),
+                }),
+                MaterialDesc::Dielectric { ior, roughness } => Material::Dielectric(Dielectric {
+                    eta: ior,
+                    ggx: Ggx::from_roughness(roughness),
+                }),
+            })
+            .collect();
+        let material_index = |name: &str| names.iter().position(|n| n.as_str() == name).unwrap() as u32;
+
+        let mut prims = Vec::new();
+        let mut lights = Vec::new();
+        let mut spheres = Vec::new();
+        for shape in &desc.shapes {
+            let material = material_index(shape.material());
+            let emission = emission_of(shape.emission());
+            match shape {
+                ShapeDesc::Quad { corners, .. } => {
+                    let c = corners.map(Vec3::from);
+                    let tris: Vec<Triangle> = [triangle(c[0], c[1], c[2]), triangle(c[0], c[2], c[3])]
+                        .into_iter()
+                        .flatten()
+                        .collect();
+                    match (emission, as_rectangle(&c)) {
+                        (Some(radiance), Some((corner, ex, ey))) => {
+                            lights.push(Light::Rect {
+                                corner,
+                                ex,
+                                ey,
+                                normal: ex.cross(ey).normalize(),
+                                radiance,
+                            });
+                            // Both halves of the rectangle are the one rectangle light.
+                            let light = Emitter::Shared(lights.len() as u32 - 1);
+                            push_triangles(&mut prims, &mut lights, tris, material, light);
+                        }
+                        _ => push_triangles(&mut prims, &mut lights, tris, material, Emitter::from(emission)),
+                    }
+                }
+                ShapeDesc::Mesh {
+                    positions,
+                    triangles,
+                    transform,
+                    ..
+                } => {
+                    let m = transform.as_ref().map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
+                    let pos: Vec<Vec3> = positions.iter().map(|&p| m.transform_point3(p.into())).collect();
+                    let tris = triangles
+                        .iter()
+                        .filter_map(|t| triangle(pos[t[0] as usize], pos[t[1] as usize], pos[t[2] as usize]))
+                        .collect();
+                    push_triangles(&mut prims, &mut lights, tris, material, Emitter::from(emission));
+                }
+                ShapeDesc::Cube { transform, .. } => {
+                    let m = transform.as_ref().map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
+                    push_triangles(&mut prims, &mut lights, cube_triangles(&m), material, Emitter::from(emission));
+                }
+                ShapeDesc::Sphere { center, radius, .. } => spheres.push((
+                    Sphere {
+                        center: (*center).into(),
+                        radius: *radius,
+                    },
+                    material,
+                    emission,
+                )),
+            }
+        }
+        for (s, material, emission) in spheres {
+            let light = match emission {
+                Some(radiance) => {
+                    lights.push(Light::Sphere {
+                        center: s.center,
+                        radius: s.radius,
+                        radiance,
+                    });
+                    lights.len() as u32 - 1
+                }
+                None => NO_LIGHT,
+            };
+            prims.push(Primitive {
+                shape: Shape::Sphere(s),
+                material,
+                light,
+            });
+        }
+        let mut environment = None;
+        for l in &desc.lights {
+            lights.push(match *l {
+                LightDesc::Point { position, intensity } => Light::Point {
+                    position: position.into(),
+                    intensity: intensity.into(),
+                },
+                LightDesc::Distant { direction, irradiance } => Light::Distant {
+                    direction: Vec3::from(direction).normalize(),
+                    irradiance: irradiance.into(),
+                },
+                LightDesc::Environment { radiance } => {
+                    environment = Some(lights.len() as u32);
+                    Light::Environment {
+                        radiance: radiance.into(),
+                    }
+                }
+            });
+        }
+        let triangle_count = prims
+            .iter()
+            .filter(|p| matches!(p.shape, Shape::Triangle(_)))
+            .count();
+        let radius = scene_radius(&prims);
+        let light_choice = LightDistribution::new(&lights, radius, |_| true);
+        let delta_light_choice = LightDistribution::new(&lights, radius, Light::is_delta);
+        Ok(Scene {
+            camera: desc.camera.clone(),
+            geometry: Geometry::build(prims),
+            materials,
+            lights,
+            light_choice,
+            delta_light_choice,
+            environment,
+            triangle_count,
+        })
+    }
+
+    /// Triangles after flattening meshes, quads and cubes.
+    pub fn triangle_count(&self) -> usize {
+        self.triangle_count
+    }
+
+    pub fn light_count(&self) -> usize {
+        self.lights.len()
+    }
+
+    pub fn camera(&self) -> &CameraDesc {
+        &self.camera
+    }
+}
+
+/// Radius of a sphere around the origin-centred bounds of the primitives.
+fn scene_radius(prims: &[Primitive]) -> f32 {
+    let mut min = Vec3::splat(f32::INFINITY);
+    let mut max = Vec3::splat(f32::NEG_INFINITY);
+    for p in prims {
+        let b = p.aabb();
+        min = min.min(Vec3::from(b.min));
+        max = max.max(Vec3::from(b.max));
+    }
+    if prims.is_empty() {
+        return 1.0;
+    }
+    ((max - min).length() * 0.5).max(1e-3)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn builtin_scenes_round_trip_through_json() {
+        for name in BUILTIN_NAMES {
+            let desc = SceneDesc::builtin(name).unwrap();
+            let back = SceneDesc::from_json(&desc.to_json()).unwrap();
+            assert_eq!(desc, back, "{name}");
+            Scene::build(&back).unwrap();
+        }
+    }
+
+    #[test]
+    fn cornell_boxes_match_the_published_world_corners() {
+        let desc = SceneDesc::builtin("cornell-box").unwrap();
+        let small = [
+            [0.13582, -1.0, 0.005397],
+            [-0.039603, -1.0, 0.57918],
+            [0.709603, -0.4, 0.18082],
+            [0.53418, -0.4, 0.754603],
+        ];
+        let large = [
+            [-0.708859, -1.01, -0.470961],
+            [0.048859, 0.21, -0.089039],
+        ];
+        let corners = |shape: &ShapeDesc| {
+            let ShapeDesc::Cube { transform, .. } = shape else {
+                panic!("not a cube")
+            };
+            let m = transform.as_ref().unwrap().to_mat4();
+            (0..8)
+                .map(|i| {
+                    let s = |bit: usize| if i & bit != 0 { 1.0 } else { -1.0 };
+                    m.transform_point3(Vec3::new(s(4), s(2), s(1)))
+                })
+                .collect::<Vec<_>>()
+        };
+        let got_small = corners(&desc.shapes[6]);
+        for (i, want) in [(0, small[0]), (1, small[1]), (6, small[2]), (7, small[3])] {
+            assert!((got_small[i] - Vec3::from(want)).length() < 1e-5, "small {i}: {}", got_small[i]);
+        }
+        let got_large = corners(&desc.shapes[7]);
+        for (i, want) in [(0, large[0]), (7, large[1])] {
+            assert!((got_large[i] - Vec3::from(want)).length() < 1e-5, "large {i}: {}", got_large[i]);
+        }
+    }
+
+    #[test]
+    fn cornell_light_is_one_downward_rectangle() {
+        let scene = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
+        assert_eq!(scene.lights.len(), 1);
+        let Light::Rect { normal, ex, ey, .. } = scene.lights[0] else {
+            panic!("expected a rectangle light")
+        };
+        assert!((normal - Vec3::NEG_Y).length() < 1e-6);
+        assert!((ex.cross(ey).length() - 0.1748).abs() < 1e-5);
+        assert_eq!(scene.triangle_count(), 12 + 24);
+    }
+
+    #[test]
+    fn invalid_scenes_name_the_offending_field() {
+        let mut desc = SceneDesc::builtin("cornell-seed").unwrap();
+        if let ShapeDesc::Sphere { radius, .. } = &mut desc.shapes[6] {
+            *radius = -1.0;
+        }
+        let err = Scene::build(&desc).err().unwrap().to_string();
+        assert!(err.contains("shapes[6].radius"), "{err}");
+
+        let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},
+            "materials":{"m":{"type":"diffuse","albedo":[0.5,0.5,0.5]}},
+            "shapes":[{"type":"mesh","positions":[[0,0,0],[1,0,0]],"triangles":[[0,1,2]],"material":"m"}]}"#;
+        let err = SceneDesc::from_json(json).err().unwrap().to_string();
+        assert!(err.contains("shapes[0].triangles[0]") && err.contains("out of range"), "{err}");
+
+        let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":"wide"},"materials":{}}"#;
+        let err = SceneDesc::from_json(json).err().unwrap().to_string();
+        assert!(err.contains("camera.fov_y_degrees"), "{err}");
+
+        let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},
+            "materials":{"m":{"type":"diffuse","albedo":[0.5,0.5,0.5]}},
+            "shapes":[{"type":"sphere","center":[0,0,0],"radius":1,"material":"nope"}]}"#;
+        let err = SceneDesc::from_json(json).err().unwrap().to_string();
+        assert!(err.contains("shapes[0].material") && err.contains("nope"), "{err}");
+
+        let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},"materials":{},"shapes":[{"type":"sphere","center":[0,0,1e999],"radius":1,"material":"m"}]}"#;
+        assert!(SceneDesc::from_json(json).is_err());
+    }
+}

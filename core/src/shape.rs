@@ -1,0 +1,166 @@
+//! Primitives the rays hit: triangles (watertight test) and analytic spheres.
+
+use glam::{Vec3, Vec3A};
+
+/// No light on this primitive.
+pub(crate) const NO_LIGHT: u32 = u32::MAX;
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Triangle {
+    pub p: [Vec3; 3],
+    /// Unit geometric normal, (p1−p0)×(p2−p0) normalised: the side that reflects and emits.
+    pub n: Vec3,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Sphere {
+    pub center: Vec3,
+    pub radius: f32,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) enum Shape {
+    Triangle(Triangle),
+    Sphere(Sphere),
+}
+
+/// A shape with what it is made of.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Primitive {
+    pub shape: Shape,
+    pub material: u32,
+    /// Index into the scene's lights when emissive, else [`NO_LIGHT`].
+    pub light: u32,
+}
+
+impl Primitive {
+    pub(crate) fn aabb(&self) -> obvhs::aabb::Aabb {
+        match self.shape {
+            Shape::Triangle(t) => {
+                let min = t.p[0].min(t.p[1]).min(t.p[2]);
+                let max = t.p[0].max(t.p[1]).max(t.p[2]);
+                obvhs::aabb::Aabb::new(min.into(), max.into())
+            }
+            Shape::Sphere(s) => {
+                let r = Vec3::splat(s.radius);
+                obvhs::aabb::Aabb::new((s.center - r).into(), (s.center + r).into())
+            }
+        }
+    }
+}
+
+/// Per-ray constants of the watertight ray/triangle test (Woop, Benthin &
+/// Wald 2013, "Watertight Ray/Triangle Intersection", JCGT 2(1)): the ray is
+/// sheared so that it points down +z, then the triangle's 2-D edge functions
+/// decide the hit. Edges shared by two triangles are evaluated identically
+/// from both sides, so no ray slips through a seam.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RayShear {
+    org: Vec3,
+    k: [usize; 3],
+    s: Vec3,
+}
+
+impl RayShear {
+    #[inline]
+    pub(crate) fn new(org: Vec3, dir: Vec3) -> RayShear {
+        let a = dir.abs();
+        let kz = if a.x > a.y {
+            if a.x > a.z { 0 } else { 2 }
+        } else if a.y > a.z {
+            1
+        } else {
+            2
+        };
+        let mut kx = (kz + 1) % 3;
+        let mut ky = (kx + 1) % 3;
+        if dir[kz] < 0.0 {
+            std::mem::swap(&mut kx, &mut ky);
+        }
+        RayShear {
+            org,
+            k: [kx, ky, kz],
+            s: Vec3::new(dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]),
+        }
+    }
+}
+
+/// Distance along the ray to the hit and barycentrics (b1, b2) of p1 and p2;
+/// `None` for a miss or a hit outside (tmin, tmax).
+#[inline]
+pub(crate) fn intersect_triangle(
+    t: &Triangle,
+    ray: &RayShear,
+    tmin: f32,
+    tmax: f32,
+) -> Option<(f32, f32, f32)> {
+    let [kx, ky, kz] = ray.k;
+    let a = t.p[0] - ray.org;
+    let b = t.p[1] - ray.org;
+    let c = t.p[2] - ray.org;
+    let ax = a[kx] - ray.s.x * a[kz];
+    let ay = a[ky] - ray.s.y * a[kz];
+    let bx = b[kx] - ray.s.x * b[kz];
+    let by = b[ky] - ray.s.y * b[kz];
+    let cx = c[kx] - ray.s.x * c[kz];
+    let cy = c[ky] - ray.s.y * c[kz];
+    let mut u = cx * by - cy * bx;
+    let mut v = ax * cy - ay * cx;
+    let mut w = bx * ay - by * ax;
+    if u == 0.0 || v == 0.0 || w == 0.0 {
+        // On an edge in single precision: decide in double, as the paper prescribes.
+        u = (cx as f64 * by as f64 - cy as f64 * bx as f64) as f32;
+        v = (ax as f64 * cy as f64 - ay as f64 * cx as f64) as f32;
+        w = (bx as f64 * ay as f64 - by as f64 * ax as f64) as f32;
+    }
+    if (u < 0.0 || v < 0.0 || w < 0.0) && (u > 0.0 || v > 0.0 || w > 0.0) {
+        return None;
+    }
+    let det = u + v + w;
+    if det == 0.0 {
+        return None;
+    }
+    let az = ray.s.z * a[kz];
+    let bz = ray.s.z * b[kz];
+    let cz = ray.s.z * c[kz];
+    let tt = (u * az + v * bz + w * cz) / det;
+    if !(tt > tmin && tt < tmax) {
+        return None;
+    }
+    Some((tt, v / det, w / det))
+}
+
+/// Nearest sphere hit in (tmin, tmax), with the numerically careful
+/// discriminant of Haines et al., "Precision Improvements for Ray/Sphere
+/// Intersection" (Ray Tracing Gems, ch. 7). `dir` must be unit length.
+#[inline]
+pub(crate) fn intersect_sphere(s: &Sphere, org: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> Option<f32> {
+    let f = org - s.center;
+    let b = -f.dot(dir);
+    let l = f + b * dir;
+    let r2 = s.radius * s.radius;
+    let disc = r2 - l.length_squared();
+    if disc < 0.0 {
+        return None;
+    }
+    let c = f.length_squared() - r2;
+    let q = b + b.signum() * disc.sqrt();
+    if q == 0.0 {
+        return None;
+    }
+    let (t0, t1) = {
+        let a = c / q;
+        if a < q { (a, q) } else { (q, a) }
+    };
+    if t0 > tmin && t0 < tmax {
+        Some(t0)
+    } else if t1 > tmin && t1 < tmax {
+        Some(t1)
+    } else {
+        None
+    }
+}
+
+pub(crate) fn to_a(v: Vec3) -> Vec3A {
+    v.into()
+}

@@ -1,0 +1,1 @@
+//! End-to-end tests that start real coordinators and workers live in `tests/tests/`.
