@@ -18,6 +18,8 @@ mod sampling;
 pub mod scene;
 pub mod settings;
 mod shape;
+#[cfg(test)]
+mod stats_test;
 
 pub use accum::{AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
 pub use render::{ImageJob, RenderStats, render_image, render_tile, render_tile_cancellable};
