@@ -427,3 +427,101 @@ impl LightDistribution {
         self.pmf.get(light as usize).copied().unwrap_or(0.0)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::stats_test::{TestRng, chi2_directions};
+
+    /// Where a direction from `p` hits a rectangle light (distance, normal).
+    fn hit_rect(corner: Vec3, ex: Vec3, ey: Vec3, p: Vec3, w: Vec3) -> Option<(f32, Vec3)> {
+        let n = ex.cross(ey).normalize();
+        let denom = w.dot(n);
+        if denom.abs() < 1e-8 {
+            return None;
+        }
+        let t = (corner - p).dot(n) / denom;
+        if t <= 0.0 {
+            return None;
+        }
+        let q = p + w * t - corner;
+        let (s, u) = (q.dot(ex) / ex.length_squared(), q.dot(ey) / ey.length_squared());
+        ((0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&u)).then_some((t, n))
+    }
+
+    #[test]
+    fn rectangle_light_sampling_follows_its_pdf_in_both_modes() {
+        let (corner, ex, ey) = (Vec3::new(-0.23, 0.99, -0.18), Vec3::new(0.46, 0.0, 0.0), Vec3::new(0.0, 0.0, 0.38));
+        let light = Light::Rect {
+            corner,
+            ex,
+            ey,
+            normal: ex.cross(ey).normalize(),
+            radiance: Vec3::ONE,
+        };
+        for mode in [RectLightSampling::Area, RectLightSampling::SolidAngle] {
+            for p in [Vec3::new(0.0, 0.5, 0.0), Vec3::new(0.6, -0.9, 0.3), Vec3::new(0.1, 0.9, 0.05)] {
+                chi2_directions(
+                    &format!("rect {mode:?} from {p}"),
+                    300_000,
+                    |rng: &mut TestRng| light.sample(p, rng.next2(), mode).map(|s| s.wi),
+                    |w| match hit_rect(corner, ex, ey, p, w) {
+                        Some((t, n)) => light.pdf(p, w, t, n, mode),
+                        None => 0.0,
+                    },
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn sphere_light_sampling_follows_its_pdf() {
+        let (center, radius) = (Vec3::new(0.2, 0.3, -0.1), 0.4);
+        let light = Light::Sphere {
+            center,
+            radius,
+            radiance: Vec3::ONE,
+        };
+        let p = Vec3::new(0.0, -0.8, 0.4);
+        chi2_directions(
+            "sphere",
+            300_000,
+            |rng: &mut TestRng| light.sample(p, rng.next2(), RectLightSampling::SolidAngle).map(|s| s.wi),
+            |w| {
+                let f = p - center;
+                let b = f.dot(w);
+                let hit = b * b - (f.length_squared() - radius * radius) >= 0.0 && b < 0.0;
+                if hit { light.pdf(p, w, 1.0, Vec3::Z, RectLightSampling::SolidAngle) } else { 0.0 }
+            },
+        );
+    }
+
+    #[test]
+    fn spherical_rectangle_has_the_solid_angle_of_the_rectangle() {
+        // A unit square at distance 1 along its axis subtends 4·asin(1/3)... for
+        // a square of side 2a centred on the axis at distance d:
+        // Ω = 4·asin(a² / (a² + d²)).
+        let (a, d) = (0.5f32, 1.0f32);
+        let s = SphericalRect::new(Vec3::new(-a, -a, d), Vec3::new(2.0 * a, 0.0, 0.0), Vec3::new(0.0, 2.0 * a, 0.0), Vec3::ZERO);
+        let want = 4.0 * (a * a / (a * a + d * d)).asin();
+        assert!((s.s - want).abs() < 1e-5, "{} vs {want}", s.s);
+    }
+
+    #[test]
+    fn light_choice_is_proportional_to_power() {
+        let lights = [
+            Light::Point {
+                position: Vec3::ZERO,
+                intensity: Vec3::ONE,
+            },
+            Light::Point {
+                position: Vec3::ZERO,
+                intensity: Vec3::splat(3.0),
+            },
+        ];
+        let d = LightDistribution::new(&lights, 1.0, |_| true);
+        assert!((d.pmf(0) - 0.25).abs() < 1e-6 && (d.pmf(1) - 0.75).abs() < 1e-6);
+        assert_eq!(d.sample(0.1).unwrap().0, 0);
+        assert_eq!(d.sample(0.3).unwrap().0, 1);
+    }
+}

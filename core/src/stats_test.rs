@@ -133,16 +133,28 @@ pub(crate) fn chi2_directions(
         for pi in 0..PHI_BINS {
             let theta_hi = (-1.0 + dc * ci as f64).clamp(-1.0, 1.0).acos();
             let theta_lo = (-1.0 + dc * (ci + 1) as f64).clamp(-1.0, 1.0).acos();
-            let dt = (theta_hi - theta_lo) / SUB as f64;
-            let mut acc = 0.0;
-            for a in 0..SUB {
-                for b in 0..SUB {
-                    let theta = theta_lo + dt * (a as f64 + 0.5);
-                    let phi = dp * (pi as f64 + (b as f64 + 0.5) / SUB as f64);
-                    let (sin, cos) = theta.sin_cos();
-                    let w = Vec3::new((sin * phi.cos()) as f32, (sin * phi.sin()) as f32, cos as f32);
-                    acc += pdf(w) as f64 * sin * dt * dp / SUB as f64;
+            let integrate = |sub: usize| {
+                let dt = (theta_hi - theta_lo) / sub as f64;
+                let (mut acc, mut zeros) = (0.0, 0usize);
+                for a in 0..sub {
+                    for b in 0..sub {
+                        let theta = theta_lo + dt * (a as f64 + 0.5);
+                        let phi = dp * (pi as f64 + (b as f64 + 0.5) / sub as f64);
+                        let (sin, cos) = theta.sin_cos();
+                        let w = Vec3::new((sin * phi.cos()) as f32, (sin * phi.sin()) as f32, cos as f32);
+                        let v = pdf(w) as f64;
+                        zeros += (v == 0.0) as usize;
+                        acc += v * sin * dt * dp / sub as f64;
+                    }
                 }
+                (acc, zeros)
+            };
+            let (mut acc, zeros) = integrate(SUB);
+            if zeros > 0 && (zeros < SUB * SUB || observed[ci * PHI_BINS + pi] > 0.0) {
+                // The density jumps inside this cell (an emitter's edge, a
+                // lobe's cut-off) or hides between grid points: the midpoint
+                // rule needs a much finer grid.
+                acc = integrate(SUB * 32).0;
             }
             expected[ci * PHI_BINS + pi] = acc * samples as f64;
         }
