@@ -37,11 +37,20 @@ pub enum AccumError {
     #[error("tile {tile} does not lie inside {image}")]
     OutsideImage { tile: TileRect, image: TileRect },
     #[error("sum buffer has {got} bytes, a {rect} tile needs {expected}")]
-    BufferSize { expected: usize, got: usize, rect: TileRect },
+    BufferSize {
+        expected: usize,
+        got: usize,
+        rect: TileRect,
+    },
     #[error("pixel ({x}, {y}) has a negative sum")]
     NegativeSum { x: u32, y: u32 },
     #[error("pixel ({x}, {y}) has {got} samples, expected {expected}")]
-    SampleCount { x: u32, y: u32, expected: u32, got: u32 },
+    SampleCount {
+        x: u32,
+        y: u32,
+        expected: u32,
+        got: u32,
+    },
     #[error("sample count overflow at pixel ({x}, {y})")]
     Overflow { x: u32, y: u32 },
 }
@@ -99,11 +108,7 @@ impl TileRect {
 
 impl fmt::Display for TileRect {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{}x{}+{}+{}",
-            self.width, self.height, self.x, self.y
-        )
+        write!(f, "{}x{}+{}+{}", self.width, self.height, self.x, self.y)
     }
 }
 
@@ -459,7 +464,8 @@ impl TileSums {
         }
         let mut pixels = Vec::with_capacity(rect.pixel_count());
         for (i, chunk) in bytes.chunks_exact(ENCODED_PIXEL_BYTES).enumerate() {
-            let word = |k: usize| i128::from_le_bytes(chunk[16 * k..16 * k + 16].try_into().unwrap());
+            let word =
+                |k: usize| i128::from_le_bytes(chunk[16 * k..16 * k + 16].try_into().unwrap());
             let p = PixelSums {
                 rgb: [word(0), word(1), word(2)],
                 lum2: word(3),
@@ -506,7 +512,11 @@ impl TileSums {
 mod tests {
     use super::*;
 
-    fn sums_of(rect: TileRect, range: SampleRange, f: impl Fn(u32, u32, u32) -> [f32; 3]) -> TileSums {
+    fn sums_of(
+        rect: TileRect,
+        range: SampleRange,
+        f: impl Fn(u32, u32, u32) -> [f32; 3],
+    ) -> TileSums {
         let mut t = TileSums::new(rect);
         for y in rect.y()..rect.y() + rect.height() {
             for x in rect.x()..rect.x() + rect.width() {
@@ -520,8 +530,13 @@ mod tests {
     }
 
     fn value(x: u32, y: u32, s: u32) -> [f32; 3] {
-        let h = (x.wrapping_mul(73856093) ^ y.wrapping_mul(19349663) ^ s.wrapping_mul(83492791)) as f32;
-        [h * 1e-9, (h * 1e-7).sin().abs() * 17.0, 1.0 / (1.0 + s as f32)]
+        let h =
+            (x.wrapping_mul(73856093) ^ y.wrapping_mul(19349663) ^ s.wrapping_mul(83492791)) as f32;
+        [
+            h * 1e-9,
+            (h * 1e-7).sin().abs() * 17.0,
+            1.0 / (1.0 + s as f32),
+        ]
     }
 
     #[test]
@@ -529,8 +544,12 @@ mod tests {
         let rect = TileRect::new(3, 5, 7, 4).unwrap();
         let whole = sums_of(rect, SampleRange::new(0, 64).unwrap(), value);
         let mut parts = sums_of(rect, SampleRange::new(0, 16).unwrap(), value);
-        parts.add(&sums_of(rect, SampleRange::new(16, 16).unwrap(), value)).unwrap();
-        parts.add(&sums_of(rect, SampleRange::new(32, 32).unwrap(), value)).unwrap();
+        parts
+            .add(&sums_of(rect, SampleRange::new(16, 16).unwrap(), value))
+            .unwrap();
+        parts
+            .add(&sums_of(rect, SampleRange::new(32, 32).unwrap(), value))
+            .unwrap();
         assert_eq!(whole, parts);
     }
 

@@ -103,8 +103,9 @@ impl Geometry {
         let shear = RayShear::new(org, dir);
         let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         !bvh.ray_traverse_miss(ray, |r, id| match &self.primitives[id].shape {
-            Shape::Triangle(t) => intersect_triangle(t, &shear, r.tmin, r.tmax)
-                .map_or(f32::INFINITY, |h| h.0),
+            Shape::Triangle(t) => {
+                intersect_triangle(t, &shear, r.tmin, r.tmax).map_or(f32::INFINITY, |h| h.0)
+            }
             Shape::Sphere(s) => {
                 intersect_sphere(s, org, dir, r.tmin, r.tmax).unwrap_or(f32::INFINITY)
             }

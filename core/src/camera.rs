@@ -80,7 +80,9 @@ mod tests {
 
     #[test]
     fn centre_pixel_looks_at_target_and_red_wall_is_left() {
-        let desc = crate::scene::SceneDesc::builtin("cornell-box").unwrap().camera;
+        let desc = crate::scene::SceneDesc::builtin("cornell-box")
+            .unwrap()
+            .camera;
         let cam = Camera::new(&desc, 256, 256);
         let (o, d) = cam.ray(128, 128, Vec2::ZERO, Vec2::ZERO);
         assert_eq!(o, Vec3::new(0.0, 0.0, 3.9));

@@ -21,7 +21,9 @@ mod shape;
 #[cfg(test)]
 mod stats_test;
 
-pub use accum::{AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
+pub use accum::{
+    AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums,
+};
 pub use render::{ImageJob, RenderStats, render_image, render_tile, render_tile_cancellable};
 pub use scene::{Scene, SceneDesc, SceneError};
 pub use settings::{IntegratorKind, Limits, RectLightSampling, RenderSettings, SettingsError};

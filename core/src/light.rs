@@ -319,7 +319,14 @@ impl Light {
     /// Solid-angle density with which [`sample`](Self::sample) from `p`
     /// produces the direction `wi` that hits the light at `hit` (distance
     /// `dist`, surface normal `n`).
-    pub(crate) fn pdf(&self, p: Vec3, wi: Vec3, dist: f32, n: Vec3, rect: RectLightSampling) -> f32 {
+    pub(crate) fn pdf(
+        &self,
+        p: Vec3,
+        wi: Vec3,
+        dist: f32,
+        n: Vec3,
+        rect: RectLightSampling,
+    ) -> f32 {
         match *self {
             Light::Point { .. } | Light::Distant { .. } => 0.0,
             Light::Environment { .. } => 1.0 / (4.0 * PI),
@@ -383,10 +390,20 @@ pub(crate) struct LightDistribution {
 }
 
 impl LightDistribution {
-    pub(crate) fn new(lights: &[Light], scene_radius: f32, filter: impl Fn(&Light) -> bool) -> Self {
+    pub(crate) fn new(
+        lights: &[Light],
+        scene_radius: f32,
+        filter: impl Fn(&Light) -> bool,
+    ) -> Self {
         let powers: Vec<f32> = lights
             .iter()
-            .map(|l| if filter(l) { l.power(scene_radius).max(0.0) } else { 0.0 })
+            .map(|l| {
+                if filter(l) {
+                    l.power(scene_radius).max(0.0)
+                } else {
+                    0.0
+                }
+            })
             .collect();
         let total: f64 = powers.iter().map(|&p| p as f64).sum();
         let mut dist = LightDistribution {
@@ -417,7 +434,10 @@ impl LightDistribution {
         if self.lights.is_empty() {
             return None;
         }
-        let i = self.cdf.partition_point(|&c| c <= u).min(self.lights.len() - 1);
+        let i = self
+            .cdf
+            .partition_point(|&c| c <= u)
+            .min(self.lights.len() - 1);
         let light = self.lights[i];
         Some((light, self.pmf[light as usize]))
     }
@@ -445,13 +465,20 @@ mod tests {
             return None;
         }
         let q = p + w * t - corner;
-        let (s, u) = (q.dot(ex) / ex.length_squared(), q.dot(ey) / ey.length_squared());
+        let (s, u) = (
+            q.dot(ex) / ex.length_squared(),
+            q.dot(ey) / ey.length_squared(),
+        );
         ((0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&u)).then_some((t, n))
     }
 
     #[test]
     fn rectangle_light_sampling_follows_its_pdf_in_both_modes() {
-        let (corner, ex, ey) = (Vec3::new(-0.23, 0.99, -0.18), Vec3::new(0.46, 0.0, 0.0), Vec3::new(0.0, 0.0, 0.38));
+        let (corner, ex, ey) = (
+            Vec3::new(-0.23, 0.99, -0.18),
+            Vec3::new(0.46, 0.0, 0.0),
+            Vec3::new(0.0, 0.0, 0.38),
+        );
         let light = Light::Rect {
             corner,
             ex,
@@ -460,7 +487,11 @@ mod tests {
             radiance: Vec3::ONE,
         };
         for mode in [RectLightSampling::Area, RectLightSampling::SolidAngle] {
-            for p in [Vec3::new(0.0, 0.5, 0.0), Vec3::new(0.6, -0.9, 0.3), Vec3::new(0.1, 0.9, 0.05)] {
+            for p in [
+                Vec3::new(0.0, 0.5, 0.0),
+                Vec3::new(0.6, -0.9, 0.3),
+                Vec3::new(0.1, 0.9, 0.05),
+            ] {
                 chi2_directions(
                     &format!("rect {mode:?} from {p}"),
                     300_000,
@@ -486,12 +517,20 @@ mod tests {
         chi2_directions(
             "sphere",
             300_000,
-            |rng: &mut TestRng| light.sample(p, rng.next2(), RectLightSampling::SolidAngle).map(|s| s.wi),
+            |rng: &mut TestRng| {
+                light
+                    .sample(p, rng.next2(), RectLightSampling::SolidAngle)
+                    .map(|s| s.wi)
+            },
             |w| {
                 let f = p - center;
                 let b = f.dot(w);
                 let hit = b * b - (f.length_squared() - radius * radius) >= 0.0 && b < 0.0;
-                if hit { light.pdf(p, w, 1.0, Vec3::Z, RectLightSampling::SolidAngle) } else { 0.0 }
+                if hit {
+                    light.pdf(p, w, 1.0, Vec3::Z, RectLightSampling::SolidAngle)
+                } else {
+                    0.0
+                }
             },
         );
     }
@@ -502,7 +541,12 @@ mod tests {
         // a square of side 2a centred on the axis at distance d:
         // Ω = 4·asin(a² / (a² + d²)).
         let (a, d) = (0.5f32, 1.0f32);
-        let s = SphericalRect::new(Vec3::new(-a, -a, d), Vec3::new(2.0 * a, 0.0, 0.0), Vec3::new(0.0, 2.0 * a, 0.0), Vec3::ZERO);
+        let s = SphericalRect::new(
+            Vec3::new(-a, -a, d),
+            Vec3::new(2.0 * a, 0.0, 0.0),
+            Vec3::new(0.0, 2.0 * a, 0.0),
+            Vec3::ZERO,
+        );
         let want = 4.0 * (a * a / (a * a + d * d)).asin();
         assert!((s.s - want).abs() < 1e-5, "{} vs {want}", s.s);
     }

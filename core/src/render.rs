@@ -32,7 +32,12 @@ impl std::ops::AddAssign for RenderStats {
 /// Renders `samples` of every pixel of `tile`: per pixel, samples are summed
 /// in increasing index order. Rows are spread over the current rayon pool;
 /// the result does not depend on the number of threads.
-pub fn render_tile(scene: &Scene, settings: &RenderSettings, tile: TileRect, samples: SampleRange) -> TileSums {
+pub fn render_tile(
+    scene: &Scene,
+    settings: &RenderSettings,
+    tile: TileRect,
+    samples: SampleRange,
+) -> TileSums {
     render_tile_cancellable(scene, settings, tile, samples, &AtomicBool::new(false))
         .expect("never cancelled")
         .0
@@ -52,23 +57,26 @@ pub fn render_tile_cancellable(
     let rays = AtomicU64::new(0);
     let width = tile.width() as usize;
     let mut pixels = vec![PixelSums::default(); tile.pixel_count()];
-    pixels.par_chunks_mut(width).enumerate().for_each(|(row, out)| {
-        if cancel.load(Ordering::Relaxed) {
-            return;
-        }
-        let y = tile.y() + row as u32;
-        let mut row_rays = 0u64;
-        for (col, sums) in out.iter_mut().enumerate() {
-            let x = tile.x() + col as u32;
-            for index in samples.first()..samples.end() {
-                let sampler = Sampler::new(settings.seed, x, y, index);
-                let (org, dir) = camera.ray(x, y, sampler.get2(0), sampler.get2(2));
-                let l = radiance(scene, &params, org, dir, &sampler, &mut row_rays);
-                sums.add_sample(l.to_array());
+    pixels
+        .par_chunks_mut(width)
+        .enumerate()
+        .for_each(|(row, out)| {
+            if cancel.load(Ordering::Relaxed) {
+                return;
             }
-        }
-        rays.fetch_add(row_rays, Ordering::Relaxed);
-    });
+            let y = tile.y() + row as u32;
+            let mut row_rays = 0u64;
+            for (col, sums) in out.iter_mut().enumerate() {
+                let x = tile.x() + col as u32;
+                for index in samples.first()..samples.end() {
+                    let sampler = Sampler::new(settings.seed, x, y, index);
+                    let (org, dir) = camera.ray(x, y, sampler.get2(0), sampler.get2(2));
+                    let l = radiance(scene, &params, org, dir, &sampler, &mut row_rays);
+                    sums.add_sample(l.to_array());
+                }
+            }
+            rays.fetch_add(row_rays, Ordering::Relaxed);
+        });
     if cancel.load(Ordering::Relaxed) {
         return None;
     }
@@ -96,7 +104,8 @@ pub fn render_image(
     job: &ImageJob,
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> (TileSums, RenderStats) {
-    let grid = TileGrid::new(settings.width, settings.height, job.tile_size.max(1)).expect("validated size");
+    let grid = TileGrid::new(settings.width, settings.height, job.tile_size.max(1))
+        .expect("validated size");
     let passes = PassGrid::new(job.pass_spp.max(1), job.spp.max(1)).expect("positive spp");
     let mut image = TileSums::new(grid.image());
     let mut stats = RenderStats::default();
@@ -108,7 +117,8 @@ pub fn render_image(
             .par_iter()
             .map(|&tile| {
                 let never = AtomicBool::new(false);
-                let r = render_tile_cancellable(scene, settings, tile, pass, &never).expect("not cancelled");
+                let r = render_tile_cancellable(scene, settings, tile, pass, &never)
+                    .expect("not cancelled");
                 let d = done.fetch_add(r.1.samples, Ordering::Relaxed) + r.1.samples;
                 progress(d, total);
                 r
@@ -123,8 +133,18 @@ pub fn render_image(
 }
 
 /// Renders one sample of one pixel and returns its radiance: for tests and tools.
-pub fn render_pixel_sample(scene: &Scene, settings: &RenderSettings, x: u32, y: u32, index: u32) -> [f32; 3] {
-    let camera = Camera::new(settings.camera.as_ref().unwrap_or(&scene.camera), settings.width, settings.height);
+pub fn render_pixel_sample(
+    scene: &Scene,
+    settings: &RenderSettings,
+    x: u32,
+    y: u32,
+    index: u32,
+) -> [f32; 3] {
+    let camera = Camera::new(
+        settings.camera.as_ref().unwrap_or(&scene.camera),
+        settings.width,
+        settings.height,
+    );
     let params = Params::new(settings);
     let sampler = Sampler::new(settings.seed, x, y, index);
     let (org, dir) = camera.ray(x, y, sampler.get2(0), sampler.get2(2));

@@ -19,7 +19,8 @@ const DIRECTIONS: [[u32; 32]; 4] = {
         k += 1;
     }
     // (degree s, coefficients a, initial m) for Joe–Kuo dimensions 2, 3, 4.
-    let params: [(usize, u32, [u32; 3]); 3] = [(1, 0, [1, 0, 0]), (2, 1, [1, 3, 0]), (3, 1, [1, 3, 1])];
+    let params: [(usize, u32, [u32; 3]); 3] =
+        [(1, 0, [1, 0, 0]), (2, 1, [1, 3, 0]), (3, 1, [1, 3, 1])];
     let mut d = 0;
     while d < 3 {
         let (s, a, m) = params[d];
@@ -136,7 +137,13 @@ mod tests {
 
     #[test]
     fn sobol_dimension_1_matches_published_direction_numbers() {
-        let expected = [0x80000000u32, 0xc0000000, 0xa0000000, 0xf0000000, 0x88000000];
+        let expected = [
+            0x80000000u32,
+            0xc0000000,
+            0xa0000000,
+            0xf0000000,
+            0x88000000,
+        ];
         assert_eq!(&DIRECTIONS[1][..5], &expected);
     }
 
@@ -159,7 +166,11 @@ mod tests {
                 assert!((0.0..1.0).contains(&u) && (0.0..1.0).contains(&v));
                 cells[(u * 4.0) as usize * 4 + (v * 4.0) as usize] += 1;
             }
-            assert!(cells.iter().all(|&c| c == 1), "dims {pair},{}: {cells:?}", pair + 1);
+            assert!(
+                cells.iter().all(|&c| c == 1),
+                "dims {pair},{}: {cells:?}",
+                pair + 1
+            );
         }
     }
 
@@ -167,7 +178,10 @@ mod tests {
     fn mean_over_many_samples_is_one_half() {
         for dim in 0..12 {
             let n = 4096;
-            let mean: f64 = (0..n).map(|i| Sampler::new(1, 5, 6, i).get(dim) as f64).sum::<f64>() / n as f64;
+            let mean: f64 = (0..n)
+                .map(|i| Sampler::new(1, 5, 6, i).get(dim) as f64)
+                .sum::<f64>()
+                / n as f64;
             assert!((mean - 0.5).abs() < 0.01, "dim {dim}: {mean}");
         }
     }

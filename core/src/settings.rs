@@ -175,7 +175,12 @@ impl RenderSettings {
                 max: limits.max_pixels,
             });
         }
-        range("max_depth", 1, limits.max_depth as u64, self.max_depth as u64)?;
+        range(
+            "max_depth",
+            1,
+            limits.max_depth as u64,
+            self.max_depth as u64,
+        )?;
         range("rr_depth", 1, u32::MAX as u64, self.rr_depth as u64)?;
         if let Some(camera) = &self.camera {
             camera.validate().map_err(SettingsError::Camera)?;

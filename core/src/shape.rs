@@ -134,7 +134,13 @@ pub(crate) fn intersect_triangle(
 /// discriminant of Haines et al., "Precision Improvements for Ray/Sphere
 /// Intersection" (Ray Tracing Gems, ch. 7). `dir` must be unit length.
 #[inline]
-pub(crate) fn intersect_sphere(s: &Sphere, org: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> Option<f32> {
+pub(crate) fn intersect_sphere(
+    s: &Sphere,
+    org: Vec3,
+    dir: Vec3,
+    tmin: f32,
+    tmax: f32,
+) -> Option<f32> {
     let f = org - s.center;
     let b = -f.dot(dir);
     let l = f + b * dir;

@@ -119,7 +119,10 @@ pub(crate) fn chi2_directions(
     let mut observed = vec![0f64; COS_BINS * PHI_BINS];
     for _ in 0..samples {
         if let Some(w) = sample(&mut rng) {
-            assert!(w.is_finite() && (w.length() - 1.0).abs() < 1e-3, "{name}: bad direction {w}");
+            assert!(
+                w.is_finite() && (w.length() - 1.0).abs() < 1e-3,
+                "{name}: bad direction {w}"
+            );
             observed[bin_of(w)] += 1.0;
         }
     }
@@ -141,7 +144,11 @@ pub(crate) fn chi2_directions(
                         let theta = theta_lo + dt * (a as f64 + 0.5);
                         let phi = dp * (pi as f64 + (b as f64 + 0.5) / sub as f64);
                         let (sin, cos) = theta.sin_cos();
-                        let w = Vec3::new((sin * phi.cos()) as f32, (sin * phi.sin()) as f32, cos as f32);
+                        let w = Vec3::new(
+                            (sin * phi.cos()) as f32,
+                            (sin * phi.sin()) as f32,
+                            cos as f32,
+                        );
                         let v = pdf(w) as f64;
                         zeros += (v == 0.0) as usize;
                         acc += v * sin * dt * dp / sub as f64;
@@ -166,7 +173,11 @@ pub(crate) fn chi2_directions(
     let (mut pool_o, mut pool_e) = (0.0, 0.0);
     for i in order {
         if expected[i] == 0.0 {
-            assert!(observed[i] == 0.0, "{name}: {} samples in a bin of zero density", observed[i]);
+            assert!(
+                observed[i] == 0.0,
+                "{name}: {} samples in a bin of zero density",
+                observed[i]
+            );
             continue;
         }
         if expected[i] < 5.0 {
@@ -208,7 +219,10 @@ pub(crate) fn chi2_directions(
         .collect();
     // Significance 1 %, Šidák-corrected for the ~50 χ² tests of the suite.
     let alpha = 1.0 - (1.0f64 - 0.01).powf(1.0 / 50.0);
-    assert!(p > alpha, "{name}: χ² = {chi2:.1} over {dof} cells, p = {p:.2e} < {alpha:.1e}: the sampler does not follow its pdf; worst cells: {worst:?}");
+    assert!(
+        p > alpha,
+        "{name}: χ² = {chi2:.1} over {dof} cells, p = {p:.2e} < {alpha:.1e}: the sampler does not follow its pdf; worst cells: {worst:?}"
+    );
     p
 }
 

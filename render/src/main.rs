@@ -11,11 +11,17 @@ use std::time::Instant;
 use clap::Parser;
 use farm_core::output::{exr, png};
 use farm_core::scene::{BUILTIN_NAMES, content_hash};
-use farm_core::{ImageJob, IntegratorKind, Limits, RectLightSampling, RenderSettings, Scene, SceneDesc};
+use farm_core::{
+    ImageJob, IntegratorKind, Limits, RectLightSampling, RenderSettings, Scene, SceneDesc,
+};
 use indicatif::{ProgressBar, ProgressStyle};
 
 #[derive(Parser, Debug)]
-#[command(name = "render", version, about = "Render a scene with the farm's path tracer")]
+#[command(
+    name = "render",
+    version,
+    about = "Render a scene with the farm's path tracer"
+)]
 struct Args {
     /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json).
     #[arg(long, default_value = "cornell-box")]
@@ -116,7 +122,9 @@ fn run(args: Args) -> Result<(), Failure> {
         .validate(&Limits::default())
         .map_err(|e| Failure::Settings(e.to_string()))?;
     if args.spp == 0 || args.tile == 0 || args.pass_spp == Some(0) {
-        return Err(Failure::Settings("spp, tile and pass-spp must be at least 1".into()));
+        return Err(Failure::Settings(
+            "spp, tile and pass-spp must be at least 1".into(),
+        ));
     }
     if let Some(threads) = args.threads {
         rayon::ThreadPoolBuilder::new()
@@ -134,7 +142,8 @@ fn run(args: Args) -> Result<(), Failure> {
         tile_size: args.tile,
     };
     let bar = if std::io::stderr().is_terminal() {
-        let bar = ProgressBar::new(settings.width as u64 * settings.height as u64 * args.spp as u64);
+        let bar =
+            ProgressBar::new(settings.width as u64 * settings.height as u64 * args.spp as u64);
         bar.set_style(
             ProgressStyle::with_template("{bar:40} {percent:>3}% {elapsed_precise} eta {eta}")
                 .expect("valid template"),
@@ -144,7 +153,8 @@ fn run(args: Args) -> Result<(), Failure> {
         ProgressBar::hidden()
     };
     let start = Instant::now();
-    let (sums, stats) = farm_core::render_image(&scene, &settings, &job, &|done, _| bar.set_position(done));
+    let (sums, stats) =
+        farm_core::render_image(&scene, &settings, &job, &|done, _| bar.set_position(done));
     let secs = start.elapsed().as_secs_f64();
     bar.finish_and_clear();
 

@@ -63,7 +63,10 @@ impl Dielectric {
         } else {
             let denom = wi.dot(wm) + wo.dot(wm) / etap;
             let denom = denom * denom * wi.z * wo.z;
-            self.ggx.d(wm) * (1.0 - f) * self.ggx.g(wo, wi) * (wi.dot(wm) * wo.dot(wm) / denom).abs()
+            self.ggx.d(wm)
+                * (1.0 - f)
+                * self.ggx.g(wo, wi)
+                * (wi.dot(wm) * wo.dot(wm) / denom).abs()
                 / (etap * etap)
         };
         Vec3::splat(v)
@@ -133,7 +136,9 @@ impl Dielectric {
             let denom = wi.dot(wm) + wo.dot(wm) / etap;
             let denom2 = denom * denom;
             let pdf = self.ggx.pdf(wo, wm) * wi.dot(wm).abs() / denom2 * (1.0 - r);
-            let f = (1.0 - r) * self.ggx.d(wm) * self.ggx.g(wo, wi)
+            let f = (1.0 - r)
+                * self.ggx.d(wm)
+                * self.ggx.g(wo, wi)
                 * (wi.dot(wm) * wo.dot(wm) / (wi.z * wo.z * denom2)).abs()
                 / (etap * etap);
             Some(BsdfSample {

@@ -99,7 +99,10 @@ fn reflection_is_reciprocal() {
             let a = crate::sampling::cosine_hemisphere(rng.next2());
             let b = crate::sampling::cosine_hemisphere(rng.next2());
             let (fab, fba) = (m.eval(a, b), m.eval(b, a));
-            assert!((fab - fba).abs().max_element() <= 1e-4 * fab.max_element().max(1.0), "{name}: {fab} vs {fba}");
+            assert!(
+                (fab - fba).abs().max_element() <= 1e-4 * fab.max_element().max(1.0),
+                "{name}: {fab} vs {fba}"
+            );
         }
     }
 }
@@ -118,7 +121,10 @@ fn refraction_obeys_generalised_reciprocity() {
             let a = m.eval(wo, wi).x * eta_i * eta_i;
             let b = m.eval(wi, wo).x * eta_o * eta_o;
             // f32 Fresnel near the critical angle limits the agreement.
-            assert!((a - b).abs() <= 2e-2 * a.max(b).max(1e-3), "{name}: {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 2e-2 * a.max(b).max(1e-3),
+                "{name}: {a} vs {b}"
+            );
         }
     }
 }
@@ -137,7 +143,10 @@ fn no_bsdf_reflects_more_than_it_receives() {
                 }
             }
             let albedo = sum / n as f32;
-            assert!(albedo.max_element() <= 1.01, "{name} wo={wo}: albedo {albedo}");
+            assert!(
+                albedo.max_element() <= 1.01,
+                "{name} wo={wo}: albedo {albedo}"
+            );
         }
     }
 }
@@ -152,9 +161,17 @@ fn smooth_dielectric_splits_energy_by_fresnel() {
     let r = glass.sample(wo, 0.0, Vec2::ZERO).unwrap();
     let t = glass.sample(wo, 0.99, Vec2::ZERO).unwrap();
     assert!(r.delta && t.delta);
-    assert!((r.pdf - 0.04).abs() < 1e-4, "normal-incidence Fresnel of glass is 4 %");
+    assert!(
+        (r.pdf - 0.04).abs() < 1e-4,
+        "normal-incidence Fresnel of glass is 4 %"
+    );
     assert!((r.wi - wo).length() < 1e-6);
-    assert!((t.wi + wo).length() < 1e-6, "normal incidence refracts straight through");
-    assert!((t.weight().x - 1.0 / (1.5 * 1.5)).abs() < 1e-4, "radiance scales by 1/η²");
+    assert!(
+        (t.wi + wo).length() < 1e-6,
+        "normal incidence refracts straight through"
+    );
+    assert!(
+        (t.weight().x - 1.0 / (1.5 * 1.5)).abs() < 1e-4,
+        "radiance scales by 1/η²"
+    );
 }
-

@@ -29,7 +29,11 @@ const DIMS_PER_VERTEX: u32 = 8;
 #[inline]
 fn spawn_origin(p: Vec3, n: Vec3, dir: Vec3) -> Vec3 {
     let eps = 1e-4 * (1.0 + p.abs().max_element());
-    if dir.dot(n) >= 0.0 { p + n * eps } else { p - n * eps }
+    if dir.dot(n) >= 0.0 {
+        p + n * eps
+    } else {
+        p - n * eps
+    }
 }
 
 /// The surface point and geometric normal of a hit.
@@ -122,22 +126,32 @@ pub(crate) fn radiance(
     } else {
         &scene.light_choice
     };
-    let emitter_weight = |specular: bool, prev_pdf: f32, light_pdf: &dyn Fn() -> f32| match params.strategy {
-        Strategy::Bsdf => 1.0,
-        Strategy::Nee => {
-            if specular { 1.0 } else { 0.0 }
-        }
-        Strategy::Mis => {
-            if specular { 1.0 } else { power_heuristic(prev_pdf, light_pdf()) }
-        }
-    };
+    let emitter_weight =
+        |specular: bool, prev_pdf: f32, light_pdf: &dyn Fn() -> f32| match params.strategy {
+            Strategy::Bsdf => 1.0,
+            Strategy::Nee => {
+                if specular {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Strategy::Mis => {
+                if specular {
+                    1.0
+                } else {
+                    power_heuristic(prev_pdf, light_pdf())
+                }
+            }
+        };
     loop {
         *rays += 1;
         let Some(hit) = scene.geometry.intersect(org, dir, f32::INFINITY) else {
             if let Some(env) = scene.environment {
                 let light = &scene.lights[env as usize];
                 let w = emitter_weight(specular, prev_pdf, &|| {
-                    scene.light_choice.pmf(env) * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
+                    scene.light_choice.pmf(env)
+                        * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
                 });
                 l += beta * light.radiance() * w;
             }
@@ -164,7 +178,10 @@ pub(crate) fn radiance(
         let wo = frame.to_local(-dir);
         let base = CAMERA_DIMS + vertex * DIMS_PER_VERTEX;
         if !mat.is_delta() {
-            l += beta * sample_direct(scene, params, choice, mat, &frame, p, wo, sampler, base, rays);
+            l += beta
+                * sample_direct(
+                    scene, params, choice, mat, &frame, p, wo, sampler, base, rays,
+                );
             last_segment = params.first_vertex_only;
         }
         let Some(bs) = mat.sample(wo, sampler.get(base + 5), sampler.get2(base + 2)) else {

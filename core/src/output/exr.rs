@@ -42,7 +42,11 @@ pub fn encode(sums: &TileSums, meta: &ExrMetadata) -> Result<Vec<u8>, OutputErro
     let rect = sums.rect();
     let size = (rect.width() as usize, rect.height() as usize);
     let n = rect.pixel_count();
-    let (mut r, mut g, mut b) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    let (mut r, mut g, mut b) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
     let mut variance = Vec::with_capacity(n);
     let mut samples = Vec::with_capacity(n);
     for p in sums.pixels() {
@@ -56,11 +60,26 @@ pub fn encode(sums: &TileSums, meta: &ExrMetadata) -> Result<Vec<u8>, OutputErro
     }
     let mut beauty_attrs = LayerAttributes::named("beauty");
     let other = &mut beauty_attrs.other;
-    other.insert(Text::from("spp"), AttributeValue::I32(meta.spp.min(i32::MAX as u32) as i32));
-    other.insert(Text::from("seed"), AttributeValue::Text(Text::from(meta.seed.to_string().as_str())));
-    other.insert(Text::from("integrator"), AttributeValue::Text(Text::from(meta.integrator.as_str())));
-    other.insert(Text::from("maxDepth"), AttributeValue::I32(meta.max_depth.min(i32::MAX as u32) as i32));
-    other.insert(Text::from("sceneHash"), AttributeValue::Text(Text::from(meta.scene_hash.as_str())));
+    other.insert(
+        Text::from("spp"),
+        AttributeValue::I32(meta.spp.min(i32::MAX as u32) as i32),
+    );
+    other.insert(
+        Text::from("seed"),
+        AttributeValue::Text(Text::from(meta.seed.to_string().as_str())),
+    );
+    other.insert(
+        Text::from("integrator"),
+        AttributeValue::Text(Text::from(meta.integrator.as_str())),
+    );
+    other.insert(
+        Text::from("maxDepth"),
+        AttributeValue::I32(meta.max_depth.min(i32::MAX as u32) as i32),
+    );
+    other.insert(
+        Text::from("sceneHash"),
+        AttributeValue::Text(Text::from(meta.scene_hash.as_str())),
+    );
     let beauty = Layer::new(
         size,
         beauty_attrs,
@@ -93,7 +112,11 @@ pub fn encode(sums: &TileSums, meta: &ExrMetadata) -> Result<Vec<u8>, OutputErro
 }
 
 /// Writes [`encode`]'s bytes to `path`.
-pub fn write(path: &std::path::Path, sums: &TileSums, meta: &ExrMetadata) -> Result<(), OutputError> {
+pub fn write(
+    path: &std::path::Path,
+    sums: &TileSums,
+    meta: &ExrMetadata,
+) -> Result<(), OutputError> {
     let bytes = encode(sums, meta)?;
     std::fs::write(path, bytes).map_err(|source| OutputError::Io {
         path: path.display().to_string(),
@@ -128,7 +151,9 @@ pub fn decode(bytes: &[u8]) -> Result<ExrImage, OutputError> {
     let r = channel(first, "R").ok_or_else(|| missing("R"))?;
     let g = channel(first, "G").ok_or_else(|| missing("G"))?;
     let b = channel(first, "B").ok_or_else(|| missing("B"))?;
-    let rgb = (0..width * height).flat_map(|i| [r[i], g[i], b[i]]).collect();
+    let rgb = (0..width * height)
+        .flat_map(|i| [r[i], g[i], b[i]])
+        .collect();
     let noise = image
         .layer_data
         .iter()
@@ -178,7 +203,12 @@ mod tests {
     fn exr_round_trips_beauty_bits_noise_and_metadata() {
         let scene = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
         let settings = RenderSettings::new(16, 12);
-        let sums = render_tile(&scene, &settings, TileRect::full(16, 12).unwrap(), SampleRange::new(0, 4).unwrap());
+        let sums = render_tile(
+            &scene,
+            &settings,
+            TileRect::full(16, 12).unwrap(),
+            SampleRange::new(0, 4).unwrap(),
+        );
         let meta = ExrMetadata {
             spp: 4,
             seed: 0,

@@ -212,7 +212,10 @@ fn check_vec(field: &str, v: &Vec3Desc) -> Result<(), (String, String)> {
 fn check_color(field: &str, v: &Vec3Desc, max: Option<f32>) -> Result<(), (String, String)> {
     check_vec(field, v)?;
     if v.iter().any(|&c| c < 0.0) {
-        return Err((format!(".{field}"), format!("{v:?} has a negative component")));
+        return Err((
+            format!(".{field}"),
+            format!("{v:?} has a negative component"),
+        ));
     }
     if let Some(max) = max
         && v.iter().any(|&c| c > max)
@@ -313,10 +316,7 @@ impl ShapeDesc {
         }
     }
 
-    fn validate(
-        &self,
-        materials: &BTreeMap<String, MaterialDesc>,
-    ) -> Result<(), (String, String)> {
+    fn validate(&self, materials: &BTreeMap<String, MaterialDesc>) -> Result<(), (String, String)> {
         if !materials.contains_key(self.material()) {
             return Err((
                 ".material".into(),
@@ -339,7 +339,10 @@ impl ShapeDesc {
             ShapeDesc::Sphere { center, radius, .. } => {
                 check_vec("center", center)?;
                 if !(radius.is_finite() && *radius > 0.0) {
-                    return Err((".radius".into(), format!("must be > 0 and finite, got {radius}")));
+                    return Err((
+                        ".radius".into(),
+                        format!("must be > 0 and finite, got {radius}"),
+                    ));
                 }
             }
             ShapeDesc::Mesh {

@@ -125,7 +125,13 @@ impl From<Option<Vec3>> for Emitter {
     }
 }
 
-fn push_triangles(prims: &mut Vec<Primitive>, lights: &mut Vec<Light>, tris: Vec<Triangle>, material: u32, emitter: Emitter) {
+fn push_triangles(
+    prims: &mut Vec<Primitive>,
+    lights: &mut Vec<Light>,
+    tris: Vec<Triangle>,
+    material: u32,
+    emitter: Emitter,
+) {
     for t in tris {
         let light = match emitter {
             Emitter::None => NO_LIGHT,
@@ -175,7 +181,8 @@ impl Scene {
                 }),
             })
             .collect();
-        let material_index = |name: &str| names.iter().position(|n| n.as_str() == name).unwrap() as u32;
+        let material_index =
+            |name: &str| names.iter().position(|n| n.as_str() == name).unwrap() as u32;
 
         let mut prims = Vec::new();
         let mut lights = Vec::new();
@@ -186,10 +193,11 @@ impl Scene {
             match shape {
                 ShapeDesc::Quad { corners, .. } => {
                     let c = corners.map(Vec3::from);
-                    let tris: Vec<Triangle> = [triangle(c[0], c[1], c[2]), triangle(c[0], c[2], c[3])]
-                        .into_iter()
-                        .flatten()
-                        .collect();
+                    let tris: Vec<Triangle> =
+                        [triangle(c[0], c[1], c[2]), triangle(c[0], c[2], c[3])]
+                            .into_iter()
+                            .flatten()
+                            .collect();
                     match (emission, as_rectangle(&c)) {
                         (Some(radiance), Some((corner, ex, ey))) => {
                             lights.push(Light::Rect {
@@ -203,7 +211,13 @@ impl Scene {
                             let light = Emitter::Shared(lights.len() as u32 - 1);
                             push_triangles(&mut prims, &mut lights, tris, material, light);
                         }
-                        _ => push_triangles(&mut prims, &mut lights, tris, material, Emitter::from(emission)),
+                        _ => push_triangles(
+                            &mut prims,
+                            &mut lights,
+                            tris,
+                            material,
+                            Emitter::from(emission),
+                        ),
                     }
                 }
                 ShapeDesc::Mesh {
@@ -212,17 +226,38 @@ impl Scene {
                     transform,
                     ..
                 } => {
-                    let m = transform.as_ref().map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
-                    let pos: Vec<Vec3> = positions.iter().map(|&p| m.transform_point3(p.into())).collect();
+                    let m = transform
+                        .as_ref()
+                        .map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
+                    let pos: Vec<Vec3> = positions
+                        .iter()
+                        .map(|&p| m.transform_point3(p.into()))
+                        .collect();
                     let tris = triangles
                         .iter()
-                        .filter_map(|t| triangle(pos[t[0] as usize], pos[t[1] as usize], pos[t[2] as usize]))
+                        .filter_map(|t| {
+                            triangle(pos[t[0] as usize], pos[t[1] as usize], pos[t[2] as usize])
+                        })
                         .collect();
-                    push_triangles(&mut prims, &mut lights, tris, material, Emitter::from(emission));
+                    push_triangles(
+                        &mut prims,
+                        &mut lights,
+                        tris,
+                        material,
+                        Emitter::from(emission),
+                    );
                 }
                 ShapeDesc::Cube { transform, .. } => {
-                    let m = transform.as_ref().map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
-                    push_triangles(&mut prims, &mut lights, cube_triangles(&m), material, Emitter::from(emission));
+                    let m = transform
+                        .as_ref()
+                        .map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
+                    push_triangles(
+                        &mut prims,
+                        &mut lights,
+                        cube_triangles(&m),
+                        material,
+                        Emitter::from(emission),
+                    );
                 }
                 ShapeDesc::Sphere { center, radius, .. } => spheres.push((
                     Sphere {
@@ -255,11 +290,17 @@ impl Scene {
         let mut environment = None;
         for l in &desc.lights {
             lights.push(match *l {
-                LightDesc::Point { position, intensity } => Light::Point {
+                LightDesc::Point {
+                    position,
+                    intensity,
+                } => Light::Point {
                     position: position.into(),
                     intensity: intensity.into(),
                 },
-                LightDesc::Distant { direction, irradiance } => Light::Distant {
+                LightDesc::Distant {
+                    direction,
+                    irradiance,
+                } => Light::Distant {
                     direction: Vec3::from(direction).normalize(),
                     irradiance: irradiance.into(),
                 },
@@ -342,10 +383,7 @@ mod tests {
             [0.709603, -0.4, 0.18082],
             [0.53418, -0.4, 0.754603],
         ];
-        let large = [
-            [-0.708859, -1.01, -0.470961],
-            [0.048859, 0.21, -0.089039],
-        ];
+        let large = [[-0.708859, -1.01, -0.470961], [0.048859, 0.21, -0.089039]];
         let corners = |shape: &ShapeDesc| {
             let ShapeDesc::Cube { transform, .. } = shape else {
                 panic!("not a cube")
@@ -360,11 +398,19 @@ mod tests {
         };
         let got_small = corners(&desc.shapes[6]);
         for (i, want) in [(0, small[0]), (1, small[1]), (6, small[2]), (7, small[3])] {
-            assert!((got_small[i] - Vec3::from(want)).length() < 1e-5, "small {i}: {}", got_small[i]);
+            assert!(
+                (got_small[i] - Vec3::from(want)).length() < 1e-5,
+                "small {i}: {}",
+                got_small[i]
+            );
         }
         let got_large = corners(&desc.shapes[7]);
         for (i, want) in [(0, large[0]), (7, large[1])] {
-            assert!((got_large[i] - Vec3::from(want)).length() < 1e-5, "large {i}: {}", got_large[i]);
+            assert!(
+                (got_large[i] - Vec3::from(want)).length() < 1e-5,
+                "large {i}: {}",
+                got_large[i]
+            );
         }
     }
 
@@ -393,17 +439,24 @@ mod tests {
             "materials":{"m":{"type":"diffuse","albedo":[0.5,0.5,0.5]}},
             "shapes":[{"type":"mesh","positions":[[0,0,0],[1,0,0]],"triangles":[[0,1,2]],"material":"m"}]}"#;
         let err = SceneDesc::from_json(json).err().unwrap().to_string();
-        assert!(err.contains("shapes[0].triangles[0]") && err.contains("out of range"), "{err}");
+        assert!(
+            err.contains("shapes[0].triangles[0]") && err.contains("out of range"),
+            "{err}"
+        );
 
         let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":"wide"},"materials":{}}"#;
         let err = SceneDesc::from_json(json).err().unwrap().to_string();
         assert!(err.contains("camera.fov_y_degrees"), "{err}");
 
-        let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},
+        let json =
+            br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},
             "materials":{"m":{"type":"diffuse","albedo":[0.5,0.5,0.5]}},
             "shapes":[{"type":"sphere","center":[0,0,0],"radius":1,"material":"nope"}]}"#;
         let err = SceneDesc::from_json(json).err().unwrap().to_string();
-        assert!(err.contains("shapes[0].material") && err.contains("nope"), "{err}");
+        assert!(
+            err.contains("shapes[0].material") && err.contains("nope"),
+            "{err}"
+        );
 
         let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},"materials":{},"shapes":[{"type":"sphere","center":[0,0,1e999],"radius":1,"material":"m"}]}"#;
         assert!(SceneDesc::from_json(json).is_err());

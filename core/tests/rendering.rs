@@ -1,0 +1,386 @@
+//! Statistical and exact properties of whole renders, through the public API:
+//! white furnaces, analytic direct lighting, agreement between integrators,
+//! watertightness, and the determinism contract (bit-identical splits).
+
+use farm_core::scene::{CameraDesc, LightDesc, MaterialDesc, RotateDesc, ShapeDesc, TransformDesc};
+use farm_core::{
+    ImageJob, IntegratorKind, PixelSums, RectLightSampling, RenderSettings, SampleRange, Scene,
+    SceneDesc, TileGrid, TileRect, TileSums, render_image, render_tile,
+};
+
+fn render(desc: &SceneDesc, settings: &RenderSettings, spp: u32) -> TileSums {
+    let scene = Scene::build(desc).unwrap();
+    let rect = TileRect::full(settings.width, settings.height).unwrap();
+    render_tile(&scene, settings, rect, SampleRange::new(0, spp).unwrap())
+}
+
+fn settings(width: u32, height: u32, integrator: IntegratorKind, max_depth: u32) -> RenderSettings {
+    RenderSettings {
+        integrator,
+        max_depth,
+        ..RenderSettings::new(width, height)
+    }
+}
+
+/// Mean over pixels of one channel, and the standard error of that mean
+/// (from each pixel's sample variance; conservative for stratified samples).
+fn mean_and_error(pixels: &[&PixelSums], channel: usize) -> (f64, f64) {
+    let n = pixels.len() as f64;
+    let mean = pixels.iter().map(|p| p.mean()[channel] as f64).sum::<f64>() / n;
+    let var: f64 = pixels
+        .iter()
+        .map(|p| p.standard_error().powi(2))
+        .sum::<f64>()
+        / (n * n);
+    (mean, var.sqrt())
+}
+
+fn furnace(albedo: f32) -> SceneDesc {
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.materials.insert(
+        "white".into(),
+        MaterialDesc::Diffuse {
+            albedo: [albedo; 3],
+        },
+    );
+    desc
+}
+
+#[test]
+fn white_furnace_sphere_is_invisible_for_every_integrator() {
+    for integrator in IntegratorKind::ALL {
+        let sums = render(&furnace(1.0), &settings(32, 32, integrator, 8), 1024);
+        let all: Vec<&PixelSums> = sums.pixels().iter().collect();
+        for c in 0..3 {
+            let (mean, _) = mean_and_error(&all, c);
+            assert!(
+                (mean - 1.0).abs() < 0.005,
+                "{integrator}: furnace mean {mean}, expected 1 ± 0.5 %"
+            );
+        }
+    }
+}
+
+#[test]
+fn half_albedo_furnace_sphere_reflects_half_the_environment() {
+    for integrator in IntegratorKind::ALL {
+        let sums = render(&furnace(0.5), &settings(32, 32, integrator, 8), 512);
+        // The sphere covers the central 16×16 pixels completely.
+        let centre: Vec<&PixelSums> = (8..24)
+            .flat_map(|y| (8..24).map(move |x| (x, y)))
+            .map(|(x, y)| sums.pixel(x, y).unwrap())
+            .collect();
+        let (mean, _) = mean_and_error(&centre, 1);
+        assert!(
+            (mean - 0.5).abs() < 0.005,
+            "{integrator}: sphere radiance {mean}, expected 0.5 ± 1 %"
+        );
+    }
+}
+
+/// A diffuse plane y = 0 (normal +y) seen obliquely (clear of the lights
+/// above) by a 1-pixel camera with a 0.5° field of view aimed at the origin.
+fn plane_scene(albedo: f32) -> SceneDesc {
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.camera = CameraDesc {
+        position: [1.5, 0.3, 0.2],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov_y_degrees: 0.5,
+        aperture_radius: 0.0,
+        focus_distance: None,
+    };
+    desc.materials.insert(
+        "white".into(),
+        MaterialDesc::Diffuse {
+            albedo: [albedo; 3],
+        },
+    );
+    desc.lights.clear();
+    desc.shapes = vec![ShapeDesc::Quad {
+        corners: [
+            [-10.0, 0.0, 10.0],
+            [10.0, 0.0, 10.0],
+            [10.0, 0.0, -10.0],
+            [-10.0, 0.0, -10.0],
+        ],
+        material: "white".into(),
+        emission: None,
+    }];
+    desc
+}
+
+#[test]
+fn point_light_over_a_diffuse_plane_matches_inverse_square_law() {
+    let mut desc = plane_scene(0.5);
+    let (pos, intensity) = ([0.3f32, 1.0, 0.0], 2.0f32);
+    desc.lights.push(LightDesc::Point {
+        position: pos,
+        intensity: [intensity; 3],
+    });
+    // E = I·cosθ / r², Lo = albedo/π · E.
+    let r2 = pos[0] * pos[0] + pos[1] * pos[1];
+    let expected = 0.5 / std::f32::consts::PI * intensity * (pos[1] / r2.sqrt()) / r2;
+    for integrator in IntegratorKind::ALL {
+        let sums = render(&desc, &settings(1, 1, integrator, 2), 64);
+        let got = sums.pixels()[0].mean()[0];
+        assert!(
+            (got - expected).abs() < 0.01 * expected,
+            "{integrator}: {got} vs {expected}"
+        );
+    }
+}
+
+#[test]
+fn small_rect_light_over_a_plane_matches_the_form_factor() {
+    let mut desc = plane_scene(0.5);
+    let (a, h, radiance) = (0.1f32, 1.0f32, 10.0f32);
+    desc.materials
+        .insert("black".into(), MaterialDesc::Diffuse { albedo: [0.0; 3] });
+    desc.shapes.push(ShapeDesc::Quad {
+        corners: [[-a, h, -a], [a, h, -a], [a, h, a], [-a, h, a]], // facing down
+        material: "black".into(),
+        emission: Some([radiance; 3]),
+    });
+    // Differential area to a parallel rectangle centred above it: four
+    // corner form factors, F = 1/(2π)·[X/√(1+X²)·atan(Y/√(1+X²)) + (X↔Y)].
+    let (x, y) = ((a / h) as f64, (a / h) as f64);
+    let corner = (x / (1.0 + x * x).sqrt() * (y / (1.0 + x * x).sqrt()).atan()
+        + y / (1.0 + y * y).sqrt() * (x / (1.0 + y * y).sqrt()).atan())
+        / (2.0 * std::f64::consts::PI);
+    // Lo = albedo/π · E, E = π·L·F.
+    let expected = (0.5 * radiance as f64 * 4.0 * corner) as f32;
+    for mode in [RectLightSampling::SolidAngle, RectLightSampling::Area] {
+        for integrator in IntegratorKind::ALL {
+            let s = RenderSettings {
+                rect_light_sampling: mode,
+                ..settings(1, 1, integrator, 2)
+            };
+            // BSDF sampling alone rarely hits a small light: give it more samples.
+            let spp = if integrator == IntegratorKind::PathBsdf {
+                1 << 18
+            } else {
+                1 << 14
+            };
+            let sums = render(&desc, &s, spp);
+            let got = sums.pixels()[0].mean()[0];
+            assert!(
+                (got - expected).abs() < 0.01 * expected,
+                "{integrator} {mode:?}: {got} vs {expected}"
+            );
+        }
+    }
+}
+
+#[test]
+fn path_integrators_agree_on_the_cornell_box_within_three_standard_errors() {
+    let desc = SceneDesc::builtin("cornell-box").unwrap();
+    let results: Vec<(IntegratorKind, f64, f64)> = [
+        IntegratorKind::PathBsdf,
+        IntegratorKind::PathNee,
+        IntegratorKind::Path,
+    ]
+    .into_iter()
+    .map(|k| {
+        let sums = render(&desc, &settings(48, 48, k, 8), 192);
+        let all: Vec<&PixelSums> = sums.pixels().iter().collect();
+        let (m, e) = mean_and_error(&all, 0);
+        (k, m, e)
+    })
+    .collect();
+    for a in &results {
+        for b in &results {
+            let tol = 3.0 * (a.2 * a.2 + b.2 * b.2).sqrt();
+            assert!(
+                (a.1 - b.1).abs() <= tol,
+                "{} mean {} vs {} mean {} (3σ = {tol})",
+                a.0,
+                a.1,
+                b.0,
+                b.1
+            );
+        }
+    }
+}
+
+#[test]
+fn direct_equals_path_with_max_depth_2_bit_for_bit_on_diffuse_scenes() {
+    for name in ["cornell-box", "cornell-seed"] {
+        let desc = SceneDesc::builtin(name).unwrap();
+        let direct = render(&desc, &settings(24, 24, IntegratorKind::Direct, 8), 16);
+        let path = render(&desc, &settings(24, 24, IntegratorKind::Path, 2), 16);
+        assert_eq!(direct, path, "{name}");
+    }
+}
+
+#[test]
+fn no_camera_ray_escapes_a_closed_rotated_cube() {
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.materials
+        .insert("white".into(), MaterialDesc::Diffuse { albedo: [0.0; 3] });
+    desc.shapes = vec![ShapeDesc::Cube {
+        material: "white".into(),
+        emission: None,
+        transform: Some(TransformDesc {
+            matrix: None,
+            translate: Some([0.01, -0.02, 0.03]),
+            rotate: Some(RotateDesc {
+                axis: [1.0, 2.0, 3.0],
+                degrees: 37.0,
+            }),
+            scale: Some([1.0, 0.7, 1.3]),
+        }),
+    }];
+    // Look from inside towards corners and edges with a wide lens.
+    let targets = [
+        [1.0, 1.0, 1.0],
+        [-1.0, 0.3, 0.9],
+        [0.2, -1.0, 0.0],
+        [0.7, -0.7, -0.7],
+    ];
+    for (i, target) in targets.into_iter().enumerate() {
+        desc.camera = CameraDesc {
+            position: [0.0, 0.0, 0.0],
+            look_at: target,
+            up: [0.3, 1.0, 0.1],
+            fov_y_degrees: 150.0,
+            aperture_radius: 0.0,
+            focus_distance: None,
+        };
+        let sums = render(&desc, &settings(160, 160, IntegratorKind::Path, 1), 4);
+        let leaked = sums.pixels().iter().filter(|p| p.mean()[0] > 0.0).count();
+        assert_eq!(
+            leaked, 0,
+            "view {i}: {leaked} pixels saw the environment through a seam"
+        );
+    }
+}
+
+fn cornell() -> (Scene, RenderSettings) {
+    (
+        Scene::build(&SceneDesc::builtin("cornell-seed").unwrap()).unwrap(),
+        RenderSettings {
+            seed: 7,
+            ..RenderSettings::new(64, 48)
+        },
+    )
+}
+
+#[test]
+fn tile_size_does_not_change_a_single_bit() {
+    let (scene, s) = cornell();
+    let image = |tile_size| {
+        render_image(
+            &scene,
+            &s,
+            &ImageJob {
+                spp: 16,
+                pass_spp: 16,
+                tile_size,
+            },
+            &|_, _| {},
+        )
+        .0
+    };
+    let whole = image(64);
+    assert_eq!(image(8), whole);
+    assert_eq!(image(13), whole);
+}
+
+#[test]
+fn thread_count_does_not_change_a_single_bit() {
+    let (scene, s) = cornell();
+    let job = ImageJob {
+        spp: 16,
+        pass_spp: 8,
+        tile_size: 16,
+    };
+    let on = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| render_image(&scene, &s, &job, &|_, _| {}).0)
+    };
+    assert_eq!(on(1), on(2));
+}
+
+#[test]
+fn samples_0_to_64_equal_16_plus_16_plus_32_merged_in_order() {
+    let (scene, s) = cornell();
+    let rect = TileRect::new(16, 8, 24, 20).unwrap();
+    let whole = render_tile(&scene, &s, rect, SampleRange::new(0, 64).unwrap());
+    let mut parts = render_tile(&scene, &s, rect, SampleRange::new(0, 16).unwrap());
+    parts
+        .add(&render_tile(
+            &scene,
+            &s,
+            rect,
+            SampleRange::new(16, 16).unwrap(),
+        ))
+        .unwrap();
+    parts
+        .add(&render_tile(
+            &scene,
+            &s,
+            rect,
+            SampleRange::new(32, 32).unwrap(),
+        ))
+        .unwrap();
+    assert_eq!(whole, parts);
+    assert_eq!(whole.encode(), parts.encode());
+}
+
+#[test]
+fn pass_size_and_extension_do_not_change_a_single_bit() {
+    let (scene, s) = cornell();
+    let image = |spp, pass_spp| {
+        render_image(
+            &scene,
+            &s,
+            &ImageJob {
+                spp,
+                pass_spp,
+                tile_size: 32,
+            },
+            &|_, _| {},
+        )
+        .0
+    };
+    let at_once = image(24, 24);
+    assert_eq!(image(24, 8), at_once);
+    // A job of 16 extended by 8 more is the 24-sample job.
+    let mut extended = image(16, 8);
+    for tile in TileGrid::new(64, 48, 32).unwrap().tiles() {
+        extended
+            .add(&render_tile(
+                &scene,
+                &s,
+                tile,
+                SampleRange::new(16, 8).unwrap(),
+            ))
+            .unwrap();
+    }
+    assert_eq!(extended, at_once);
+}
+
+#[test]
+fn cornell_box_looks_like_the_cornell_box() {
+    let sums = render(
+        &SceneDesc::builtin("cornell-box").unwrap(),
+        &settings(64, 64, IntegratorKind::Path, 8),
+        16,
+    );
+    let px = |x, y| sums.pixel(x, y).unwrap().mean();
+    let left = px(1, 32);
+    let right = px(62, 32);
+    assert!(left[0] > 3.0 * left[1], "left wall is red: {left:?}");
+    // The light is warm (red-heavy), so green dominates the green wall by less.
+    assert!(right[1] > 1.5 * right[0], "right wall is green: {right:?}");
+    // The light spans rows 8.0–9.3 of 64 at the centre column.
+    assert!(
+        px(32, 8)[0] > 5.0,
+        "the light is visible at the top centre: {:?}",
+        px(32, 8)
+    );
+}
