@@ -343,6 +343,19 @@ impl Scene {
     pub fn camera(&self) -> &CameraDesc {
         &self.camera
     }
+
+    /// Distance to the closest surface along a ray (`dir` need not be unit
+    /// length), `None` if it escapes: for tools and the ray-throughput benchmark.
+    pub fn intersect(&self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+        let d = Vec3::from(dir);
+        let len = d.length();
+        if !(len > 0.0 && len.is_finite()) {
+            return None;
+        }
+        self.geometry
+            .intersect(org.into(), d / len, f32::INFINITY)
+            .map(|h| h.t)
+    }
 }
 
 /// Radius of a sphere around the origin-centred bounds of the primitives.

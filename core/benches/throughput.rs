@@ -1,0 +1,162 @@
+//! `cargo bench -p farm-core --bench throughput`: the core's speed figures.
+//!
+//! 1. cornell-box, 512×512, 64 spp, max_depth 8 (the Mitsuba comparison
+//!    settings of `shared/bench/`): samples/s and rays/s on all threads.
+//! 2. A procedural height field of ~1M triangles: BVH build time, and
+//!    closest-hit rays/s for coherent (camera-like) and incoherent
+//!    (random-direction) rays, on one thread and on all.
+//!
+//! Figures are printed, not asserted: timing goals live here, not in tests.
+//! Set `BENCH_QUICK=1` for a smaller run.
+
+use std::time::Instant;
+
+use farm_core::scene::{CameraDesc, MaterialDesc, ShapeDesc};
+use farm_core::{ImageJob, RenderSettings, Scene, SceneDesc};
+use rayon::prelude::*;
+
+fn cornell(quick: bool) {
+    let scene = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
+    let (size, spp) = if quick { (128, 16) } else { (512, 64) };
+    let settings = RenderSettings::new(size, size);
+    let job = ImageJob {
+        spp,
+        pass_spp: spp,
+        tile_size: 64,
+    };
+    let start = Instant::now();
+    let (_, stats) = farm_core::render_image(&scene, &settings, &job, &|_, _| {});
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "cornell-box {size}x{size} {spp} spp max_depth 8: {secs:.2} s, {:.3} M samples/s, {:.2} M rays/s ({} threads)",
+        stats.samples as f64 / secs / 1e6,
+        stats.rays as f64 / secs / 1e6,
+        rayon::current_num_threads()
+    );
+}
+
+/// A wavy height field of `2·n²` triangles over [−1, 1]².
+fn height_field(n: usize) -> SceneDesc {
+    let mut positions = Vec::with_capacity((n + 1) * (n + 1));
+    for j in 0..=n {
+        for i in 0..=n {
+            let (x, z) = (
+                i as f32 / n as f32 * 2.0 - 1.0,
+                j as f32 / n as f32 * 2.0 - 1.0,
+            );
+            let y = 0.1 * (7.0 * x).sin() * (5.0 * z).cos() + 0.03 * (31.0 * x + 17.0 * z).sin();
+            positions.push([x, y, z]);
+        }
+    }
+    let mut triangles = Vec::with_capacity(2 * n * n);
+    for j in 0..n {
+        for i in 0..n {
+            let a = (j * (n + 1) + i) as u32;
+            let (b, c, d) = (a + 1, a + (n + 1) as u32, a + (n + 2) as u32);
+            triangles.push([a, c, b]);
+            triangles.push([b, c, d]);
+        }
+    }
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.camera = CameraDesc {
+        position: [0.0, 2.0, 2.0],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov_y_degrees: 50.0,
+        aperture_radius: 0.0,
+        focus_distance: None,
+    };
+    desc.materials
+        .insert("white".into(), MaterialDesc::Diffuse { albedo: [0.5; 3] });
+    desc.shapes = vec![ShapeDesc::Mesh {
+        positions,
+        triangles,
+        material: "white".into(),
+        emission: None,
+        transform: None,
+    }];
+    desc
+}
+
+fn hash(i: u64) -> f32 {
+    let mut z = i.wrapping_mul(0x9e3779b97f4a7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+    ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+}
+
+fn mesh(quick: bool) {
+    let n = if quick { 224 } else { 708 };
+    let desc = height_field(n);
+    let start = Instant::now();
+    let scene = Scene::build(&desc).unwrap();
+    println!(
+        "height field: {} triangles, scene + BVH build {:.3} s ({} threads)",
+        scene.triangle_count(),
+        start.elapsed().as_secs_f64(),
+        rayon::current_num_threads()
+    );
+    let rays = if quick { 200_000 } else { 2_000_000 };
+    // Coherent: a pinhole grid looking down at the field.
+    let coherent = |i: u64| -> ([f32; 3], [f32; 3]) {
+        let side = (rays as f64).sqrt() as u64;
+        let (u, v) = (
+            (i % side) as f32 / side as f32,
+            (i / side) as f32 / side as f32,
+        );
+        ([0.0f32, 2.0, 2.0], [u * 1.6 - 0.8, -1.0, v * 1.6 - 1.8])
+    };
+    // Incoherent: origins on the surface's bounding slab, directions uniform on the sphere.
+    let incoherent = |i: u64| -> ([f32; 3], [f32; 3]) {
+        let (z, phi) = (
+            1.0 - 2.0 * hash(4 * i),
+            2.0 * std::f32::consts::PI * hash(4 * i + 1),
+        );
+        let r = (1.0 - z * z).max(0.0).sqrt();
+        (
+            [
+                hash(4 * i + 2) * 2.0 - 1.0,
+                0.15,
+                hash(4 * i + 3) * 2.0 - 1.0,
+            ],
+            [r * phi.cos(), z, r * phi.sin()],
+        )
+    };
+    for (name, make_ray) in [
+        (
+            "coherent",
+            &coherent as &(dyn Fn(u64) -> ([f32; 3], [f32; 3]) + Sync),
+        ),
+        ("incoherent", &incoherent),
+    ] {
+        for threads in [1, rayon::current_num_threads()] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let start = Instant::now();
+            let hits: usize = pool.install(|| {
+                (0..rays as u64)
+                    .into_par_iter()
+                    .filter(|&i| {
+                        let (o, d) = make_ray(i);
+                        scene.intersect(o, d).is_some()
+                    })
+                    .count()
+            });
+            let secs = start.elapsed().as_secs_f64();
+            println!(
+                "  closest hit, {name}, {threads} thread(s): {:.2} M rays/s ({:.0} % hit)",
+                rays as f64 / secs / 1e6,
+                100.0 * hits as f64 / rays as f64
+            );
+        }
+    }
+}
+
+fn main() {
+    // `cargo bench` passes `--bench`; nothing else to parse.
+    let quick = std::env::var_os("BENCH_QUICK").is_some();
+    cornell(quick);
+    mesh(quick);
+}
