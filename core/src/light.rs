@@ -410,7 +410,7 @@ impl LightDistribution {
             pmf: vec![0.0; lights.len()],
             ..Default::default()
         };
-        if !(total > 0.0) || !total.is_finite() {
+        if total.is_nan() || total <= 0.0 || !total.is_finite() {
             return dist;
         }
         let mut acc = 0.0f64;

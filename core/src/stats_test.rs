@@ -234,7 +234,7 @@ fn chi2_rejects_a_sampler_that_lies_about_its_pdf() {
             "liar",
             100_000,
             |rng| Some(crate::sampling::uniform_sphere(rng.next2())),
-            |w| (w.z.max(0.0) / std::f32::consts::PI),
+            |w| w.z.max(0.0) / std::f32::consts::PI,
         )
     });
     assert!(result.is_err());

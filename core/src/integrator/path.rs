@@ -74,7 +74,7 @@ fn sample_direct(
     let Some(ls) = light.sample(p, sampler.get2(base), params.rect) else {
         return Vec3::ZERO;
     };
-    if ls.li.max_element() <= 0.0 || !(ls.pdf > 0.0) || !ls.wi.is_finite() {
+    if ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite() {
         return Vec3::ZERO;
     }
     let wi = frame.to_local(ls.wi);
@@ -198,7 +198,7 @@ pub(crate) fn radiance(
         vertex += 1;
         if vertex >= params.rr_depth {
             let q = (beta.max_element() * eta_scale).min(0.95);
-            if !(sampler.get(base + 6) < q) {
+            if sampler.get(base + 6) >= q {
                 break;
             }
             beta /= q;

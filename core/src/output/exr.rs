@@ -143,7 +143,7 @@ pub fn decode(bytes: &[u8]) -> Result<ExrImage, OutputError> {
             .channel_data
             .list
             .iter()
-            .find(|c| c.name == Text::from(name))
+            .find(|c| c.name.eq(name))
             .map(|c| c.sample_data.values_as_f32().collect())
     };
     let (width, height) = (first.size.0, first.size.1);
