@@ -1,1 +1,198 @@
-//! The coordinator: REST API, scheduler, store. Not yet written: see issue 3.
+//! The render farm coordinator: REST API for users, gRPC service for
+//! workers, a scheduler that splits jobs into tile × pass tasks and merges
+//! their results exactly and in order, and a durable store.
+//!
+//! [`run`] serves until its shutdown future completes; the `coordinator`
+//! binary is a thin command line over it (see [`cli`]).
+
+pub mod api;
+pub mod cli;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod job;
+pub mod scheduler;
+pub mod store;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use farm_proto::FarmServer;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio_stream::wrappers::TcpListenerStream;
+
+pub use crate::api::JobLimits;
+pub use crate::error::{CoordinatorError, FarmError};
+pub use crate::job::JobId;
+pub use crate::scheduler::{Scheduler, SchedulerConfig};
+
+/// Everything [`run`] needs besides its sockets.
+#[derive(Clone, Debug)]
+pub struct Config {
+    /// Directory of the store file; created if missing.
+    pub data_dir: PathBuf,
+    /// Leases, strikes, retries and job limits.
+    pub scheduler: SchedulerConfig,
+    /// Largest scene upload.
+    pub max_scene_bytes: usize,
+    /// Workers to run inside this process, over gRPC on loopback.
+    pub local_workers: usize,
+    /// Render threads of each local worker; 0 shares the cores among them.
+    pub local_worker_threads: usize,
+}
+
+impl Config {
+    pub fn new(data_dir: impl Into<PathBuf>) -> Self {
+        Self {
+            data_dir: data_dir.into(),
+            scheduler: SchedulerConfig::default(),
+            max_scene_bytes: 256 << 20,
+            local_workers: 0,
+            local_worker_threads: 0,
+        }
+    }
+}
+
+/// The two sockets the coordinator serves; bind port 0 in tests.
+pub struct Listeners {
+    /// REST API, metrics, health.
+    pub http: TcpListener,
+    /// gRPC for workers.
+    pub grpc: TcpListener,
+}
+
+impl Listeners {
+    pub async fn bind(http: &str, grpc: &str) -> std::io::Result<Listeners> {
+        Ok(Listeners {
+            http: TcpListener::bind(http).await?,
+            grpc: TcpListener::bind(grpc).await?,
+        })
+    }
+
+    pub fn http_addr(&self) -> std::io::Result<SocketAddr> {
+        self.http.local_addr()
+    }
+
+    pub fn grpc_addr(&self) -> std::io::Result<SocketAddr> {
+        self.grpc.local_addr()
+    }
+}
+
+async fn stopped(mut rx: watch::Receiver<bool>) {
+    let _ = rx.wait_for(|v| *v).await;
+}
+
+/// Serves until `shutdown` completes, then stops local workers (which give
+/// back their tasks), then the servers.
+pub async fn run(
+    config: Config,
+    listeners: Listeners,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), CoordinatorError> {
+    let data_dir = config.data_dir.clone();
+    let scheduler_config = config.scheduler.clone();
+    let scheduler =
+        tokio::task::spawn_blocking(move || Scheduler::open(&data_dir, scheduler_config))
+            .await
+            .map_err(std::io::Error::other)??;
+    let grpc_addr = listeners.grpc.local_addr()?;
+    let http_addr = listeners.http.local_addr()?;
+    tracing::info!(%http_addr, %grpc_addr, data_dir = %config.data_dir.display(), "coordinator serving");
+
+    let (stop_servers, servers_rx) = watch::channel(false);
+    let (stop_workers, workers_rx) = watch::channel(false);
+
+    let reaper = {
+        let scheduler = scheduler.clone();
+        let rx = servers_rx.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(100));
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            let stop = stopped(rx);
+            tokio::pin!(stop);
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => scheduler.expire_leases(),
+                    _ = &mut stop => break,
+                }
+            }
+        })
+    };
+
+    let service = FarmServer::new(grpc::FarmService::new(scheduler.clone()))
+        .max_decoding_message_size(farm_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(farm_proto::MAX_MESSAGE_BYTES);
+    let grpc_server = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(service)
+            .serve_with_incoming_shutdown(
+                TcpListenerStream::new(listeners.grpc),
+                stopped(servers_rx.clone()),
+            ),
+    );
+
+    let state = http::AppState {
+        scheduler: scheduler.clone(),
+        metrics: http::metrics_handle(),
+        shutdown: servers_rx.clone(),
+        max_scene_bytes: config.max_scene_bytes,
+    };
+    let http_server = tokio::spawn(
+        axum::serve(listeners.http, http::router(state))
+            .with_graceful_shutdown(stopped(servers_rx.clone()))
+            .into_future(),
+    );
+
+    let mut workers = Vec::new();
+    if config.local_workers > 0 {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let threads = if config.local_worker_threads > 0 {
+            config.local_worker_threads
+        } else {
+            (cores / config.local_workers).max(1)
+        };
+        for i in 0..config.local_workers {
+            let mut wc = farm_worker::WorkerConfig::new(format!("http://{grpc_addr}"));
+            wc.threads = threads;
+            wc.name = format!("local-{i}");
+            let rx = workers_rx.clone();
+            workers.push(tokio::spawn(farm_worker::run(wc, stopped(rx))));
+        }
+        tracing::info!(
+            workers = config.local_workers,
+            threads,
+            "local workers started"
+        );
+    }
+
+    shutdown.await;
+    tracing::info!("shutting down");
+    let _ = stop_workers.send(true);
+    for w in workers {
+        match tokio::time::timeout(Duration::from_secs(10), w).await {
+            Ok(Ok(Err(e))) => tracing::warn!(error = %e, "local worker ended with an error"),
+            Ok(_) => {}
+            Err(_) => tracing::warn!("local worker did not stop within 10 s"),
+        }
+    }
+    let _ = stop_servers.send(true);
+    let _ = reaper.await;
+    // Long-polls and event streams end with the servers; do not wait forever
+    // for remote clients.
+    let grace = Duration::from_secs(3);
+    match tokio::time::timeout(grace, grpc_server).await {
+        Ok(Ok(r)) => r?,
+        Ok(Err(e)) => tracing::warn!(error = %e, "gRPC server task failed"),
+        Err(_) => tracing::warn!("gRPC server did not drain in time"),
+    }
+    match tokio::time::timeout(grace, http_server).await {
+        Ok(Ok(r)) => r?,
+        Ok(Err(e)) => tracing::warn!(error = %e, "HTTP server task failed"),
+        Err(_) => tracing::warn!("HTTP server did not drain in time"),
+    }
+    scheduler.stop().await;
+    Ok(())
+}

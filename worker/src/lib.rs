@@ -1,1 +1,498 @@
-//! The worker: pulls tasks over gRPC and renders them with farm-core. Not yet written: see issue 3.
+//! The render farm worker: registers with a coordinator, leases tasks (one
+//! tile × one sample range), renders them with `farm-core` on its own rayon
+//! pool, heartbeats while rendering and returns the sums.
+//!
+//! [`run`] works until its shutdown future completes; the `worker` binary is
+//! a thin command line over it (see [`cli`]).
+
+pub mod backoff;
+pub mod cache;
+pub mod cli;
+
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use farm_core::render::render_tile_cancellable;
+use farm_core::scene::{Scene, SceneDesc, content_hash};
+use farm_core::{RenderSettings, SampleRange, TileRect};
+use farm_proto::FarmClient;
+use farm_proto::v1::{self, FailureKind};
+use thiserror::Error;
+use tonic::transport::{Channel, Endpoint};
+use tonic::{Code, Status};
+
+use crate::backoff::Backoff;
+use crate::cache::SceneCache;
+
+/// How a worker is set up.
+#[derive(Clone, Debug)]
+pub struct WorkerConfig {
+    /// gRPC URL of the coordinator, e.g. `http://127.0.0.1:50051`.
+    pub coordinator: String,
+    /// Render threads (size of the worker's rayon pool).
+    pub threads: usize,
+    /// Name the coordinator shows.
+    pub name: String,
+    /// How long one lease long-poll may wait for work.
+    pub lease_wait: Duration,
+    /// Built scenes kept in memory.
+    pub scene_cache: usize,
+    /// First and largest delay between retries when the coordinator is unreachable.
+    pub backoff_base: Duration,
+    pub backoff_cap: Duration,
+}
+
+impl WorkerConfig {
+    pub fn new(coordinator: impl Into<String>) -> Self {
+        let host = std::env::var("HOSTNAME").unwrap_or_else(|_| "worker".into());
+        Self {
+            coordinator: coordinator.into(),
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            name: format!("{host}-{}", std::process::id()),
+            lease_wait: Duration::from_secs(5),
+            scene_cache: 8,
+            backoff_base: Duration::from_millis(100),
+            backoff_cap: Duration::from_secs(3),
+        }
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum WorkerError {
+    #[error("invalid coordinator address `{0}`: {1}")]
+    Endpoint(String, String),
+    #[error("cannot start render threads: {0}")]
+    Pool(#[from] rayon::ThreadPoolBuildError),
+    #[error("the coordinator quarantined this worker: {0}")]
+    Quarantined(String),
+}
+
+/// Why a step of the loop did not complete.
+enum StepError {
+    /// The coordinator is unreachable or answered with a transient error: back off.
+    Retry(Status),
+    /// Stop the worker.
+    Fatal(WorkerError),
+}
+
+impl From<Status> for StepError {
+    fn from(s: Status) -> Self {
+        if s.code() == Code::PermissionDenied {
+            StepError::Fatal(WorkerError::Quarantined(s.message().to_string()))
+        } else {
+            StepError::Retry(s)
+        }
+    }
+}
+
+type Shutdown<'a> = Pin<&'a mut (dyn Future<Output = ()> + Send)>;
+
+/// Works for the coordinator until `shutdown` completes. A task being
+/// rendered then is abandoned and reported as such.
+pub async fn run(
+    config: WorkerConfig,
+    shutdown: impl Future<Output = ()> + Send,
+) -> Result<(), WorkerError> {
+    let endpoint = Endpoint::from_shared(config.coordinator.clone())
+        .map_err(|e| WorkerError::Endpoint(config.coordinator.clone(), e.to_string()))?
+        .connect_timeout(Duration::from_secs(3))
+        .tcp_nodelay(true)
+        .http2_keep_alive_interval(Duration::from_secs(10))
+        .keep_alive_timeout(Duration::from_secs(20));
+    let client = FarmClient::new(endpoint.connect_lazy())
+        .max_decoding_message_size(farm_proto::MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(farm_proto::MAX_MESSAGE_BYTES);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(config.threads.max(1))
+        .thread_name(|i| format!("render-{i}"))
+        .build()?;
+    let mut worker = Worker {
+        client,
+        pool: Arc::new(pool),
+        cache: SceneCache::new(config.scene_cache),
+        backoff: Backoff::new(config.backoff_base, config.backoff_cap),
+        id: None,
+        heartbeat: Duration::from_secs(5),
+        config,
+    };
+    let mut shutdown: Pin<Box<dyn Future<Output = ()> + Send + '_>> = Box::pin(shutdown);
+    loop {
+        match worker.step(shutdown.as_mut()).await {
+            Ok(Step::Continue) => worker.backoff.reset(),
+            Ok(Step::Shutdown) => break,
+            Err(StepError::Fatal(e)) => return Err(e),
+            Err(StepError::Retry(status)) => {
+                let delay = worker.backoff.next_delay();
+                tracing::warn!(code = ?status.code(), error = %status.message(), ?delay, "coordinator call failed; retrying");
+                tokio::select! {
+                    _ = &mut shutdown => break,
+                    _ = tokio::time::sleep(delay) => {}
+                }
+            }
+        }
+    }
+    tracing::info!(name = %worker.config.name, "worker stopped");
+    Ok(())
+}
+
+enum Step {
+    Continue,
+    Shutdown,
+}
+
+struct Worker {
+    /// gRPC client of the coordinator (cheap to clone).
+    client: FarmClient<Channel>,
+    /// Render threads; tasks run inside `pool.install`.
+    pool: Arc<rayon::ThreadPool>,
+    /// Built scenes by hash.
+    cache: SceneCache,
+    /// Delay policy for unreachable coordinators.
+    backoff: Backoff,
+    /// Id given by the coordinator; `None` until registered (again).
+    id: Option<String>,
+    /// Heartbeat period the coordinator asked for.
+    heartbeat: Duration,
+    config: WorkerConfig,
+}
+
+/// One leased task, parsed.
+struct Job {
+    lease: String,
+    scene_hash: String,
+    settings: RenderSettings,
+    rect: TileRect,
+    range: SampleRange,
+}
+
+impl Worker {
+    async fn step(&mut self, mut shutdown: Shutdown<'_>) -> Result<Step, StepError> {
+        let id = match &self.id {
+            Some(id) => id.clone(),
+            None => {
+                let r = tokio::select! {
+                    _ = &mut shutdown => return Ok(Step::Shutdown),
+                    r = self.client.register(v1::RegisterRequest {
+                        name: self.config.name.clone(),
+                        threads: self.config.threads as u32,
+                        version: env!("CARGO_PKG_VERSION").to_string(),
+                    }) => r?.into_inner(),
+                };
+                tracing::info!(worker_id = %r.worker_id, "registered");
+                self.heartbeat = Duration::from_millis(r.heartbeat_interval_ms.max(20) as u64);
+                self.id = Some(r.worker_id.clone());
+                r.worker_id
+            }
+        };
+        let leased = tokio::select! {
+            _ = &mut shutdown => return Ok(Step::Shutdown),
+            r = self.client.lease(v1::LeaseRequest {
+                worker_id: id.clone(),
+                wait_ms: self.config.lease_wait.as_millis() as u32,
+            }) => r,
+        };
+        let task = match leased {
+            Ok(r) => r.into_inner().task,
+            Err(s) if s.code() == Code::NotFound => {
+                tracing::info!("coordinator forgot this worker (restarted?); registering again");
+                self.id = None;
+                return Ok(Step::Continue);
+            }
+            Err(s) => return Err(s.into()),
+        };
+        let Some(task) = task else {
+            return Ok(Step::Continue);
+        };
+        self.work(&id, task, shutdown).await
+    }
+
+    async fn work(
+        &mut self,
+        worker_id: &str,
+        task: v1::Task,
+        mut shutdown: Shutdown<'_>,
+    ) -> Result<Step, StepError> {
+        let lease = task.lease_id.clone();
+        let job = match parse_task(task) {
+            Ok(j) => j,
+            Err(message) => {
+                self.report(worker_id, &lease, FailureKind::Failed, message)
+                    .await;
+                return Ok(Step::Continue);
+            }
+        };
+        let scene = match self.scene(&job.scene_hash).await {
+            Ok(s) => s,
+            Err(SceneFetchError::Transport(s)) => {
+                // The lease expires on its own if we cannot reach the coordinator.
+                return Err(s.into());
+            }
+            Err(SceneFetchError::Invalid(message)) => {
+                self.report(worker_id, &lease, FailureKind::Failed, message)
+                    .await;
+                return Ok(Step::Continue);
+            }
+        };
+
+        let cancel = Arc::new(AtomicBool::new(false));
+        let started = Instant::now();
+        let render = {
+            let (pool, cancel, scene) = (self.pool.clone(), cancel.clone(), scene.clone());
+            let (settings, rect, range) = (job.settings.clone(), job.rect, job.range);
+            // CPU-bound: on a blocking thread that hands it to our rayon pool,
+            // never on the runtime's threads.
+            tokio::task::spawn_blocking(move || {
+                pool.install(|| {
+                    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        render_tile_cancellable(&scene, &settings, rect, range, &cancel)
+                    }))
+                })
+            })
+        };
+        tokio::pin!(render);
+        let mut ticks =
+            tokio::time::interval_at(tokio::time::Instant::now() + self.heartbeat, self.heartbeat);
+        let mut shutting_down = false;
+        let mut abandoned = false;
+        let rendered = loop {
+            tokio::select! {
+                r = &mut render => break r,
+                _ = &mut shutdown, if !shutting_down => {
+                    tracing::info!(lease = %job.lease, "shutting down: abandoning task");
+                    shutting_down = true;
+                    cancel.store(true, Ordering::Relaxed);
+                }
+                _ = ticks.tick(), if !shutting_down && !abandoned => {
+                    let hb = self.client.heartbeat(v1::HeartbeatRequest {
+                        worker_id: worker_id.to_string(),
+                        lease_ids: vec![job.lease.clone()],
+                    });
+                    match tokio::time::timeout(self.heartbeat * 2, hb).await {
+                        Ok(Ok(r)) if r.get_ref().abandon_lease_ids.contains(&job.lease) => {
+                            tracing::info!(lease = %job.lease, "coordinator says abandon");
+                            abandoned = true;
+                            cancel.store(true, Ordering::Relaxed);
+                        }
+                        Ok(Ok(_)) => {}
+                        Ok(Err(s)) if s.code() == Code::NotFound => {
+                            // The coordinator restarted: the lease is gone.
+                            self.id = None;
+                            abandoned = true;
+                            cancel.store(true, Ordering::Relaxed);
+                        }
+                        // Unreachable: keep rendering; the result may still be accepted.
+                        Ok(Err(s)) => tracing::debug!(error = %s, "heartbeat failed"),
+                        Err(_) => tracing::debug!("heartbeat timed out"),
+                    }
+                }
+            }
+        };
+        if shutting_down {
+            self.report(
+                worker_id,
+                &job.lease,
+                FailureKind::Abandoned,
+                "worker shutting down".into(),
+            )
+            .await;
+            return Ok(Step::Shutdown);
+        }
+        let (sums, stats) = match rendered {
+            Ok(Ok(Some(r))) => r,
+            Ok(Ok(None)) => return Ok(Step::Continue),
+            Ok(Err(panic)) => {
+                let message = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                self.report(
+                    worker_id,
+                    &job.lease,
+                    FailureKind::Failed,
+                    format!("render panicked: {message}"),
+                )
+                .await;
+                return Ok(Step::Continue);
+            }
+            Err(e) => {
+                self.report(
+                    worker_id,
+                    &job.lease,
+                    FailureKind::Failed,
+                    format!("render thread failed: {e}"),
+                )
+                .await;
+                return Ok(Step::Continue);
+            }
+        };
+        if abandoned {
+            return Ok(Step::Continue);
+        }
+        let request = v1::ResultRequest {
+            worker_id: worker_id.to_string(),
+            lease_id: job.lease.clone(),
+            tile: Some(v1::Rect {
+                x: job.rect.x(),
+                y: job.rect.y(),
+                width: job.rect.width(),
+                height: job.rect.height(),
+            }),
+            samples: Some(v1::SampleRange {
+                first: job.range.first(),
+                count: job.range.count(),
+            }),
+            sums: sums.encode(),
+            rays: stats.rays,
+            render_ms: started.elapsed().as_millis() as u64,
+        };
+        self.submit(request, shutdown).await
+    }
+
+    /// Sends a result, retrying while the coordinator is unreachable.
+    async fn submit(
+        &mut self,
+        request: v1::ResultRequest,
+        mut shutdown: Shutdown<'_>,
+    ) -> Result<Step, StepError> {
+        let mut backoff = Backoff::new(self.config.backoff_base, self.config.backoff_cap);
+        // Past this, the lease has long expired and someone else has the task.
+        let give_up = Instant::now() + Duration::from_secs(120);
+        loop {
+            let r = tokio::select! {
+                _ = &mut shutdown => return Ok(Step::Shutdown),
+                r = self.client.submit_result(request.clone()) => r,
+            };
+            match r {
+                Ok(_) => return Ok(Step::Continue),
+                Err(s)
+                    if matches!(
+                        s.code(),
+                        Code::Unavailable
+                            | Code::Unknown
+                            | Code::Cancelled
+                            | Code::DeadlineExceeded
+                    ) && Instant::now() < give_up =>
+                {
+                    let delay = backoff.next_delay();
+                    tracing::warn!(error = %s.message(), ?delay, "result not delivered; retrying");
+                    tokio::select! {
+                        _ = &mut shutdown => return Ok(Step::Shutdown),
+                        _ = tokio::time::sleep(delay) => {}
+                    }
+                }
+                Err(s) if s.code() == Code::PermissionDenied => return Err(s.into()),
+                Err(s) => {
+                    if s.message().contains("unknown worker") {
+                        self.id = None;
+                    }
+                    tracing::warn!(code = ?s.code(), error = %s.message(), "result refused");
+                    return Ok(Step::Continue);
+                }
+            }
+        }
+    }
+
+    /// Best-effort report that a task will not be finished.
+    async fn report(&mut self, worker_id: &str, lease: &str, kind: FailureKind, message: String) {
+        tracing::warn!(lease, ?kind, %message, "giving up task");
+        let call = self.client.report_failure(v1::FailureRequest {
+            worker_id: worker_id.to_string(),
+            lease_id: lease.to_string(),
+            kind: kind as i32,
+            message,
+        });
+        match tokio::time::timeout(Duration::from_secs(3), call).await {
+            Ok(Ok(_)) => {}
+            Ok(Err(s)) => tracing::warn!(error = %s, "failure report refused"),
+            Err(_) => tracing::warn!("failure report timed out"),
+        }
+    }
+
+    /// The built scene with this hash, fetched and built once.
+    async fn scene(&mut self, hash: &str) -> Result<Arc<Scene>, SceneFetchError> {
+        if let Some(scene) = self.cache.get(hash) {
+            return Ok(scene);
+        }
+        let mut stream = self
+            .client
+            .fetch_scene(v1::FetchSceneRequest {
+                hash: hash.to_string(),
+            })
+            .await
+            .map_err(SceneFetchError::from_status)?
+            .into_inner();
+        let mut bytes = Vec::new();
+        while let Some(chunk) = stream
+            .message()
+            .await
+            .map_err(SceneFetchError::from_status)?
+        {
+            if bytes.is_empty() {
+                bytes.reserve(chunk.total_size.min(1 << 30) as usize);
+            }
+            bytes.extend_from_slice(&chunk.data);
+        }
+        let got = content_hash(&bytes);
+        if got != hash {
+            return Err(SceneFetchError::Invalid(format!(
+                "scene {hash}: received bytes hash to {got}"
+            )));
+        }
+        let t = Instant::now();
+        let scene = tokio::task::spawn_blocking(move || {
+            let desc = SceneDesc::from_json(&bytes).map_err(|e| e.to_string())?;
+            Scene::build(&desc).map_err(|e| e.to_string())
+        })
+        .await
+        .map_err(|e| SceneFetchError::Invalid(format!("scene build thread failed: {e}")))?
+        .map_err(|e| SceneFetchError::Invalid(format!("scene {hash}: {e}")))?;
+        tracing::info!(
+            hash,
+            build_ms = t.elapsed().as_millis() as u64,
+            "scene built"
+        );
+        let scene = Arc::new(scene);
+        self.cache.insert(hash.to_string(), scene.clone());
+        Ok(scene)
+    }
+}
+
+enum SceneFetchError {
+    Transport(Status),
+    Invalid(String),
+}
+
+impl SceneFetchError {
+    fn from_status(s: Status) -> Self {
+        match s.code() {
+            Code::NotFound | Code::InvalidArgument => {
+                SceneFetchError::Invalid(format!("scene fetch: {}", s.message()))
+            }
+            _ => SceneFetchError::Transport(s),
+        }
+    }
+}
+
+fn parse_task(task: v1::Task) -> Result<Job, String> {
+    let settings: RenderSettings = serde_json::from_slice(&task.settings_json)
+        .map_err(|e| format!("task settings do not parse: {e}"))?;
+    let rect = task
+        .tile
+        .and_then(|r| TileRect::new(r.x, r.y, r.width, r.height))
+        .ok_or("task has no valid tile")?;
+    let range = task
+        .samples
+        .and_then(|s| SampleRange::new(s.first, s.count))
+        .ok_or("task has no valid sample range")?;
+    Ok(Job {
+        lease: task.lease_id,
+        scene_hash: task.scene_hash,
+        settings,
+        rect,
+        range,
+    })
+}

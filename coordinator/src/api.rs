@@ -1,0 +1,278 @@
+//! The REST API's request and response bodies (and their OpenAPI schemas),
+//! plus the validation that turns a request into a job specification.
+
+use farm_core::scene::CameraDesc;
+use farm_core::{IntegratorKind, Limits, RectLightSampling, RenderSettings};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::error::FarmError;
+
+/// Bounds on what a job may ask for. Configurable per coordinator.
+#[derive(Clone, Copy, Debug)]
+pub struct JobLimits {
+    /// Image size and depth bounds shared with the local renderer.
+    pub render: Limits,
+    /// Largest target spp.
+    pub max_spp: u32,
+    /// Smallest and largest tile edge.
+    pub min_tile_size: u32,
+    pub max_tile_size: u32,
+    /// Largest number of tasks (tiles × passes) of one job, which bounds the
+    /// scheduler's memory per job.
+    pub max_tasks: u64,
+}
+
+impl Default for JobLimits {
+    fn default() -> Self {
+        Self {
+            render: Limits {
+                max_width: 16384,
+                max_height: 16384,
+                max_pixels: 16384 * 16384,
+                max_depth: 1024,
+            },
+            max_spp: 1 << 20,
+            min_tile_size: 8,
+            max_tile_size: 512,
+            max_tasks: 1 << 20,
+        }
+    }
+}
+
+/// Default samples per pass: a pass of a 64² tile of the reference scenes
+/// takes a second or two on a few cores.
+pub const DEFAULT_PASS_SPP: u32 = 32;
+/// Default tile edge.
+pub const DEFAULT_TILE_SIZE: u32 = 64;
+
+/// `POST /api/v1/jobs`.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateJobRequest {
+    /// A built-in scene name (`cornell-box`, `cornell-seed`, `furnace`) or
+    /// the hash returned by `POST /api/v1/scenes`.
+    pub scene: String,
+    pub width: u64,
+    pub height: u64,
+    /// Target samples per pixel.
+    pub spp: u64,
+    /// Maximum path segments (default 8).
+    pub max_depth: Option<u64>,
+    /// Russian roulette start depth (default 5).
+    pub rr_depth: Option<u64>,
+    /// `direct`, `path-bsdf`, `path-nee` or `path` (default).
+    pub integrator: Option<String>,
+    /// `solid-angle` (default) or `area`.
+    pub rect_light_sampling: Option<String>,
+    pub seed: Option<u64>,
+    /// Replaces the scene's camera.
+    #[schema(value_type = Option<Object>)]
+    pub camera: Option<serde_json::Value>,
+    /// Samples per pass (default 32).
+    pub pass_spp: Option<u64>,
+    /// Tile edge in pixels (default 64).
+    pub tile_size: Option<u64>,
+    /// Higher runs first (default 0).
+    pub priority: Option<i32>,
+    /// A label for the job.
+    pub name: Option<String>,
+}
+
+/// What [`CreateJobRequest`] asks for once validated.
+#[derive(Clone, Debug)]
+pub struct JobSpec {
+    /// The name or hash as given; resolved by the scheduler.
+    pub scene: String,
+    pub settings: RenderSettings,
+    pub spp: u32,
+    pub pass_spp: u32,
+    pub tile_size: u32,
+    pub priority: i32,
+    pub name: Option<String>,
+}
+
+fn bounded(field: &str, value: u64, min: u64, max: u64) -> Result<u32, FarmError> {
+    if value < min || value > max {
+        return Err(FarmError::Invalid(format!(
+            "{field} must be between {min} and {max}, got {value}"
+        )));
+    }
+    Ok(value as u32)
+}
+
+impl CreateJobRequest {
+    pub fn validate(self, limits: &JobLimits) -> Result<JobSpec, FarmError> {
+        let width = bounded("width", self.width, 1, limits.render.max_width as u64)?;
+        let height = bounded("height", self.height, 1, limits.render.max_height as u64)?;
+        let spp = bounded("spp", self.spp, 1, limits.max_spp as u64)?;
+        let mut settings = RenderSettings::new(width, height);
+        if let Some(d) = self.max_depth {
+            settings.max_depth = bounded("max_depth", d, 1, limits.render.max_depth as u64)?;
+        }
+        if let Some(d) = self.rr_depth {
+            settings.rr_depth = bounded("rr_depth", d, 1, u32::MAX as u64)?;
+        }
+        if let Some(name) = &self.integrator {
+            settings.integrator = name
+                .parse::<IntegratorKind>()
+                .map_err(|e| FarmError::Invalid(e.to_string()))?;
+        }
+        if let Some(s) = &self.rect_light_sampling {
+            settings.rect_light_sampling =
+                serde_json::from_value::<RectLightSampling>(serde_json::Value::String(s.clone()))
+                    .map_err(|_| {
+                    FarmError::Invalid(format!(
+                        "unknown rect_light_sampling `{s}`: expected solid-angle or area"
+                    ))
+                })?;
+        }
+        settings.seed = self.seed.unwrap_or(0);
+        if let Some(camera) = self.camera {
+            let camera: CameraDesc = serde_json::from_value(camera)
+                .map_err(|e| FarmError::Invalid(format!("camera: {e}")))?;
+            settings.camera = Some(camera);
+        }
+        settings
+            .validate(&limits.render)
+            .map_err(|e| FarmError::Invalid(e.to_string()))?;
+        let pass_spp = match self.pass_spp {
+            Some(p) => bounded("pass_spp", p, 1, limits.max_spp as u64)?,
+            None => DEFAULT_PASS_SPP.min(spp),
+        };
+        let tile_size = match self.tile_size {
+            Some(t) => bounded(
+                "tile_size",
+                t,
+                limits.min_tile_size as u64,
+                limits.max_tile_size as u64,
+            )?,
+            None => DEFAULT_TILE_SIZE,
+        };
+        let tasks = tasks_of(width, height, tile_size, spp, pass_spp);
+        if tasks > limits.max_tasks {
+            return Err(FarmError::Invalid(format!(
+                "the job would have {tasks} tasks (tiles x passes), more than the limit of {}: use a larger tile_size or pass_spp",
+                limits.max_tasks
+            )));
+        }
+        if self.scene.is_empty() {
+            return Err(FarmError::Invalid("scene must not be empty".into()));
+        }
+        Ok(JobSpec {
+            scene: self.scene,
+            settings,
+            spp,
+            pass_spp,
+            tile_size,
+            priority: self.priority.unwrap_or(0),
+            name: self.name,
+        })
+    }
+}
+
+pub fn tasks_of(width: u32, height: u32, tile_size: u32, spp: u32, pass_spp: u32) -> u64 {
+    let tiles = width.div_ceil(tile_size) as u64 * height.div_ceil(tile_size) as u64;
+    tiles * spp.div_ceil(pass_spp) as u64
+}
+
+/// `POST /api/v1/jobs/{id}/extend`: exactly one of the two.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExtendRequest {
+    /// The new total spp.
+    pub spp: Option<u64>,
+    /// Samples per pixel to add to the current target.
+    pub add_spp: Option<u64>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum JobStateView {
+    Queued,
+    Rendering,
+    Done,
+    Failed,
+    Cancelled,
+}
+
+impl JobStateView {
+    pub fn is_terminal(self) -> bool {
+        matches!(self, Self::Done | Self::Failed | Self::Cancelled)
+    }
+}
+
+/// A job as the API shows it.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct JobView {
+    pub id: String,
+    pub name: Option<String>,
+    /// Content hash of the scene.
+    pub scene: String,
+    /// The built-in name it was submitted with, if any.
+    pub scene_name: Option<String>,
+    pub state: JobStateView,
+    pub width: u32,
+    pub height: u32,
+    pub integrator: String,
+    pub max_depth: u32,
+    pub seed: u64,
+    /// Target spp.
+    pub spp: u32,
+    /// Samples every pixel has (minimum over tiles).
+    pub spp_reached: u32,
+    pub pass_spp: u32,
+    pub tile_size: u32,
+    pub priority: i32,
+    pub tasks_total: u64,
+    pub tasks_done: u64,
+    /// `tasks_done / tasks_total`.
+    pub progress: f64,
+    /// Pixel samples merged per second, over the last few seconds.
+    pub samples_per_second: f64,
+    /// Seconds to completion at the current rate.
+    pub eta_seconds: Option<f64>,
+    /// Mean relative standard error of the pixels' luminance.
+    pub noise: f64,
+    pub created_at_ms: u64,
+    pub finished_at_ms: Option<u64>,
+    pub failure: Option<String>,
+}
+
+/// A task a worker is working on.
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct TaskView {
+    pub job: String,
+    pub tile: u32,
+    pub first_sample: u32,
+    pub samples: u32,
+}
+
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct WorkerView {
+    pub id: String,
+    pub name: String,
+    pub threads: u32,
+    /// `idle`, `busy`, `lost` (no contact for 3 lease timeouts) or `quarantined`.
+    pub state: String,
+    pub current_tasks: Vec<TaskView>,
+    pub tasks_done: u64,
+    pub samples_total: u64,
+    pub samples_per_second: f64,
+    /// Malformed results sent.
+    pub strikes: u32,
+    pub registered_at_ms: u64,
+    pub last_seen_ms_ago: u64,
+}
+
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct SceneCreated {
+    /// SHA-256 of the uploaded bytes; name the scene by it in jobs.
+    pub hash: String,
+}
+
+#[derive(Clone, Debug, Serialize, ToSchema)]
+pub struct ErrorBody {
+    /// What went wrong and what to do about it.
+    pub error: String,
+}

@@ -1,0 +1,121 @@
+//! The `coordinator` command line. Every flag is also an environment variable.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::Parser;
+
+use crate::{Config, Listeners};
+
+#[derive(Debug, Parser)]
+#[command(name = "coordinator", version, about = "Render farm coordinator")]
+pub struct Args {
+    /// Address of the REST API.
+    #[arg(long, env = "FARM_HTTP", default_value = "127.0.0.1:8080")]
+    pub http: String,
+    /// Address of the gRPC service workers connect to.
+    #[arg(long, env = "FARM_GRPC", default_value = "127.0.0.1:50051")]
+    pub grpc: String,
+    /// Directory of the store.
+    #[arg(long, env = "FARM_DATA_DIR", default_value = "./farm-data")]
+    pub data_dir: PathBuf,
+    /// Workers to run inside this process (over gRPC on loopback).
+    #[arg(long, env = "FARM_LOCAL_WORKERS", default_value_t = 0)]
+    pub local_workers: usize,
+    /// Render threads per local worker (0: share the cores).
+    #[arg(long, env = "FARM_LOCAL_WORKER_THREADS", default_value_t = 0)]
+    pub local_worker_threads: usize,
+    /// Lease lifetime without a heartbeat, in milliseconds.
+    #[arg(long, env = "FARM_LEASE_TIMEOUT_MS", default_value_t = 30_000)]
+    pub lease_timeout_ms: u64,
+    /// Malformed results after which a worker is quarantined.
+    #[arg(long, env = "FARM_STRIKE_LIMIT", default_value_t = 3)]
+    pub strike_limit: u32,
+    /// Failures of one task after which its job fails.
+    #[arg(long, env = "FARM_RETRY_BUDGET", default_value_t = 3)]
+    pub retry_budget: u32,
+    /// Largest target spp a job may ask for.
+    #[arg(long, env = "FARM_MAX_SPP", default_value_t = 1 << 20)]
+    pub max_spp: u32,
+    /// Largest image width and height.
+    #[arg(long, env = "FARM_MAX_SIZE", default_value_t = 16384)]
+    pub max_size: u32,
+    /// Largest scene upload in bytes.
+    #[arg(long, env = "FARM_MAX_SCENE_BYTES", default_value_t = 256 << 20)]
+    pub max_scene_bytes: usize,
+}
+
+impl Args {
+    pub fn config(&self) -> Config {
+        let mut c = Config::new(&self.data_dir);
+        c.local_workers = self.local_workers;
+        c.local_worker_threads = self.local_worker_threads;
+        c.max_scene_bytes = self.max_scene_bytes;
+        c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
+        c.scheduler.strike_limit = self.strike_limit.max(1);
+        c.scheduler.retry_budget = self.retry_budget.max(1);
+        c.scheduler.limits.max_spp = self.max_spp.max(1);
+        c.scheduler.limits.render.max_width = self.max_size.max(1);
+        c.scheduler.limits.render.max_height = self.max_size.max(1);
+        c
+    }
+}
+
+/// Completes on SIGTERM or Ctrl-C.
+pub async fn termination() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = term.recv() => {}
+                    _ = tokio::signal::ctrl_c() => {}
+                }
+            }
+            Err(_) => {
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+/// The whole `coordinator` binary.
+pub fn main() -> ExitCode {
+    let args = Args::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let runtime = match tokio::runtime::Runtime::new() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("coordinator: cannot start runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let result = runtime.block_on(async {
+        let listeners = Listeners::bind(&args.http, &args.grpc).await?;
+        // Printed for scripts and tests that bind port 0.
+        println!(
+            "coordinator listening http={} grpc={}",
+            listeners.http_addr()?,
+            listeners.grpc_addr()?
+        );
+        crate::run(args.config(), listeners, termination()).await
+    });
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("coordinator: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

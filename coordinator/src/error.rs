@@ -1,0 +1,123 @@
+//! Errors of the coordinator and their one mapping to each front end: to a
+//! `tonic::Status` for workers, to a JSON HTTP response for users.
+
+use axum::Json;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use thiserror::Error;
+
+use crate::store::StoreError;
+
+/// What the scheduler refuses, and why. Shared by gRPC and REST.
+#[derive(Debug, Error)]
+pub enum FarmError {
+    #[error("unknown job {0}")]
+    UnknownJob(String),
+    #[error(
+        "unknown scene `{0}`: upload it with POST /api/v1/scenes and use the returned hash, or use a built-in name (cornell-box, cornell-seed, furnace)"
+    )]
+    UnknownScene(String),
+    /// A request that parses but asks for something the farm will not do.
+    #[error("{0}")]
+    Invalid(String),
+    /// The request is fine but the job's state does not allow it.
+    #[error("{0}")]
+    Conflict(String),
+    #[error("unknown worker {0}: register again")]
+    UnknownWorker(String),
+    #[error(
+        "unknown lease {0}: it was issued by an earlier run of the coordinator or never issued"
+    )]
+    UnknownLease(String),
+    /// The lease exists but no longer entitles its holder to submit.
+    #[error("{0}")]
+    StaleLease(String),
+    /// The result's content contradicts its lease.
+    #[error("{0}")]
+    MalformedResult(String),
+    #[error("worker {worker} is quarantined after {strikes} malformed results")]
+    Quarantined { worker: String, strikes: u32 },
+    #[error("store: {0}")]
+    Store(#[from] StoreError),
+    #[error("the coordinator is shutting down; retry shortly")]
+    ShuttingDown,
+}
+
+impl From<FarmError> for tonic::Status {
+    fn from(e: FarmError) -> Self {
+        let msg = e.to_string();
+        match e {
+            FarmError::UnknownJob(_)
+            | FarmError::UnknownScene(_)
+            | FarmError::UnknownWorker(_)
+            | FarmError::UnknownLease(_) => tonic::Status::not_found(msg),
+            FarmError::Invalid(_) | FarmError::MalformedResult(_) => {
+                tonic::Status::invalid_argument(msg)
+            }
+            FarmError::Conflict(_) | FarmError::StaleLease(_) => {
+                tonic::Status::failed_precondition(msg)
+            }
+            FarmError::Quarantined { .. } => tonic::Status::permission_denied(msg),
+            FarmError::Store(_) => tonic::Status::internal(msg),
+            FarmError::ShuttingDown => tonic::Status::unavailable(msg),
+        }
+    }
+}
+
+/// An HTTP request that failed: a scheduler refusal or a request axum could
+/// not even parse (bad JSON, body too large, bad path).
+#[derive(Debug, Error)]
+pub enum ApiError {
+    #[error(transparent)]
+    Farm(#[from] FarmError),
+    #[error("{message}")]
+    Request { status: StatusCode, message: String },
+}
+
+impl ApiError {
+    pub fn request(status: StatusCode, message: impl Into<String>) -> Self {
+        ApiError::Request {
+            status,
+            message: message.into(),
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let status = match &self {
+            ApiError::Request { status, .. } => *status,
+            ApiError::Farm(e) => match e {
+                FarmError::UnknownJob(_) | FarmError::UnknownScene(_) => StatusCode::NOT_FOUND,
+                FarmError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
+                FarmError::Conflict(_) => StatusCode::CONFLICT,
+                FarmError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+                FarmError::UnknownWorker(_)
+                | FarmError::UnknownLease(_)
+                | FarmError::StaleLease(_)
+                | FarmError::MalformedResult(_)
+                | FarmError::Quarantined { .. }
+                | FarmError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            },
+        };
+        if status.is_server_error() {
+            tracing::error!(error = %self, "request failed");
+        }
+        (
+            status,
+            Json(serde_json::json!({ "error": self.to_string() })),
+        )
+            .into_response()
+    }
+}
+
+/// Why the coordinator could not start or stopped abnormally.
+#[derive(Debug, Error)]
+pub enum CoordinatorError {
+    #[error(transparent)]
+    Farm(#[from] FarmError),
+    #[error("i/o: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("gRPC server: {0}")]
+    Grpc(#[from] tonic::transport::Error),
+}

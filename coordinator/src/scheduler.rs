@@ -1,0 +1,1507 @@
+//! The scheduler: jobs → tasks (tile × pass), leases, validation of results,
+//! in-order merging, and the single writer of the store.
+//!
+//! Reads and lease bookkeeping happen under one mutex in memory. Everything
+//! that writes the store goes through one *committer* thread, which drains
+//! the results that arrived meanwhile and commits them in one transaction
+//! (group commit: one fsync for many results), then publishes the merged
+//! state and acknowledges them.
+
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet, VecDeque};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use farm_core::scene::{Scene, SceneDesc, content_hash};
+use farm_core::{SampleRange, TileGrid, TileRect, TileSums};
+use farm_proto::v1;
+use tokio::sync::{Notify, broadcast, mpsc, oneshot};
+
+use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView, tasks_of};
+use crate::error::FarmError;
+use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
+use crate::store::{Store, StoreError};
+
+/// Built-in scene names a job may use instead of a hash.
+pub const BUILTIN_SCENES: [&str; 3] = ["cornell-box", "cornell-seed", "furnace"];
+
+/// Most results committed in one transaction.
+const MAX_BATCH: usize = 256;
+
+#[derive(Clone, Debug)]
+pub struct SchedulerConfig {
+    /// How long a lease lives without a heartbeat.
+    pub lease_timeout: Duration,
+    /// Longest a lease long-poll is held open.
+    pub max_lease_wait: Duration,
+    /// Malformed results after which a worker is quarantined.
+    pub strike_limit: u32,
+    /// Failures of one task after which its job fails.
+    pub retry_budget: u32,
+    pub limits: JobLimits,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        Self {
+            lease_timeout: Duration::from_secs(30),
+            max_lease_wait: Duration::from_secs(10),
+            strike_limit: 3,
+            retry_budget: 3,
+            limits: JobLimits::default(),
+        }
+    }
+}
+
+/// A result as received, before validation.
+pub struct ResultSubmission {
+    pub worker_id: String,
+    pub lease_id: String,
+    /// The tile the worker says it rendered.
+    pub tile: Option<v1::Rect>,
+    /// The samples the worker says it rendered.
+    pub samples: Option<v1::SampleRange>,
+    /// Encoded `TileSums`.
+    pub sums: Vec<u8>,
+    pub rays: u64,
+}
+
+/// Handle to the scheduler; cheap to clone.
+#[derive(Clone)]
+pub struct Scheduler {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    /// Timeouts and limits.
+    config: SchedulerConfig,
+    /// The durable store; written only by the committer thread.
+    store: Store,
+    /// Jobs, leases and workers in memory.
+    state: Mutex<State>,
+    /// Woken whenever tasks become available, for lease long-polls.
+    work_available: Notify,
+    /// Commands for the committer thread.
+    commands: mpsc::Sender<Command>,
+    /// A job changed (progress, state); for the SSE stream.
+    events: broadcast::Sender<JobId>,
+    /// Prefix of this run's lease ids, so leases of an earlier run are told
+    /// apart from forged ones.
+    epoch: String,
+}
+
+enum Command {
+    Merge(Box<MergeRequest>),
+    Control(Box<dyn FnOnce(&Inner) + Send>),
+    Stop,
+}
+
+struct MergeRequest {
+    job: JobId,
+    tile: u32,
+    pass: u32,
+    /// Decoded and validated sums.
+    sums: TileSums,
+    /// The same sums as received, stored as-is when the pass must wait.
+    bytes: Vec<u8>,
+    worker: String,
+    lease_id: String,
+    reply: oneshot::Sender<Result<bool, FarmError>>,
+}
+
+struct State {
+    jobs: BTreeMap<JobId, JobRun>,
+    /// Every lease of this run, by id, until its job is deleted.
+    leases: HashMap<String, Lease>,
+    /// Ids of the leases in [`LeaseStatus::Active`], scanned for expiry.
+    active: HashSet<String>,
+    workers: HashMap<String, WorkerRun>,
+    next_lease: u64,
+    next_worker: u64,
+}
+
+/// A job's live state.
+struct JobRun {
+    record: JobRecord,
+    /// The job's sample ranges in merge order.
+    passes: Vec<SampleRange>,
+    grid: TileGrid,
+    tiles: Vec<TileRun>,
+    /// Tasks ready to lease, `(pass, tile)`: the lowest pass first, which is
+    /// the progressive order.
+    queue: BTreeSet<(u32, u32)>,
+    /// Tasks being rendered, and the lease that covers each.
+    in_flight: HashMap<(u32, u32), String>,
+    /// Failures reported per task, for the retry budget.
+    failures: HashMap<(u32, u32), u32>,
+    /// The accumulated image, `TileSums::add` of every merged pass.
+    image: TileSums,
+    /// Tiles whose every pass is merged.
+    tiles_complete: usize,
+    /// Tasks done (merged or stored early).
+    tasks_done: u64,
+    /// Whether a task was ever leased or merged (queued vs rendering).
+    started: bool,
+    /// Pixel samples merged recently, for samples/s and ETA.
+    rate: RateWindow,
+}
+
+#[derive(Clone, Default)]
+struct TileRun {
+    /// Passes merged, in order: passes `[0, merged)`.
+    merged: u32,
+    /// Passes received early, stored, waiting for their predecessors.
+    pending: BTreeSet<u32>,
+}
+
+struct Lease {
+    job: JobId,
+    tile: u32,
+    pass: u32,
+    worker: String,
+    deadline: Instant,
+    status: LeaseStatus,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum LeaseStatus {
+    /// Within its deadline.
+    Active,
+    /// Deadline passed, task requeued; a result is still accepted (first
+    /// valid result wins).
+    Expired,
+    /// Its worker gave it up; a result for it is a protocol violation.
+    Released,
+    /// Its result was received (a second copy is acknowledged as a duplicate).
+    Completed,
+    /// The job was cancelled, failed or deleted, or the task was done by
+    /// another worker.
+    Revoked(String),
+}
+
+struct WorkerRun {
+    name: String,
+    threads: u32,
+    registered_at_ms: u64,
+    last_seen: Instant,
+    /// Active leases held.
+    leases: HashSet<String>,
+    strikes: u32,
+    quarantined: bool,
+    tasks_done: u64,
+    samples: u64,
+    rate: RateWindow,
+}
+
+/// Amounts over the last [`RateWindow::SPAN`].
+#[derive(Default)]
+struct RateWindow {
+    /// (when, amount), oldest first.
+    events: VecDeque<(Instant, u64)>,
+    /// When the first amount arrived (rates over a shorter time are scaled).
+    first: Option<Instant>,
+}
+
+impl RateWindow {
+    const SPAN: Duration = Duration::from_secs(10);
+
+    fn add(&mut self, now: Instant, amount: u64) {
+        self.first.get_or_insert(now);
+        self.events.push_back((now, amount));
+        while let Some(&(t, _)) = self.events.front() {
+            if now.duration_since(t) > Self::SPAN {
+                self.events.pop_front();
+            } else {
+                break;
+            }
+        }
+    }
+
+    fn per_second(&self, now: Instant) -> f64 {
+        let Some(first) = self.first else { return 0.0 };
+        let sum: u64 = self
+            .events
+            .iter()
+            .filter(|(t, _)| now.duration_since(*t) <= Self::SPAN)
+            .map(|(_, a)| a)
+            .sum();
+        let span = now.duration_since(first).min(Self::SPAN).as_secs_f64();
+        if span < 0.05 { 0.0 } else { sum as f64 / span }
+    }
+}
+
+fn lock(m: &Mutex<State>) -> MutexGuard<'_, State> {
+    // A panic while holding the lock leaves consistent-enough bookkeeping
+    // (every mutation is a few field writes); keep serving.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl JobRun {
+    fn new(record: JobRecord) -> JobRun {
+        let grid = record.grid();
+        let passes = record.passes();
+        let image = TileSums::new(grid.image());
+        JobRun {
+            tiles: vec![TileRun::default(); grid.len()],
+            passes,
+            grid,
+            queue: BTreeSet::new(),
+            in_flight: HashMap::new(),
+            failures: HashMap::new(),
+            image,
+            tiles_complete: 0,
+            tasks_done: 0,
+            started: false,
+            rate: RateWindow::default(),
+            record,
+        }
+    }
+
+    /// Recomputes the queue and counters from the tiles' merge state.
+    fn rebuild(&mut self) {
+        let n = self.passes.len() as u32;
+        self.queue.clear();
+        self.tiles_complete = 0;
+        self.tasks_done = 0;
+        for (t, tile) in self.tiles.iter().enumerate() {
+            if tile.merged >= n {
+                self.tiles_complete += 1;
+            }
+            self.tasks_done += tile.merged.min(n) as u64 + tile.pending.len() as u64;
+            if self.record.lifecycle == Lifecycle::Active {
+                for p in tile.merged..n {
+                    let key = (p, t as u32);
+                    if !tile.pending.contains(&p) && !self.in_flight.contains_key(&key) {
+                        self.queue.insert(key);
+                    }
+                }
+            }
+        }
+        self.started |= self.tasks_done > 0;
+    }
+
+    fn is_task_done(&self, pass: u32, tile: u32) -> bool {
+        let t = &self.tiles[tile as usize];
+        pass < t.merged || t.pending.contains(&pass)
+    }
+
+    fn tasks_total(&self) -> u64 {
+        self.passes.len() as u64 * self.grid.len() as u64
+    }
+
+    fn state_view(&self) -> JobStateView {
+        match self.record.lifecycle {
+            Lifecycle::Done => JobStateView::Done,
+            Lifecycle::Failed => JobStateView::Failed,
+            Lifecycle::Cancelled => JobStateView::Cancelled,
+            Lifecycle::Active if self.started => JobStateView::Rendering,
+            Lifecycle::Active => JobStateView::Queued,
+        }
+    }
+
+    fn view(&self, now: Instant) -> JobView {
+        let r = &self.record;
+        let total = self.tasks_total();
+        let spp_reached = self
+            .tiles
+            .iter()
+            .map(|t| {
+                t.merged
+                    .checked_sub(1)
+                    .and_then(|k| self.passes.get(k as usize))
+                    .map_or(0, |p| p.end())
+            })
+            .min()
+            .unwrap_or(0);
+        let rate = self.rate.per_second(now);
+        let pixels = self.grid.image().pixel_count() as u64;
+        let remaining: u64 = self
+            .tiles
+            .iter()
+            .enumerate()
+            .map(|(t, tile)| {
+                let rect = self.grid.tile(t).expect("tile in grid");
+                let done = tile
+                    .merged
+                    .checked_sub(1)
+                    .and_then(|k| self.passes.get(k as usize))
+                    .map_or(0, |p| p.end());
+                (r.target_spp() - done.min(r.target_spp())) as u64 * rect.pixel_count() as u64
+            })
+            .sum();
+        let _ = pixels;
+        let eta_seconds = match self.state_view() {
+            JobStateView::Rendering if rate > 0.0 => Some(remaining as f64 / rate),
+            JobStateView::Done => Some(0.0),
+            _ => None,
+        };
+        JobView {
+            id: r.id.to_string(),
+            name: r.name.clone(),
+            scene: r.scene_hash.clone(),
+            scene_name: r.scene_name.clone(),
+            state: self.state_view(),
+            width: r.settings.width,
+            height: r.settings.height,
+            integrator: r.settings.integrator.name().to_string(),
+            max_depth: r.settings.max_depth,
+            seed: r.settings.seed,
+            spp: r.target_spp(),
+            spp_reached,
+            pass_spp: r.pass_spp,
+            tile_size: r.tile_size,
+            priority: r.priority,
+            tasks_total: total,
+            tasks_done: self.tasks_done.min(total),
+            progress: if total == 0 {
+                1.0
+            } else {
+                self.tasks_done.min(total) as f64 / total as f64
+            },
+            samples_per_second: rate,
+            eta_seconds,
+            noise: self.image.mean_relative_error(),
+            created_at_ms: r.created_at_ms,
+            finished_at_ms: r.finished_at_ms,
+            failure: r.failure.clone(),
+        }
+    }
+}
+
+impl State {
+    /// Marks every active lease of `job` revoked and empties its queue.
+    fn revoke_job(&mut self, job: JobId, why: &str) {
+        let ids: Vec<String> = self
+            .leases
+            .iter()
+            .filter(|(_, l)| l.job == job && l.status == LeaseStatus::Active)
+            .map(|(id, _)| id.clone())
+            .collect();
+        for id in ids {
+            self.end_lease(&id, LeaseStatus::Revoked(why.to_string()));
+        }
+        if let Some(j) = self.jobs.get_mut(&job) {
+            j.queue.clear();
+            j.in_flight.clear();
+        }
+    }
+
+    /// Takes an active lease out of circulation with `status`.
+    fn end_lease(&mut self, id: &str, status: LeaseStatus) {
+        let Some(lease) = self.leases.get_mut(id) else {
+            return;
+        };
+        if lease.status != LeaseStatus::Active {
+            return;
+        }
+        lease.status = status;
+        self.active.remove(id);
+        if let Some(w) = self.workers.get_mut(&lease.worker) {
+            w.leases.remove(id);
+        }
+    }
+
+    /// Returns the lease's task to the queue if nothing else covers it.
+    fn requeue(&mut self, id: &str) -> bool {
+        let Some(lease) = self.leases.get(id) else {
+            return false;
+        };
+        let (job, key) = (lease.job, (lease.pass, lease.tile));
+        let Some(j) = self.jobs.get_mut(&job) else {
+            return false;
+        };
+        if j.in_flight.get(&key).map(String::as_str) == Some(id) {
+            j.in_flight.remove(&key);
+        }
+        if j.record.lifecycle == Lifecycle::Active
+            && !j.is_task_done(key.0, key.1)
+            && !j.in_flight.contains_key(&key)
+        {
+            j.queue.insert(key);
+            return true;
+        }
+        false
+    }
+
+    fn queue_depth(&self) -> usize {
+        self.jobs.values().map(|j| j.queue.len()).sum()
+    }
+
+    /// Counts a malformed result against `worker`; quarantines it at the limit.
+    fn strike(&mut self, worker: &str, limit: u32, reason: &'static str) {
+        metrics::counter!("farm_results_refused_total", "reason" => reason).increment(1);
+        let Some(w) = self.workers.get_mut(worker) else {
+            return;
+        };
+        w.strikes += 1;
+        if w.strikes >= limit && !w.quarantined {
+            w.quarantined = true;
+            tracing::warn!(worker, strikes = w.strikes, "worker quarantined");
+            let ids: Vec<String> = w.leases.iter().cloned().collect();
+            for id in ids {
+                self.end_lease(&id, LeaseStatus::Revoked("worker quarantined".into()));
+                self.requeue(&id);
+            }
+        }
+    }
+}
+
+fn rect_of(r: &v1::Rect) -> Option<TileRect> {
+    TileRect::new(r.x, r.y, r.width, r.height)
+}
+
+impl Scheduler {
+    /// Opens the store in `data_dir`, resumes every job in it, and starts the
+    /// committer thread. Leased tasks of an earlier run are queued again.
+    pub fn open(
+        data_dir: &std::path::Path,
+        config: SchedulerConfig,
+    ) -> Result<Scheduler, FarmError> {
+        let store = Store::open(data_dir)?;
+        let snapshot = store.load()?;
+        let mut jobs = BTreeMap::new();
+        for record in snapshot.jobs {
+            jobs.insert(record.id, JobRun::new(record));
+        }
+        for (job, tile, merged, bytes) in snapshot.tiles {
+            let Some(j) = jobs.get_mut(&job) else {
+                continue;
+            };
+            let Some(rect) = j.grid.tile(tile as usize) else {
+                return Err(StoreError::Corrupt(format!("job {job} has no tile {tile}")).into());
+            };
+            let sums = TileSums::decode(rect, &bytes)
+                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))?;
+            j.image
+                .add(&sums)
+                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))?;
+            j.tiles[tile as usize].merged = merged;
+        }
+        for (job, tile, pass) in snapshot.pending {
+            if let Some(t) = jobs
+                .get_mut(&job)
+                .and_then(|j| j.tiles.get_mut(tile as usize))
+            {
+                t.pending.insert(pass);
+            }
+        }
+        for j in jobs.values_mut() {
+            j.rebuild();
+        }
+        tracing::info!(jobs = jobs.len(), "store loaded");
+        let (commands, rx) = mpsc::channel(4096);
+        let (events, _) = broadcast::channel(1024);
+        let epoch = format!("{:08x}", rand::random::<u32>());
+        let inner = Arc::new(Inner {
+            config,
+            store,
+            state: Mutex::new(State {
+                jobs,
+                leases: HashMap::new(),
+                active: HashSet::new(),
+                workers: HashMap::new(),
+                next_lease: 1,
+                next_worker: 1,
+            }),
+            work_available: Notify::new(),
+            commands,
+            events,
+            epoch,
+        });
+        let committer = inner.clone();
+        std::thread::Builder::new()
+            .name("farm-committer".into())
+            .spawn(move || committer.run_committer(rx))
+            .map_err(|e| FarmError::Invalid(format!("cannot start committer: {e}")))?;
+        Ok(Scheduler { inner })
+    }
+
+    pub fn config(&self) -> &SchedulerConfig {
+        &self.inner.config
+    }
+
+    /// Stops the committer thread after the commands already sent.
+    pub async fn stop(&self) {
+        let _ = self.inner.commands.send(Command::Stop).await;
+    }
+
+    pub fn subscribe(&self) -> broadcast::Receiver<JobId> {
+        self.inner.events.subscribe()
+    }
+
+    // ----- workers -------------------------------------------------------
+
+    pub fn register(&self, name: String, threads: u32) -> String {
+        let mut st = lock(&self.inner.state);
+        let id = format!("w{}-{}", st.next_worker, self.inner.epoch);
+        st.next_worker += 1;
+        st.workers.insert(
+            id.clone(),
+            WorkerRun {
+                name,
+                threads,
+                registered_at_ms: now_ms(),
+                last_seen: Instant::now(),
+                leases: HashSet::new(),
+                strikes: 0,
+                quarantined: false,
+                tasks_done: 0,
+                samples: 0,
+                rate: RateWindow::default(),
+            },
+        );
+        metrics::gauge!("farm_workers").set(st.workers.len() as f64);
+        id
+    }
+
+    fn touch_worker<'a>(st: &'a mut State, worker: &str) -> Result<&'a mut WorkerRun, FarmError> {
+        let w = st
+            .workers
+            .get_mut(worker)
+            .ok_or_else(|| FarmError::UnknownWorker(worker.to_string()))?;
+        w.last_seen = Instant::now();
+        if w.quarantined {
+            return Err(FarmError::Quarantined {
+                worker: worker.to_string(),
+                strikes: w.strikes,
+            });
+        }
+        Ok(w)
+    }
+
+    /// Long-polls for a task for `worker` for at most `wait`.
+    pub async fn lease(&self, worker: &str, wait: Duration) -> Result<Option<v1::Task>, FarmError> {
+        let deadline = tokio::time::Instant::now() + wait.min(self.inner.config.max_lease_wait);
+        loop {
+            let notified = self.inner.work_available.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            if let Some(task) = self.try_lease(worker)? {
+                return Ok(Some(task));
+            }
+            tokio::select! {
+                _ = &mut notified => {}
+                _ = tokio::time::sleep_until(deadline) => return Ok(None),
+            }
+        }
+    }
+
+    fn try_lease(&self, worker: &str) -> Result<Option<v1::Task>, FarmError> {
+        let inner = &self.inner;
+        let mut guard = lock(&inner.state);
+        let st = &mut *guard;
+        Self::touch_worker(st, worker)?;
+        // Priority first, then the job with the fewest tasks in flight (fair
+        // share), then the oldest.
+        let Some(job_id) = st
+            .jobs
+            .values()
+            .filter(|j| j.record.lifecycle == Lifecycle::Active && !j.queue.is_empty())
+            .max_by_key(|j| {
+                (
+                    j.record.priority,
+                    std::cmp::Reverse(j.in_flight.len()),
+                    std::cmp::Reverse(j.record.id),
+                )
+            })
+            .map(|j| j.record.id)
+        else {
+            return Ok(None);
+        };
+        let lease_id = format!("{}-{}", inner.epoch, st.next_lease);
+        st.next_lease += 1;
+        let timeout = inner.config.lease_timeout;
+        let j = st.jobs.get_mut(&job_id).expect("picked job exists");
+        let (pass, tile) = j.queue.pop_first().expect("picked job has queued tasks");
+        j.in_flight.insert((pass, tile), lease_id.clone());
+        j.started = true;
+        let rect = j.grid.tile(tile as usize).expect("queued tile in grid");
+        let range = j.passes[pass as usize];
+        let task = v1::Task {
+            lease_id: lease_id.clone(),
+            job_id: job_id.to_string(),
+            scene_hash: j.record.scene_hash.clone(),
+            settings_json: serde_json::to_vec(&j.record.settings).expect("settings serialise"),
+            tile: Some(v1::Rect {
+                x: rect.x(),
+                y: rect.y(),
+                width: rect.width(),
+                height: rect.height(),
+            }),
+            samples: Some(v1::SampleRange {
+                first: range.first(),
+                count: range.count(),
+            }),
+            lease_timeout_ms: timeout.as_millis() as u32,
+        };
+        st.leases.insert(
+            lease_id.clone(),
+            Lease {
+                job: job_id,
+                tile,
+                pass,
+                worker: worker.to_string(),
+                deadline: Instant::now() + timeout,
+                status: LeaseStatus::Active,
+            },
+        );
+        st.active.insert(lease_id.clone());
+        if let Some(w) = st.workers.get_mut(worker) {
+            w.leases.insert(lease_id);
+        }
+        metrics::counter!("farm_leases_granted_total").increment(1);
+        metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
+        Ok(Some(task))
+    }
+
+    /// Extends `leases` of `worker`; returns the ones it must abandon.
+    pub fn heartbeat(&self, worker: &str, leases: &[String]) -> Result<Vec<String>, FarmError> {
+        let inner = &self.inner;
+        let mut guard = lock(&inner.state);
+        let st = &mut *guard;
+        Self::touch_worker(st, worker)?;
+        let deadline = Instant::now() + inner.config.lease_timeout;
+        let mut abandon = Vec::new();
+        for id in leases {
+            let Some(lease) = st.leases.get_mut(id) else {
+                abandon.push(id.clone());
+                continue;
+            };
+            if lease.worker != worker {
+                abandon.push(id.clone());
+                continue;
+            }
+            let key = (lease.pass, lease.tile);
+            let job = st.jobs.get_mut(&lease.job);
+            match (&lease.status, job) {
+                // Expired but nobody took the task over: the worker may carry on.
+                (LeaseStatus::Expired, Some(j))
+                    if j.record.lifecycle == Lifecycle::Active && j.queue.contains(&key) =>
+                {
+                    j.queue.remove(&key);
+                    lease.deadline = deadline;
+                    lease.status = LeaseStatus::Active;
+                    j.in_flight.insert(key, id.clone());
+                    st.active.insert(id.clone());
+                    if let Some(w) = st.workers.get_mut(worker) {
+                        w.leases.insert(id.clone());
+                    }
+                }
+                (LeaseStatus::Active, Some(j)) if !j.is_task_done(key.0, key.1) => {
+                    lease.deadline = deadline;
+                }
+                _ => abandon.push(id.clone()),
+            }
+        }
+        for id in &abandon {
+            if st.leases.get(id).is_none_or(|l| l.worker != worker) {
+                continue;
+            }
+            st.end_lease(
+                id,
+                LeaseStatus::Revoked("task done elsewhere or cancelled".into()),
+            );
+        }
+        Ok(abandon)
+    }
+
+    /// Expires every active lease past its deadline and requeues its task.
+    pub fn expire_leases(&self) {
+        let now = Instant::now();
+        let mut guard = lock(&self.inner.state);
+        let st = &mut *guard;
+        let expired: Vec<String> = st
+            .active
+            .iter()
+            .filter(|id| st.leases.get(*id).is_some_and(|l| l.deadline <= now))
+            .cloned()
+            .collect();
+        if expired.is_empty() {
+            return;
+        }
+        let mut requeued = false;
+        for id in &expired {
+            st.end_lease(id, LeaseStatus::Expired);
+            requeued |= st.requeue(id);
+            tracing::info!(lease = %id, "lease expired");
+        }
+        metrics::counter!("farm_leases_expired_total").increment(expired.len() as u64);
+        metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
+        drop(guard);
+        if requeued {
+            self.inner.work_available.notify_waiters();
+        }
+    }
+
+    /// A worker could not finish a task.
+    pub async fn report_failure(
+        &self,
+        worker: &str,
+        lease_id: &str,
+        failed: bool,
+        message: &str,
+    ) -> Result<(), FarmError> {
+        let fail_job = {
+            let mut guard = lock(&self.inner.state);
+            let st = &mut *guard;
+            st.workers
+                .get_mut(worker)
+                .ok_or_else(|| FarmError::UnknownWorker(worker.to_string()))?
+                .last_seen = Instant::now();
+            let lease = st
+                .leases
+                .get(lease_id)
+                .ok_or_else(|| FarmError::UnknownLease(lease_id.to_string()))?;
+            if lease.worker != worker {
+                return Err(FarmError::StaleLease(format!(
+                    "lease {lease_id} belongs to another worker"
+                )));
+            }
+            let (job, key) = (lease.job, (lease.pass, lease.tile));
+            st.end_lease(lease_id, LeaseStatus::Released);
+            let mut fail_job = None;
+            if failed {
+                metrics::counter!("farm_task_failures_total").increment(1);
+                if let Some(j) = st.jobs.get_mut(&job) {
+                    let n = j.failures.entry(key).or_insert(0);
+                    *n += 1;
+                    if *n >= self.inner.config.retry_budget
+                        && j.record.lifecycle == Lifecycle::Active
+                    {
+                        let range = j.passes[key.0 as usize];
+                        let rect = j.grid.tile(key.1 as usize).expect("tile in grid");
+                        fail_job = Some((
+                            job,
+                            format!(
+                                "tile {rect} samples {range} failed {n} times; last error: {message}"
+                            ),
+                        ));
+                    }
+                }
+            }
+            st.requeue(lease_id);
+            fail_job
+        };
+        self.inner.work_available.notify_waiters();
+        if let Some((job, reason)) = fail_job {
+            tracing::warn!(%job, %reason, "job failed");
+            self.control(move |inner| inner.finish_job(job, Lifecycle::Failed, Some(reason)))
+                .await?;
+        }
+        Ok(())
+    }
+
+    /// Validates a result and, once merged or stored durably, returns whether
+    /// it was merged (false: a duplicate of a task already done).
+    pub async fn submit_result(&self, r: ResultSubmission) -> Result<bool, FarmError> {
+        let limit = self.inner.config.strike_limit;
+        let (job, tile, pass, rect, range) = {
+            let mut guard = lock(&self.inner.state);
+            let st = &mut *guard;
+            Self::touch_worker(st, &r.worker_id)?;
+            let checked = self.check_lease(st, &r);
+            match checked {
+                Ok(v) => v,
+                Err((e, Some(reason))) => {
+                    st.strike(&r.worker_id, limit, reason);
+                    return Err(e);
+                }
+                Err((e, None)) => {
+                    metrics::counter!("farm_results_refused_total", "reason" => "stale")
+                        .increment(1);
+                    return Err(e);
+                }
+            }
+        };
+        let sums = TileSums::decode(rect, &r.sums)
+            .and_then(|s| s.check_samples(range.count()).map(|()| s))
+            .map_err(|e| {
+                FarmError::MalformedResult(format!("result for lease {}: {e}", r.lease_id))
+            });
+        let sums = match sums {
+            Ok(s) => s,
+            Err(e) => {
+                lock(&self.inner.state).strike(&r.worker_id, limit, "malformed_sums");
+                return Err(e);
+            }
+        };
+        metrics::counter!("farm_rays_total").increment(r.rays);
+        let (reply, rx) = oneshot::channel();
+        let request = MergeRequest {
+            job,
+            tile,
+            pass,
+            sums,
+            bytes: r.sums,
+            worker: r.worker_id,
+            lease_id: r.lease_id,
+            reply,
+        };
+        self.inner
+            .commands
+            .send(Command::Merge(Box::new(request)))
+            .await
+            .map_err(|_| FarmError::ShuttingDown)?;
+        rx.await.map_err(|_| FarmError::ShuttingDown)?
+    }
+
+    /// Checks a result against its lease. The error carries the strike reason
+    /// when the worker is at fault.
+    #[allow(clippy::type_complexity)]
+    fn check_lease(
+        &self,
+        st: &State,
+        r: &ResultSubmission,
+    ) -> Result<(JobId, u32, u32, TileRect, SampleRange), (FarmError, Option<&'static str>)> {
+        let Some(lease) = st.leases.get(&r.lease_id) else {
+            return Err((FarmError::UnknownLease(r.lease_id.clone()), None));
+        };
+        if lease.worker != r.worker_id {
+            return Err((
+                FarmError::StaleLease(format!("lease {} belongs to another worker", r.lease_id)),
+                Some("foreign_lease"),
+            ));
+        }
+        match &lease.status {
+            LeaseStatus::Active | LeaseStatus::Expired | LeaseStatus::Completed => {}
+            LeaseStatus::Released => {
+                return Err((
+                    FarmError::StaleLease(format!(
+                        "lease {} was released by this worker (failure or abandon reported); its task was requeued",
+                        r.lease_id
+                    )),
+                    Some("released_lease"),
+                ));
+            }
+            LeaseStatus::Revoked(why) => {
+                return Err((
+                    FarmError::StaleLease(format!("lease {} was revoked: {why}", r.lease_id)),
+                    None,
+                ));
+            }
+        }
+        let Some(j) = st.jobs.get(&lease.job) else {
+            return Err((FarmError::UnknownJob(lease.job.to_string()), None));
+        };
+        let rect = j
+            .grid
+            .tile(lease.tile as usize)
+            .expect("leased tile in grid");
+        let range = j.passes[lease.pass as usize];
+        let got_rect = r.tile.as_ref().and_then(rect_of);
+        if got_rect != Some(rect) {
+            return Err((
+                FarmError::MalformedResult(format!(
+                    "result tile {} does not match tile {rect} of lease {}",
+                    got_rect.map_or("(missing)".to_string(), |g| g.to_string()),
+                    r.lease_id
+                )),
+                Some("wrong_tile"),
+            ));
+        }
+        let got_range = r
+            .samples
+            .as_ref()
+            .and_then(|s| SampleRange::new(s.first, s.count));
+        if got_range != Some(range) {
+            return Err((
+                FarmError::MalformedResult(format!(
+                    "sample range {} was not leased: lease {} covers {range}",
+                    got_range.map_or("(missing)".to_string(), |g| g.to_string()),
+                    r.lease_id
+                )),
+                Some("wrong_samples"),
+            ));
+        }
+        Ok((lease.job, lease.tile, lease.pass, rect, range))
+    }
+
+    // ----- jobs ----------------------------------------------------------
+
+    async fn control<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&Inner) -> Result<T, FarmError> + Send + 'static,
+    ) -> Result<T, FarmError> {
+        let (tx, rx) = oneshot::channel();
+        self.inner
+            .commands
+            .send(Command::Control(Box::new(move |inner| {
+                let _ = tx.send(f(inner));
+            })))
+            .await
+            .map_err(|_| FarmError::ShuttingDown)?;
+        rx.await.map_err(|_| FarmError::ShuttingDown)?
+    }
+
+    /// Stores an uploaded scene after checking that it parses and builds.
+    pub async fn put_scene(&self, bytes: Vec<u8>) -> Result<String, FarmError> {
+        let desc = SceneDesc::from_json(&bytes).map_err(|e| FarmError::Invalid(e.to_string()))?;
+        Scene::build(&desc).map_err(|e| FarmError::Invalid(e.to_string()))?;
+        let hash = content_hash(&bytes);
+        let h = hash.clone();
+        self.control(move |inner| {
+            let mut txn = inner.store.write()?;
+            txn.put_scene(&h, &bytes)?;
+            txn.commit()?;
+            Ok(())
+        })
+        .await?;
+        Ok(hash)
+    }
+
+    pub fn scene(&self, hash: &str) -> Result<Vec<u8>, FarmError> {
+        self.inner
+            .store
+            .scene(hash)?
+            .ok_or_else(|| FarmError::UnknownScene(hash.to_string()))
+    }
+
+    pub async fn create_job(&self, spec: JobSpec) -> Result<JobView, FarmError> {
+        let builtin = if BUILTIN_SCENES.contains(&spec.scene.as_str()) {
+            let desc = SceneDesc::builtin(&spec.scene)
+                .ok_or_else(|| FarmError::UnknownScene(spec.scene.clone()))?;
+            Some(desc.to_json())
+        } else {
+            if !self.inner.store.has_scene(&spec.scene)? {
+                return Err(FarmError::UnknownScene(spec.scene.clone()));
+            }
+            None
+        };
+        let view = self
+            .control(move |inner| {
+                let mut txn = inner.store.write()?;
+                let (scene_hash, scene_name) = match &builtin {
+                    Some(bytes) => {
+                        let hash = content_hash(bytes);
+                        txn.put_scene(&hash, bytes)?;
+                        (hash, Some(spec.scene.clone()))
+                    }
+                    None => (spec.scene.clone(), None),
+                };
+                let record = JobRecord {
+                    id: txn.next_job_id()?,
+                    name: spec.name,
+                    scene_hash,
+                    scene_name,
+                    settings: spec.settings,
+                    pass_spp: spec.pass_spp,
+                    tile_size: spec.tile_size,
+                    priority: spec.priority,
+                    spp_history: vec![spec.spp],
+                    lifecycle: Lifecycle::Active,
+                    failure: None,
+                    created_at_ms: now_ms(),
+                    finished_at_ms: None,
+                };
+                txn.put_job(&record)?;
+                txn.commit()?;
+                let id = record.id;
+                let mut run = JobRun::new(record);
+                run.rebuild();
+                let view = run.view(Instant::now());
+                let mut st = lock(&inner.state);
+                st.jobs.insert(id, run);
+                metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
+                drop(st);
+                inner.work_available.notify_waiters();
+                let _ = inner.events.send(id);
+                tracing::info!(job = %id, "job created");
+                Ok(view)
+            })
+            .await?;
+        Ok(view)
+    }
+
+    /// Raises the job's target to `spp` (`add`: by `spp`).
+    pub async fn extend(&self, job: JobId, spp: u64, add: bool) -> Result<JobView, FarmError> {
+        let limits = self.inner.config.limits;
+        self.control(move |inner| {
+            let mut record = {
+                let st = lock(&inner.state);
+                let j = st
+                    .jobs
+                    .get(&job)
+                    .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
+                j.record.clone()
+            };
+            match record.lifecycle {
+                Lifecycle::Active | Lifecycle::Done => {}
+                Lifecycle::Failed | Lifecycle::Cancelled => {
+                    return Err(FarmError::Conflict(format!(
+                        "job {job} is {}; submit a new job instead",
+                        if record.lifecycle == Lifecycle::Failed {
+                            "failed"
+                        } else {
+                            "cancelled"
+                        }
+                    )));
+                }
+            }
+            let current = record.target_spp() as u64;
+            let target = if add {
+                current.saturating_add(spp)
+            } else {
+                spp
+            };
+            if add && spp == 0 {
+                return Err(FarmError::Invalid("add_spp must be at least 1".into()));
+            }
+            if target <= current {
+                return Err(FarmError::Invalid(format!(
+                    "the new total spp {target} must exceed the current target {current}"
+                )));
+            }
+            if target > limits.max_spp as u64 {
+                return Err(FarmError::Invalid(format!(
+                    "spp must be between 1 and {}, got {target}",
+                    limits.max_spp
+                )));
+            }
+            let target = target as u32;
+            let s = &record.settings;
+            let tasks = tasks_of(s.width, s.height, record.tile_size, target, record.pass_spp)
+                + record.spp_history.len() as u64 * record.grid().len() as u64;
+            if tasks > limits.max_tasks {
+                return Err(FarmError::Invalid(format!(
+                    "the job would have {tasks} tasks, more than the limit of {}",
+                    limits.max_tasks
+                )));
+            }
+            record.spp_history.push(target);
+            record.lifecycle = Lifecycle::Active;
+            record.finished_at_ms = None;
+            let mut txn = inner.store.write()?;
+            txn.put_job(&record)?;
+            txn.commit()?;
+            let mut st = lock(&inner.state);
+            let j = st
+                .jobs
+                .get_mut(&job)
+                .expect("job still present: only we delete");
+            j.passes = passes(record.pass_spp, &record.spp_history);
+            j.record = record;
+            j.rebuild();
+            let view = j.view(Instant::now());
+            drop(st);
+            inner.work_available.notify_waiters();
+            let _ = inner.events.send(job);
+            Ok(view)
+        })
+        .await
+    }
+
+    pub async fn cancel(&self, job: JobId) -> Result<JobView, FarmError> {
+        self.control(move |inner| {
+            {
+                let st = lock(&inner.state);
+                let j = st
+                    .jobs
+                    .get(&job)
+                    .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
+                if j.record.lifecycle != Lifecycle::Active {
+                    return Err(FarmError::Conflict(
+                        format!("job {job} is already {:?}", j.state_view()).to_lowercase(),
+                    ));
+                }
+            }
+            inner.finish_job(job, Lifecycle::Cancelled, None)?;
+            let st = lock(&inner.state);
+            Ok(st.jobs[&job].view(Instant::now()))
+        })
+        .await
+    }
+
+    pub async fn delete(&self, job: JobId) -> Result<(), FarmError> {
+        self.control(move |inner| {
+            if !lock(&inner.state).jobs.contains_key(&job) {
+                return Err(FarmError::UnknownJob(job.to_string()));
+            }
+            let mut txn = inner.store.write()?;
+            txn.delete_job(job)?;
+            txn.commit()?;
+            let mut st = lock(&inner.state);
+            st.revoke_job(job, "job deleted");
+            st.jobs.remove(&job);
+            st.leases
+                .retain(|_, l| l.job != job || l.status == LeaseStatus::Active);
+            drop(st);
+            let _ = inner.events.send(job);
+            Ok(())
+        })
+        .await
+    }
+
+    pub fn job(&self, job: JobId) -> Result<JobView, FarmError> {
+        let st = lock(&self.inner.state);
+        st.jobs
+            .get(&job)
+            .map(|j| j.view(Instant::now()))
+            .ok_or_else(|| FarmError::UnknownJob(job.to_string()))
+    }
+
+    pub fn jobs(&self) -> Vec<JobView> {
+        let now = Instant::now();
+        let st = lock(&self.inner.state);
+        st.jobs.values().map(|j| j.view(now)).collect()
+    }
+
+    /// The job's current image and the record describing it.
+    pub fn image(&self, job: JobId) -> Result<(TileSums, JobRecord), FarmError> {
+        let st = lock(&self.inner.state);
+        let j = st
+            .jobs
+            .get(&job)
+            .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
+        Ok((j.image.clone(), j.record.clone()))
+    }
+
+    pub fn workers(&self) -> Vec<WorkerView> {
+        let now = Instant::now();
+        let lost_after = self.inner.config.lease_timeout * 3;
+        let st = lock(&self.inner.state);
+        let mut out: Vec<WorkerView> = st
+            .workers
+            .iter()
+            .map(|(id, w)| {
+                let current_tasks = w
+                    .leases
+                    .iter()
+                    .filter_map(|l| st.leases.get(l))
+                    .filter_map(|l| {
+                        let j = st.jobs.get(&l.job)?;
+                        let range = j.passes.get(l.pass as usize)?;
+                        Some(TaskView {
+                            job: l.job.to_string(),
+                            tile: l.tile,
+                            first_sample: range.first(),
+                            samples: range.count(),
+                        })
+                    })
+                    .collect::<Vec<_>>();
+                let idle_for = now.duration_since(w.last_seen);
+                let state = if w.quarantined {
+                    "quarantined"
+                } else if idle_for > lost_after {
+                    "lost"
+                } else if current_tasks.is_empty() {
+                    "idle"
+                } else {
+                    "busy"
+                };
+                WorkerView {
+                    id: id.clone(),
+                    name: w.name.clone(),
+                    threads: w.threads,
+                    state: state.to_string(),
+                    current_tasks,
+                    tasks_done: w.tasks_done,
+                    samples_total: w.samples,
+                    samples_per_second: w.rate.per_second(now),
+                    strikes: w.strikes,
+                    registered_at_ms: w.registered_at_ms,
+                    last_seen_ms_ago: idle_for.as_millis() as u64,
+                }
+            })
+            .collect();
+        out.sort_by(|a, b| {
+            a.registered_at_ms
+                .cmp(&b.registered_at_ms)
+                .then(a.id.cmp(&b.id))
+        });
+        out
+    }
+}
+
+/// What the committer decided for one result of a batch.
+enum Outcome {
+    Refused(FarmError),
+    Duplicate,
+    Merged,
+    Stored,
+}
+
+/// A tile touched by a batch: its state as the batch leaves it.
+struct TileWork {
+    rect: TileRect,
+    merged: u32,
+    pending: BTreeSet<u32>,
+    /// The tile's accumulated sums after the batch's merges.
+    acc: TileSums,
+    /// Whether `merged`/`acc` changed (the tile row must be written).
+    dirty: bool,
+    /// Pass sums merged by the batch, in order, to add to the image.
+    pieces: Vec<TileSums>,
+    /// Passes done by the batch (merged or stored), to clear from the queue.
+    done: Vec<u32>,
+    was_complete: bool,
+}
+
+impl Inner {
+    fn run_committer(self: Arc<Self>, mut rx: mpsc::Receiver<Command>) {
+        while let Some(first) = rx.blocking_recv() {
+            let mut merges = Vec::new();
+            let mut controls = Vec::new();
+            let mut stop = false;
+            let mut take = |c: Command, merges: &mut Vec<MergeRequest>| match c {
+                Command::Merge(m) => merges.push(*m),
+                Command::Control(f) => controls.push(f),
+                Command::Stop => stop = true,
+            };
+            take(first, &mut merges);
+            while merges.len() < MAX_BATCH {
+                match rx.try_recv() {
+                    Ok(c) => take(c, &mut merges),
+                    Err(_) => break,
+                }
+            }
+            if !merges.is_empty() {
+                self.merge_batch(merges);
+            }
+            for f in controls {
+                f(&self);
+            }
+            if stop {
+                break;
+            }
+        }
+        tracing::debug!("committer stopped");
+    }
+
+    /// Merges (or stores for later) a batch of validated results in one
+    /// transaction, then publishes the new state and answers each result.
+    fn merge_batch(&self, batch: Vec<MergeRequest>) {
+        let started = Instant::now();
+        let mut outcomes: Vec<Outcome> = Vec::with_capacity(batch.len());
+        let mut works: HashMap<(JobId, u32), TileWork> = HashMap::new();
+        {
+            let st = lock(&self.state);
+            for m in &batch {
+                let Some(j) = st.jobs.get(&m.job) else {
+                    outcomes.push(Outcome::Refused(FarmError::UnknownJob(m.job.to_string())));
+                    continue;
+                };
+                if matches!(j.record.lifecycle, Lifecycle::Cancelled | Lifecycle::Failed) {
+                    outcomes.push(Outcome::Refused(FarmError::StaleLease(
+                        format!("job {} is {:?}: result dropped", m.job, j.record.lifecycle)
+                            .to_lowercase(),
+                    )));
+                    continue;
+                }
+                outcomes.push(Outcome::Duplicate);
+                works.entry((m.job, m.tile)).or_insert_with(|| {
+                    let rect = j.grid.tile(m.tile as usize).expect("tile in grid");
+                    let t = &j.tiles[m.tile as usize];
+                    TileWork {
+                        rect,
+                        merged: t.merged,
+                        pending: t.pending.clone(),
+                        acc: j.image.crop(rect).expect("tile inside image"),
+                        dirty: false,
+                        pieces: Vec::new(),
+                        done: Vec::new(),
+                        was_complete: t.merged as usize >= j.passes.len(),
+                    }
+                });
+            }
+        }
+        let committed = (|| -> Result<Vec<JobRecord>, StoreError> {
+            let mut txn = self.store.write()?;
+            for (m, outcome) in batch.iter().zip(outcomes.iter_mut()) {
+                if matches!(outcome, Outcome::Refused(_)) {
+                    continue;
+                }
+                let w = works.get_mut(&(m.job, m.tile)).expect("work prepared");
+                if m.pass < w.merged || w.pending.contains(&m.pass) {
+                    *outcome = Outcome::Duplicate;
+                } else if m.pass == w.merged {
+                    let mut acc = w.acc.clone();
+                    if let Err(e) = acc.add(&m.sums) {
+                        *outcome = Outcome::Refused(FarmError::MalformedResult(e.to_string()));
+                        continue;
+                    }
+                    w.acc = acc;
+                    w.pieces.push(m.sums.clone());
+                    w.done.push(m.pass);
+                    w.merged += 1;
+                    w.dirty = true;
+                    while w.pending.remove(&w.merged) {
+                        let bytes =
+                            txn.take_pending(m.job, m.tile, w.merged)?.ok_or_else(|| {
+                                StoreError::Corrupt(format!(
+                                    "job {} tile {} pass {} pending but not stored",
+                                    m.job, m.tile, w.merged
+                                ))
+                            })?;
+                        let sums = TileSums::decode(w.rect, &bytes)
+                            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                        w.acc
+                            .add(&sums)
+                            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
+                        w.pieces.push(sums);
+                        w.merged += 1;
+                    }
+                    *outcome = Outcome::Merged;
+                } else {
+                    txn.put_pending(m.job, m.tile, m.pass, &m.bytes)?;
+                    w.pending.insert(m.pass);
+                    w.done.push(m.pass);
+                    *outcome = Outcome::Stored;
+                }
+            }
+            for ((job, tile), w) in &works {
+                if w.dirty {
+                    txn.put_tile(*job, *tile, w.merged, &w.acc.encode())?;
+                }
+            }
+            // Jobs this batch completes are marked done in the same transaction.
+            let mut finished = Vec::new();
+            {
+                let st = lock(&self.state);
+                let mut newly: HashMap<JobId, i64> = HashMap::new();
+                for ((job, _), w) in &works {
+                    let Some(j) = st.jobs.get(job) else { continue };
+                    let now_complete = w.merged as usize >= j.passes.len();
+                    *newly.entry(*job).or_default() += now_complete as i64 - w.was_complete as i64;
+                }
+                for (job, delta) in newly {
+                    let j = &st.jobs[&job];
+                    if j.record.lifecycle == Lifecycle::Active
+                        && j.tiles_complete as i64 + delta == j.grid.len() as i64
+                    {
+                        let mut record = j.record.clone();
+                        record.lifecycle = Lifecycle::Done;
+                        record.finished_at_ms = Some(now_ms());
+                        finished.push(record);
+                    }
+                }
+            }
+            for record in &finished {
+                txn.put_job(record)?;
+            }
+            txn.commit()?;
+            Ok(finished)
+        })();
+        let finished = match committed {
+            Ok(f) => f,
+            Err(e) => {
+                tracing::error!(error = %e, "commit failed; results refused");
+                for m in batch {
+                    let _ = m
+                        .reply
+                        .send(Err(FarmError::Store(StoreError::Corrupt(format!(
+                            "commit failed: {e}"
+                        )))));
+                }
+                return;
+            }
+        };
+        // Durable: publish.
+        let now = Instant::now();
+        let mut changed: BTreeSet<JobId> = BTreeSet::new();
+        let mut merged_count = 0u64;
+        let mut samples_count = 0u64;
+        {
+            let mut guard = lock(&self.state);
+            let st = &mut *guard;
+            for ((job, tile), w) in works {
+                let Some(j) = st.jobs.get_mut(&job) else {
+                    continue;
+                };
+                changed.insert(job);
+                for piece in &w.pieces {
+                    j.image.add(piece).expect("same add as committed");
+                    let samples = piece.pixels().iter().map(|p| p.count as u64).sum::<u64>();
+                    j.rate.add(now, samples);
+                    samples_count += samples;
+                }
+                let passes = j.passes.len();
+                let t = &mut j.tiles[tile as usize];
+                t.merged = w.merged;
+                t.pending = w.pending;
+                let now_complete = t.merged as usize >= passes;
+                if now_complete && !w.was_complete {
+                    j.tiles_complete += 1;
+                }
+                j.tasks_done += w.done.len() as u64;
+                j.started = true;
+                for pass in w.done {
+                    j.queue.remove(&(pass, tile));
+                    j.in_flight.remove(&(pass, tile));
+                }
+            }
+            for record in finished {
+                let id = record.id;
+                tracing::info!(job = %id, "job done");
+                if let Some(j) = st.jobs.get_mut(&id) {
+                    j.record = record;
+                }
+                metrics::counter!("farm_jobs_done_total").increment(1);
+            }
+            for (m, outcome) in batch.iter().zip(&outcomes) {
+                if matches!(outcome, Outcome::Merged | Outcome::Stored) {
+                    merged_count += 1;
+                    if let Some(w) = st.workers.get_mut(&m.worker) {
+                        let samples = m.sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
+                        w.tasks_done += 1;
+                        w.samples += samples;
+                        w.rate.add(now, samples);
+                    }
+                }
+                // The submitter's lease is over whatever the outcome.
+                st.end_lease(&m.lease_id, LeaseStatus::Completed);
+            }
+            metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
+        }
+        metrics::counter!("farm_results_merged_total").increment(merged_count);
+        metrics::counter!("farm_samples_merged_total").increment(samples_count);
+        metrics::histogram!("farm_commit_batch_size").record(batch.len() as f64);
+        metrics::histogram!("farm_commit_seconds").record(started.elapsed().as_secs_f64());
+        for job in changed {
+            let _ = self.events.send(job);
+        }
+        for (m, outcome) in batch.into_iter().zip(outcomes) {
+            let _ = m.reply.send(match outcome {
+                Outcome::Refused(e) => Err(e),
+                Outcome::Duplicate => Ok(false),
+                Outcome::Merged | Outcome::Stored => Ok(true),
+            });
+        }
+    }
+
+    /// Moves an active job to a terminal state, durably, and revokes its leases.
+    fn finish_job(
+        &self,
+        job: JobId,
+        to: Lifecycle,
+        failure: Option<String>,
+    ) -> Result<(), FarmError> {
+        let mut record = {
+            let st = lock(&self.state);
+            let Some(j) = st.jobs.get(&job) else {
+                return Err(FarmError::UnknownJob(job.to_string()));
+            };
+            if j.record.lifecycle != Lifecycle::Active {
+                return Ok(());
+            }
+            j.record.clone()
+        };
+        record.lifecycle = to;
+        record.failure = failure;
+        record.finished_at_ms = Some(now_ms());
+        let mut txn = self.store.write()?;
+        txn.put_job(&record)?;
+        txn.commit()?;
+        let mut st = lock(&self.state);
+        let why = match to {
+            Lifecycle::Failed => "job failed",
+            _ => "job cancelled",
+        };
+        st.revoke_job(job, why);
+        if let Some(j) = st.jobs.get_mut(&job) {
+            j.record = record;
+        }
+        metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
+        drop(st);
+        let _ = self.events.send(job);
+        Ok(())
+    }
+}

@@ -1,0 +1,281 @@
+//! The durable store: one redb file in the data directory.
+//!
+//! Tables:
+//! - `scenes`: content hash → scene description bytes;
+//! - `jobs`: job id → [`JobRecord`] as JSON;
+//! - `tiles`: (job, tile) → merged pass count (u32 LE) + the tile's
+//!   accumulated `TileSums::encode()` — the tile's state and its sums in one
+//!   value, so a merge is one write;
+//! - `pending`: (job, tile, pass) → encoded sums of a pass that arrived before
+//!   its predecessors and waits for its in-order merge;
+//! - `meta`: counters (next job id).
+//!
+//! Queued/leased task states are not stored: a task is done iff its pass is
+//! merged or pending, so a restart re-queues every other task, leased ones
+//! included. Every commit is `Durability::Immediate` (fsync'd).
+
+use std::path::Path;
+
+use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
+use thiserror::Error;
+
+use crate::job::{JobId, JobRecord};
+
+const SCENES: TableDefinition<&str, &[u8]> = TableDefinition::new("scenes");
+const JOBS: TableDefinition<u64, &[u8]> = TableDefinition::new("jobs");
+const TILES: TableDefinition<(u64, u32), &[u8]> = TableDefinition::new("tiles");
+const PENDING: TableDefinition<(u64, u32, u32), &[u8]> = TableDefinition::new("pending");
+const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+
+const NEXT_JOB_ID: &str = "next_job_id";
+
+#[derive(Debug, Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Db(#[from] redb::Error),
+    #[error("cannot create data directory {path}: {source}")]
+    DataDir {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("corrupt store: {0}")]
+    Corrupt(String),
+}
+
+macro_rules! from_redb {
+    ($($t:ty),*) => {$(
+        impl From<$t> for StoreError {
+            fn from(e: $t) -> Self {
+                StoreError::Db(e.into())
+            }
+        }
+    )*};
+}
+from_redb!(
+    redb::DatabaseError,
+    redb::TransactionError,
+    redb::TableError,
+    redb::StorageError,
+    redb::CommitError
+);
+
+/// Everything a restarted coordinator resumes from.
+pub struct Snapshot {
+    /// Every job, in id order.
+    pub jobs: Vec<JobRecord>,
+    /// (job, tile, merged pass count, encoded accumulated sums).
+    pub tiles: Vec<(JobId, u32, u32, Vec<u8>)>,
+    /// (job, tile, pass) of every stored early pass.
+    pub pending: Vec<(JobId, u32, u32)>,
+}
+
+pub struct Store {
+    /// The one database file; redb serialises write transactions.
+    db: Database,
+}
+
+impl Store {
+    /// Opens (or creates) `farm.redb` in `dir`.
+    pub fn open(dir: &Path) -> Result<Store, StoreError> {
+        std::fs::create_dir_all(dir).map_err(|source| StoreError::DataDir {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        let db = Database::create(dir.join("farm.redb"))?;
+        let txn = db.begin_write()?;
+        {
+            txn.open_table(SCENES)?;
+            txn.open_table(JOBS)?;
+            txn.open_table(TILES)?;
+            txn.open_table(PENDING)?;
+            txn.open_table(META)?;
+        }
+        txn.commit()?;
+        Ok(Store { db })
+    }
+
+    pub fn load(&self) -> Result<Snapshot, StoreError> {
+        let txn = self.db.begin_read()?;
+        let mut jobs = Vec::new();
+        for row in txn.open_table(JOBS)?.iter()? {
+            let (_, v) = row?;
+            let record: JobRecord = serde_json::from_slice(v.value())
+                .map_err(|e| StoreError::Corrupt(format!("job record: {e}")))?;
+            jobs.push(record);
+        }
+        let mut tiles = Vec::new();
+        for row in txn.open_table(TILES)?.iter()? {
+            let (k, v) = row?;
+            let (job, tile) = k.value();
+            let (merged, sums) = split_tile_value(v.value())?;
+            tiles.push((JobId(job), tile, merged, sums.to_vec()));
+        }
+        let mut pending = Vec::new();
+        for row in txn.open_table(PENDING)?.iter()? {
+            let (k, _) = row?;
+            let (job, tile, pass) = k.value();
+            pending.push((JobId(job), tile, pass));
+        }
+        Ok(Snapshot {
+            jobs,
+            tiles,
+            pending,
+        })
+    }
+
+    pub fn scene(&self, hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        let txn = self.db.begin_read()?;
+        let table = txn.open_table(SCENES)?;
+        Ok(table.get(hash)?.map(|v| v.value().to_vec()))
+    }
+
+    pub fn has_scene(&self, hash: &str) -> Result<bool, StoreError> {
+        let txn = self.db.begin_read()?;
+        let table = txn.open_table(SCENES)?;
+        Ok(table.get(hash)?.is_some())
+    }
+
+    /// Starts the one write transaction of a batch.
+    pub fn write(&self) -> Result<StoreTxn, StoreError> {
+        Ok(StoreTxn {
+            txn: self.db.begin_write()?,
+        })
+    }
+}
+
+fn split_tile_value(v: &[u8]) -> Result<(u32, &[u8]), StoreError> {
+    if v.len() < 4 {
+        return Err(StoreError::Corrupt(
+            "tile value shorter than 4 bytes".into(),
+        ));
+    }
+    let merged = u32::from_le_bytes(v[..4].try_into().expect("4 bytes"));
+    Ok((merged, &v[4..]))
+}
+
+/// A write transaction with the store's typed operations. Dropped without
+/// [`commit`](Self::commit), nothing is written.
+pub struct StoreTxn {
+    /// The redb transaction everything of the batch goes into.
+    txn: redb::WriteTransaction,
+}
+
+impl StoreTxn {
+    pub fn put_scene(&mut self, hash: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let mut t = self.txn.open_table(SCENES)?;
+        if t.get(hash)?.is_none() {
+            t.insert(hash, bytes)?;
+        }
+        Ok(())
+    }
+
+    /// Allocates the next job id.
+    pub fn next_job_id(&mut self) -> Result<JobId, StoreError> {
+        let mut t = self.txn.open_table(META)?;
+        let next = t.get(NEXT_JOB_ID)?.map(|v| v.value()).unwrap_or(1);
+        t.insert(NEXT_JOB_ID, next + 1)?;
+        Ok(JobId(next))
+    }
+
+    pub fn job(&self, id: JobId) -> Result<Option<JobRecord>, StoreError> {
+        let t = self.txn.open_table(JOBS)?;
+        let Some(v) = t.get(id.0)? else {
+            return Ok(None);
+        };
+        serde_json::from_slice(v.value())
+            .map(Some)
+            .map_err(|e| StoreError::Corrupt(format!("job record: {e}")))
+    }
+
+    pub fn put_job(&mut self, job: &JobRecord) -> Result<(), StoreError> {
+        let json = serde_json::to_vec(job).expect("job records serialise");
+        self.txn
+            .open_table(JOBS)?
+            .insert(job.id.0, json.as_slice())?;
+        Ok(())
+    }
+
+    /// Removes the job and all its sums.
+    pub fn delete_job(&mut self, id: JobId) -> Result<(), StoreError> {
+        self.txn.open_table(JOBS)?.remove(id.0)?;
+        self.txn
+            .open_table(TILES)?
+            .retain_in((id.0, 0)..=(id.0, u32::MAX), |_, _| false)?;
+        self.txn
+            .open_table(PENDING)?
+            .retain_in((id.0, 0, 0)..=(id.0, u32::MAX, u32::MAX), |_, _| false)?;
+        Ok(())
+    }
+
+    /// The tile's state: `merged` passes merged in order, their sum `sums`.
+    pub fn put_tile(
+        &mut self,
+        job: JobId,
+        tile: u32,
+        merged: u32,
+        sums: &[u8],
+    ) -> Result<(), StoreError> {
+        let mut value = Vec::with_capacity(4 + sums.len());
+        value.extend_from_slice(&merged.to_le_bytes());
+        value.extend_from_slice(sums);
+        self.txn
+            .open_table(TILES)?
+            .insert((job.0, tile), value.as_slice())?;
+        Ok(())
+    }
+
+    pub fn put_pending(
+        &mut self,
+        job: JobId,
+        tile: u32,
+        pass: u32,
+        sums: &[u8],
+    ) -> Result<(), StoreError> {
+        self.txn
+            .open_table(PENDING)?
+            .insert((job.0, tile, pass), sums)?;
+        Ok(())
+    }
+
+    /// Removes and returns a stored early pass.
+    pub fn take_pending(
+        &mut self,
+        job: JobId,
+        tile: u32,
+        pass: u32,
+    ) -> Result<Option<Vec<u8>>, StoreError> {
+        let mut t = self.txn.open_table(PENDING)?;
+        let v = t.remove((job.0, tile, pass))?.map(|v| v.value().to_vec());
+        Ok(v)
+    }
+
+    /// Makes everything of this transaction durable (fsync) at once.
+    pub fn commit(self) -> Result<(), StoreError> {
+        self.txn.commit()?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn committed_tiles_survive_reopening() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let store = Store::open(dir.path()).unwrap();
+            let mut txn = store.write().unwrap();
+            txn.put_tile(JobId(7), 3, 2, &[1, 2, 3]).unwrap();
+            txn.put_pending(JobId(7), 3, 5, &[9]).unwrap();
+            txn.commit().unwrap();
+            let mut dropped = store.write().unwrap();
+            dropped.put_tile(JobId(7), 4, 1, &[4]).unwrap();
+            drop(dropped);
+        }
+        let store = Store::open(dir.path()).unwrap();
+        let snap = store.load().unwrap();
+        assert_eq!(snap.tiles, vec![(JobId(7), 3, 2, vec![1, 2, 3])]);
+        assert_eq!(snap.pending, vec![(JobId(7), 3, 5)]);
+    }
+}
