@@ -141,6 +141,8 @@ struct JobRun {
     tasks_done: u64,
     /// Whether a task was ever leased or merged (queued vs rendering).
     started: bool,
+    /// Leases granted, so equal-priority jobs take turns even on one worker.
+    served: u64,
     /// Pixel samples merged recently, for samples/s and ETA.
     rate: RateWindow,
 }
@@ -251,6 +253,7 @@ impl JobRun {
             tiles_complete: 0,
             tasks_done: 0,
             started: false,
+            served: 0,
             rate: RateWindow::default(),
             record,
         }
@@ -590,8 +593,8 @@ impl Scheduler {
         let mut guard = lock(&inner.state);
         let st = &mut *guard;
         Self::touch_worker(st, worker)?;
-        // Priority first, then the job with the fewest tasks in flight (fair
-        // share), then the oldest.
+        // Priority first; among equals, fair share: the job with the fewest
+        // tasks in flight, then the one served least, then the oldest.
         let Some(job_id) = st
             .jobs
             .values()
@@ -600,6 +603,7 @@ impl Scheduler {
                 (
                     j.record.priority,
                     std::cmp::Reverse(j.in_flight.len()),
+                    std::cmp::Reverse(j.served),
                     std::cmp::Reverse(j.record.id),
                 )
             })
@@ -614,6 +618,7 @@ impl Scheduler {
         let (pass, tile) = j.queue.pop_first().expect("picked job has queued tasks");
         j.in_flight.insert((pass, tile), lease_id.clone());
         j.started = true;
+        j.served += 1;
         let rect = j.grid.tile(tile as usize).expect("queued tile in grid");
         let range = j.passes[pass as usize];
         let task = v1::Task {

@@ -1,0 +1,154 @@
+//! The farm's determinism and scheduling contracts, end to end: an
+//! in-process coordinator and in-process workers talking real gRPC and HTTP
+//! over loopback sockets.
+
+use std::time::Duration;
+
+use anyhow::Result;
+use farm_tests::{InProcessCoordinator, InProcessWorker, Render, assert_same_image};
+use serde_json::json;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let w1 = InProcessWorker::start(&farm.grpc, 1, "w1");
+    let w2 = InProcessWorker::start(&farm.grpc, 1, "w2");
+    let api = farm.api();
+    let render = Render::small();
+    let job = api.submit(&render.job_body()).await?;
+    let id = job["id"].as_str().unwrap().to_string();
+    let local = render.local_exr().await?;
+    let done = api.wait_done(&id).await?;
+    assert_eq!(done["spp_reached"], render.spp);
+    assert_eq!(done["tasks_done"], done["tasks_total"]);
+    // Both workers took part.
+    let workers = api.workers().await?;
+    let busy = workers
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|w| w["tasks_done"].as_u64().unwrap_or(0) > 0)
+        .count();
+    assert_eq!(busy, 2, "both workers rendered tasks: {workers}");
+    assert_same_image(&api.exr(&id).await?, &local)?;
+    w1.stop().await?;
+    w2.stop().await?;
+    farm.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn extending_64_by_64_equals_128_bit_for_bit() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let worker = InProcessWorker::start(&farm.grpc, 2, "w");
+    let api = farm.api();
+    let mut base = Render::small();
+    base.width = 16;
+    base.height = 16;
+    base.tile_size = 8;
+    base.pass_spp = 16;
+
+    let mut r64 = base.clone();
+    r64.spp = 64;
+    let extended = api.submit(&r64.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    api.wait_done(&extended).await?;
+    let after = api.extend(&extended, &json!({ "add_spp": 64 })).await?;
+    assert_eq!(after["spp"], 128);
+    let done = api.wait_done(&extended).await?;
+    assert_eq!(done["spp_reached"], 128);
+
+    let mut r128 = base.clone();
+    r128.spp = 128;
+    let direct = api.submit(&r128.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    api.wait_done(&direct).await?;
+    assert_same_image(&api.exr(&extended).await?, &api.exr(&direct).await?)?;
+
+    // Off the pass grid too: 40 (passes of 16, the last one 8) extended to
+    // 64 by total equals 64 from the start, because sums are exact integers.
+    let mut r40 = base.clone();
+    r40.spp = 40;
+    let off_grid = api.submit(&r40.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    api.wait_done(&off_grid).await?;
+    api.extend(&off_grid, &json!({ "spp": 64 })).await?;
+    api.wait_done(&off_grid).await?;
+    let direct64 = api.submit(&r64.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    api.wait_done(&direct64).await?;
+    assert_same_image(&api.exr(&off_grid).await?, &api.exr(&direct64).await?)?;
+    assert_same_image(&api.exr(&direct64).await?, &r64.local_exr().await?)?;
+
+    worker.stop().await?;
+    farm.stop().await
+}
+
+fn state(j: &serde_json::Value) -> String {
+    j["state"].as_str().unwrap_or("").to_string()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn higher_priority_finishes_first_and_equal_priorities_share_workers() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let api = farm.api();
+    let mut r = Render::small();
+    r.spp = 16;
+    r.pass_spp = 8;
+    // Submitted before any worker exists, the low-priority job first.
+    let mut low = r.job_body();
+    low["priority"] = json!(0);
+    let mut high = r.job_body();
+    high["priority"] = json!(5);
+    let low = api.submit(&low).await?["id"].as_str().unwrap().to_string();
+    let high = api.submit(&high).await?["id"].as_str().unwrap().to_string();
+    let worker = InProcessWorker::start(&farm.grpc, 2, "w");
+    let high_done = api.wait_done(&high).await?;
+    let low_then = api.job(&low).await?;
+    assert!(
+        low_then["tasks_done"].as_u64().unwrap() < low_then["tasks_total"].as_u64().unwrap(),
+        "the low-priority job must still be running when the high one is done: {low_then}"
+    );
+    let low_done = api.wait_done(&low).await?;
+    assert!(high_done["finished_at_ms"].as_u64() <= low_done["finished_at_ms"].as_u64());
+
+    // Equal priorities: neither waits for the other. When the first is done
+    // the second has most of its tasks done too (strict FIFO would leave it
+    // at zero).
+    let a = api.submit(&r.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let b = api.submit(&r.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    let (first, other) = loop {
+        let (ja, jb) = (api.job(&a).await?, api.job(&b).await?);
+        if state(&ja) == "done" {
+            break (ja, jb);
+        }
+        if state(&jb) == "done" {
+            break (jb, ja);
+        }
+        assert!(std::time::Instant::now() < deadline, "jobs did not finish");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    };
+    let progress = other["progress"].as_f64().unwrap();
+    assert!(
+        progress >= 0.5,
+        "equal-priority jobs share the worker: when {} finished, {} was at {progress}",
+        first["id"],
+        other["id"]
+    );
+    worker.stop().await?;
+    farm.stop().await
+}
