@@ -1,0 +1,287 @@
+//! What the coordinator refuses: malformed worker results over gRPC and bad
+//! REST requests, each with a precise status, without harming anything else.
+
+use anyhow::Result;
+use farm_core::{ENCODED_PIXEL_BYTES, TileRect, TileSums};
+use farm_proto::FarmClient;
+use farm_proto::v1;
+use farm_tests::{InProcessCoordinator, InProcessWorker, Render};
+use serde_json::{Value, json};
+use tonic::Code;
+
+async fn lease(client: &mut FarmClient<tonic::transport::Channel>, worker: &str) -> Result<v1::Task> {
+    let r = client
+        .lease(v1::LeaseRequest {
+            worker_id: worker.to_string(),
+            wait_ms: 5000,
+        })
+        .await?
+        .into_inner();
+    r.task.ok_or_else(|| anyhow::anyhow!("no task"))
+}
+
+fn result_for(worker: &str, task: &v1::Task, sums: Vec<u8>) -> v1::ResultRequest {
+    v1::ResultRequest {
+        worker_id: worker.to_string(),
+        lease_id: task.lease_id.clone(),
+        tile: task.tile,
+        samples: task.samples,
+        sums,
+        rays: 0,
+        render_ms: 0,
+    }
+}
+
+fn assert_refused(r: Result<tonic::Response<v1::ResultResponse>, tonic::Status>, code: Code, needle: &str) {
+    match r {
+        Ok(_) => panic!("result accepted, expected {code:?} mentioning {needle:?}"),
+        Err(s) => {
+            assert_eq!(s.code(), code, "status {s:?}");
+            assert!(
+                s.message().contains(needle),
+                "message {:?} should mention {needle:?}",
+                s.message()
+            );
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Result<()> {
+    let farm = InProcessCoordinator::start(|c| c.scheduler.strike_limit = 7).await?;
+    let api = farm.api();
+    let mut render = Render::small();
+    render.width = 16;
+    render.height = 16;
+    render.tile_size = 8;
+    render.spp = 8;
+    let id = api.submit(&render.job_body()).await?["id"].as_str().unwrap().to_string();
+
+    // A hand-driven worker: the real protocol over a real socket.
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let me = client
+        .register(v1::RegisterRequest {
+            name: "rogue".into(),
+            threads: 1,
+            version: "test".into(),
+        })
+        .await?
+        .into_inner()
+        .worker_id;
+    let task = lease(&mut client, &me).await?;
+    let t = task.tile.unwrap();
+    let rect = TileRect::new(t.x, t.y, t.width, t.height).unwrap();
+    let right_size = rect.pixel_count() * ENCODED_PIXEL_BYTES;
+
+    // 1. Wrong-size buffer.
+    assert_refused(
+        client.submit_result(result_for(&me, &task, vec![0; right_size - 1])).await,
+        Code::InvalidArgument,
+        "bytes",
+    );
+    // 2. "NaN" values. Sums are fixed-point integers on the wire (see
+    // farm_core::accum), so a NaN or infinity cannot be encoded at all; the
+    // garbage a broken worker can send is negative sums (sign bit set),
+    // which decoding refuses...
+    let mut garbage = TileSums::new(rect).encode();
+    garbage[15] = 0x80;
+    assert_refused(
+        client.submit_result(result_for(&me, &task, garbage)).await,
+        Code::InvalidArgument,
+        "negative",
+    );
+    // ...or non-negative sums with the wrong sample counts.
+    assert_refused(
+        client.submit_result(result_for(&me, &task, TileSums::new(rect).encode())).await,
+        Code::InvalidArgument,
+        "samples",
+    );
+    // 3. A sample range it was not leased.
+    let mut wrong_range = result_for(&me, &task, vec![0; right_size]);
+    wrong_range.samples = Some(v1::SampleRange {
+        first: 1000,
+        count: task.samples.unwrap().count,
+    });
+    assert_refused(client.submit_result(wrong_range).await, Code::InvalidArgument, "was not leased");
+    // A tile it was not leased.
+    let mut wrong_tile = result_for(&me, &task, vec![0; right_size]);
+    wrong_tile.tile = Some(v1::Rect { x: t.x + 1, ..t });
+    assert_refused(client.submit_result(wrong_tile).await, Code::InvalidArgument, "does not match");
+    // 4. A stale lease: given up by this worker, then submitted anyway.
+    client
+        .report_failure(v1::FailureRequest {
+            worker_id: me.clone(),
+            lease_id: task.lease_id.clone(),
+            kind: v1::FailureKind::Abandoned as i32,
+            message: "test".into(),
+        })
+        .await?;
+    assert_refused(
+        client.submit_result(result_for(&me, &task, vec![0; right_size])).await,
+        Code::FailedPrecondition,
+        "released",
+    );
+    // A lease that was never issued (or by an earlier coordinator run).
+    let mut forged = result_for(&me, &task, vec![0; right_size]);
+    forged.lease_id = "deadbeef-1".into();
+    assert_refused(client.submit_result(forged).await, Code::NotFound, "unknown lease");
+
+    // Nothing was merged; six strikes were counted.
+    let job = api.job(&id).await?;
+    assert_eq!(job["tasks_done"], 0, "{job}");
+    let workers = api.workers().await?;
+    let rogue = workers.as_array().unwrap().iter().find(|w| w["id"] == me.as_str()).unwrap();
+    assert_eq!(rogue["strikes"], 6, "{rogue}");
+    assert!(api.metric("farm_results_refused_total").await? >= 7.0);
+
+    // The seventh strike quarantines it: no more work.
+    let task = lease(&mut client, &me).await?;
+    assert_refused(
+        client.submit_result(result_for(&me, &task, vec![1, 2, 3])).await,
+        Code::InvalidArgument,
+        "bytes",
+    );
+    let refused = client
+        .lease(v1::LeaseRequest {
+            worker_id: me.clone(),
+            wait_ms: 100,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), Code::PermissionDenied, "{refused:?}");
+    let workers = api.workers().await?;
+    let rogue = workers.as_array().unwrap().iter().find(|w| w["id"] == me.as_str()).unwrap();
+    assert_eq!(rogue["state"], "quarantined");
+
+    // An honest worker still completes the job, with the local render's bits.
+    let honest = InProcessWorker::start(&farm.grpc, 2, "honest");
+    api.wait_done(&id).await?;
+    farm_tests::assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
+    honest.stop().await?;
+    farm.stop().await
+}
+
+/// Sends a request and checks the status and that the body is a JSON error
+/// with a message.
+async fn expect_error(req: reqwest::RequestBuilder, status: u16) -> Result<String> {
+    let r = req.send().await?;
+    let got = r.status().as_u16();
+    let ct = r
+        .headers()
+        .get("content-type")
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let text = r.text().await?;
+    assert_eq!(got, status, "body: {text}");
+    assert!(ct.starts_with("application/json"), "content type {ct} for {text}");
+    let v: Value = serde_json::from_str(&text)?;
+    let msg = v["error"].as_str().unwrap_or("").to_string();
+    assert!(!msg.is_empty(), "error message in {text}");
+    Ok(msg)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
+    let farm = InProcessCoordinator::start(|c| {
+        c.max_scene_bytes = 64 * 1024;
+        c.scheduler.limits.max_spp = 4096;
+    })
+    .await?;
+    let api = farm.api();
+    let http = api.client().clone();
+    let job_url = api.url("/api/v1/jobs");
+    let good = Render::small().job_body();
+    let with = |k: &str, v: Value| {
+        let mut b = good.clone();
+        b[k] = v;
+        b
+    };
+
+    // Unknown job or scene: 404.
+    let m = expect_error(http.get(api.url("/api/v1/jobs/999")), 404).await?;
+    assert!(m.contains("999"), "{m}");
+    expect_error(http.get(api.url("/api/v1/jobs/not-a-number")), 404).await?;
+    expect_error(http.get(api.url("/api/v1/jobs/999/image.exr")), 404).await?;
+    expect_error(http.get(api.url("/api/v1/jobs/999/image.png")), 404).await?;
+    expect_error(http.get(api.url("/api/v1/jobs/999/events")), 404).await?;
+    expect_error(http.post(api.url("/api/v1/jobs/999/cancel")), 404).await?;
+    expect_error(http.delete(api.url("/api/v1/jobs/999")), 404).await?;
+    expect_error(
+        http.post(api.url("/api/v1/jobs/999/extend")).json(&json!({"add_spp": 8})),
+        404,
+    )
+    .await?;
+    expect_error(http.get(api.url(&format!("/api/v1/scenes/{}", "0".repeat(64)))), 404).await?;
+    let m = expect_error(http.post(&job_url).json(&with("scene", json!("no-such-scene"))), 404).await?;
+    assert!(m.contains("POST /api/v1/scenes"), "{m}");
+    expect_error(http.get(api.url("/api/v1/no-such-endpoint")), 404).await?;
+
+    // Zero or absurd sizes and spp, unknown integrator: 422.
+    for (field, value, needle) in [
+        ("width", json!(0), "width"),
+        ("height", json!(0), "height"),
+        ("width", json!(1_000_000), "width"),
+        ("width", json!(1u64 << 40), "width"),
+        ("spp", json!(0), "spp"),
+        ("spp", json!(1_000_000_000u64), "spp"),
+        ("max_depth", json!(0), "max_depth"),
+        ("tile_size", json!(1), "tile_size"),
+        ("pass_spp", json!(0), "pass_spp"),
+        ("integrator", json!("photon-mapping"), "unknown integrator"),
+    ] {
+        let m = expect_error(http.post(&job_url).json(&with(field, value)), 422).await?;
+        assert!(m.contains(needle), "{field}: {m}");
+    }
+    let m = expect_error(http.post(&job_url).json(&with("width", json!(-3))), 422).await?;
+    assert!(m.contains("width"), "{m}");
+    // Malformed JSON: 400.
+    let m = expect_error(
+        http.post(&job_url)
+            .header("content-type", "application/json")
+            .body("{\"scene\": \"cornell-box\", "),
+        400,
+    )
+    .await?;
+    assert!(m.contains("JSON"), "{m}");
+    // Oversized body: 413.
+    let huge = json!({ "scene": "x".repeat(2 << 20), "width": 8, "height": 8, "spp": 1 });
+    expect_error(http.post(&job_url).json(&huge), 413).await?;
+    expect_error(http.post(api.url("/api/v1/scenes")).body(vec![b' '; 128 * 1024]), 413).await?;
+    // A scene that does not parse: 422 naming the problem.
+    expect_error(http.post(api.url("/api/v1/scenes")).body("{\"not\": \"a scene\"}"), 422).await?;
+
+    // Extend and cancel on a real job: bad amounts 422, wrong state 409.
+    let id = api.submit(&good).await?["id"].as_str().unwrap().to_string();
+    let extend = api.url(&format!("/api/v1/jobs/{id}/extend"));
+    expect_error(http.post(&extend).json(&json!({})), 422).await?;
+    expect_error(http.post(&extend).json(&json!({"spp": 64, "add_spp": 8})), 422).await?;
+    expect_error(http.post(&extend).json(&json!({"spp": 16})), 422).await?;
+    expect_error(http.post(&extend).json(&json!({"add_spp": 100_000})), 422).await?;
+    expect_error(http.post(&extend).body("nope").header("content-type", "application/json"), 400).await?;
+    let cancel = api.url(&format!("/api/v1/jobs/{id}/cancel"));
+    assert_eq!(http.post(&cancel).send().await?.status().as_u16(), 200);
+    expect_error(http.post(&cancel), 409).await?;
+    expect_error(http.post(&extend).json(&json!({"add_spp": 8})), 409).await?;
+
+    // Still serving, and a good job is still accepted and works end to end.
+    assert_eq!(http.get(api.url("/healthz")).send().await?.status().as_u16(), 200);
+    let openapi: Value = http.get(api.url("/api/v1/openapi.json")).send().await?.json().await?;
+    assert!(openapi["paths"]["/api/v1/jobs"].is_object());
+    let mut small = Render::small();
+    small.width = 8;
+    small.height = 8;
+    small.spp = 4;
+    small.pass_spp = 4;
+    small.tile_size = 8;
+    let ok = api.submit(&small.job_body()).await?["id"].as_str().unwrap().to_string();
+    let worker = InProcessWorker::start(&farm.grpc, 1, "w");
+    api.wait_done(&ok).await?;
+    let png = http.get(api.url(&format!("/api/v1/jobs/{ok}/image.png"))).send().await?;
+    assert_eq!(png.status().as_u16(), 200);
+    assert_eq!(&png.bytes().await?[..4], b"\x89PNG");
+    assert_eq!(http.delete(api.url(&format!("/api/v1/jobs/{ok}"))).send().await?.status().as_u16(), 204);
+    expect_error(http.get(api.url(&format!("/api/v1/jobs/{ok}"))), 404).await?;
+    worker.stop().await?;
+    farm.stop().await
+}
