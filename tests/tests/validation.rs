@@ -9,7 +9,10 @@ use farm_tests::{InProcessCoordinator, InProcessWorker, Render};
 use serde_json::{Value, json};
 use tonic::Code;
 
-async fn lease(client: &mut FarmClient<tonic::transport::Channel>, worker: &str) -> Result<v1::Task> {
+async fn lease(
+    client: &mut FarmClient<tonic::transport::Channel>,
+    worker: &str,
+) -> Result<v1::Task> {
     let r = client
         .lease(v1::LeaseRequest {
             worker_id: worker.to_string(),
@@ -32,7 +35,11 @@ fn result_for(worker: &str, task: &v1::Task, sums: Vec<u8>) -> v1::ResultRequest
     }
 }
 
-fn assert_refused(r: Result<tonic::Response<v1::ResultResponse>, tonic::Status>, code: Code, needle: &str) {
+fn assert_refused(
+    r: Result<tonic::Response<v1::ResultResponse>, tonic::Status>,
+    code: Code,
+    needle: &str,
+) {
     match r {
         Ok(_) => panic!("result accepted, expected {code:?} mentioning {needle:?}"),
         Err(s) => {
@@ -55,7 +62,10 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
     render.height = 16;
     render.tile_size = 8;
     render.spp = 8;
-    let id = api.submit(&render.job_body()).await?["id"].as_str().unwrap().to_string();
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
 
     // A hand-driven worker: the real protocol over a real socket.
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
@@ -75,7 +85,9 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
 
     // 1. Wrong-size buffer.
     assert_refused(
-        client.submit_result(result_for(&me, &task, vec![0; right_size - 1])).await,
+        client
+            .submit_result(result_for(&me, &task, vec![0; right_size - 1]))
+            .await,
         Code::InvalidArgument,
         "bytes",
     );
@@ -92,7 +104,9 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
     );
     // ...or non-negative sums with the wrong sample counts.
     assert_refused(
-        client.submit_result(result_for(&me, &task, TileSums::new(rect).encode())).await,
+        client
+            .submit_result(result_for(&me, &task, TileSums::new(rect).encode()))
+            .await,
         Code::InvalidArgument,
         "samples",
     );
@@ -102,11 +116,19 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
         first: 1000,
         count: task.samples.unwrap().count,
     });
-    assert_refused(client.submit_result(wrong_range).await, Code::InvalidArgument, "was not leased");
+    assert_refused(
+        client.submit_result(wrong_range).await,
+        Code::InvalidArgument,
+        "was not leased",
+    );
     // A tile it was not leased.
     let mut wrong_tile = result_for(&me, &task, vec![0; right_size]);
     wrong_tile.tile = Some(v1::Rect { x: t.x + 1, ..t });
-    assert_refused(client.submit_result(wrong_tile).await, Code::InvalidArgument, "does not match");
+    assert_refused(
+        client.submit_result(wrong_tile).await,
+        Code::InvalidArgument,
+        "does not match",
+    );
     // 4. A stale lease: given up by this worker, then submitted anyway.
     client
         .report_failure(v1::FailureRequest {
@@ -117,27 +139,40 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
         })
         .await?;
     assert_refused(
-        client.submit_result(result_for(&me, &task, vec![0; right_size])).await,
+        client
+            .submit_result(result_for(&me, &task, vec![0; right_size]))
+            .await,
         Code::FailedPrecondition,
         "released",
     );
     // A lease that was never issued (or by an earlier coordinator run).
     let mut forged = result_for(&me, &task, vec![0; right_size]);
     forged.lease_id = "deadbeef-1".into();
-    assert_refused(client.submit_result(forged).await, Code::NotFound, "unknown lease");
+    assert_refused(
+        client.submit_result(forged).await,
+        Code::NotFound,
+        "unknown lease",
+    );
 
     // Nothing was merged; six strikes were counted.
     let job = api.job(&id).await?;
     assert_eq!(job["tasks_done"], 0, "{job}");
     let workers = api.workers().await?;
-    let rogue = workers.as_array().unwrap().iter().find(|w| w["id"] == me.as_str()).unwrap();
+    let rogue = workers
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|w| w["id"] == me.as_str())
+        .unwrap();
     assert_eq!(rogue["strikes"], 6, "{rogue}");
     assert!(api.metric("farm_results_refused_total").await? >= 7.0);
 
     // The seventh strike quarantines it: no more work.
     let task = lease(&mut client, &me).await?;
     assert_refused(
-        client.submit_result(result_for(&me, &task, vec![1, 2, 3])).await,
+        client
+            .submit_result(result_for(&me, &task, vec![1, 2, 3]))
+            .await,
         Code::InvalidArgument,
         "bytes",
     );
@@ -150,7 +185,12 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
         .unwrap_err();
     assert_eq!(refused.code(), Code::PermissionDenied, "{refused:?}");
     let workers = api.workers().await?;
-    let rogue = workers.as_array().unwrap().iter().find(|w| w["id"] == me.as_str()).unwrap();
+    let rogue = workers
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|w| w["id"] == me.as_str())
+        .unwrap();
     assert_eq!(rogue["state"], "quarantined");
 
     // An honest worker still completes the job, with the local render's bits.
@@ -174,7 +214,10 @@ async fn expect_error(req: reqwest::RequestBuilder, status: u16) -> Result<Strin
         .to_string();
     let text = r.text().await?;
     assert_eq!(got, status, "body: {text}");
-    assert!(ct.starts_with("application/json"), "content type {ct} for {text}");
+    assert!(
+        ct.starts_with("application/json"),
+        "content type {ct} for {text}"
+    );
     let v: Value = serde_json::from_str(&text)?;
     let msg = v["error"].as_str().unwrap_or("").to_string();
     assert!(!msg.is_empty(), "error message in {text}");
@@ -208,12 +251,22 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     expect_error(http.post(api.url("/api/v1/jobs/999/cancel")), 404).await?;
     expect_error(http.delete(api.url("/api/v1/jobs/999")), 404).await?;
     expect_error(
-        http.post(api.url("/api/v1/jobs/999/extend")).json(&json!({"add_spp": 8})),
+        http.post(api.url("/api/v1/jobs/999/extend"))
+            .json(&json!({"add_spp": 8})),
         404,
     )
     .await?;
-    expect_error(http.get(api.url(&format!("/api/v1/scenes/{}", "0".repeat(64)))), 404).await?;
-    let m = expect_error(http.post(&job_url).json(&with("scene", json!("no-such-scene"))), 404).await?;
+    expect_error(
+        http.get(api.url(&format!("/api/v1/scenes/{}", "0".repeat(64)))),
+        404,
+    )
+    .await?;
+    let m = expect_error(
+        http.post(&job_url)
+            .json(&with("scene", json!("no-such-scene"))),
+        404,
+    )
+    .await?;
     assert!(m.contains("POST /api/v1/scenes"), "{m}");
     expect_error(http.get(api.url("/api/v1/no-such-endpoint")), 404).await?;
 
@@ -247,26 +300,58 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     // Oversized body: 413.
     let huge = json!({ "scene": "x".repeat(2 << 20), "width": 8, "height": 8, "spp": 1 });
     expect_error(http.post(&job_url).json(&huge), 413).await?;
-    expect_error(http.post(api.url("/api/v1/scenes")).body(vec![b' '; 128 * 1024]), 413).await?;
+    expect_error(
+        http.post(api.url("/api/v1/scenes"))
+            .body(vec![b' '; 128 * 1024]),
+        413,
+    )
+    .await?;
     // A scene that does not parse: 422 naming the problem.
-    expect_error(http.post(api.url("/api/v1/scenes")).body("{\"not\": \"a scene\"}"), 422).await?;
+    expect_error(
+        http.post(api.url("/api/v1/scenes"))
+            .body("{\"not\": \"a scene\"}"),
+        422,
+    )
+    .await?;
 
     // Extend and cancel on a real job: bad amounts 422, wrong state 409.
     let id = api.submit(&good).await?["id"].as_str().unwrap().to_string();
     let extend = api.url(&format!("/api/v1/jobs/{id}/extend"));
     expect_error(http.post(&extend).json(&json!({})), 422).await?;
-    expect_error(http.post(&extend).json(&json!({"spp": 64, "add_spp": 8})), 422).await?;
+    expect_error(
+        http.post(&extend).json(&json!({"spp": 64, "add_spp": 8})),
+        422,
+    )
+    .await?;
     expect_error(http.post(&extend).json(&json!({"spp": 16})), 422).await?;
     expect_error(http.post(&extend).json(&json!({"add_spp": 100_000})), 422).await?;
-    expect_error(http.post(&extend).body("nope").header("content-type", "application/json"), 400).await?;
+    expect_error(
+        http.post(&extend)
+            .body("nope")
+            .header("content-type", "application/json"),
+        400,
+    )
+    .await?;
     let cancel = api.url(&format!("/api/v1/jobs/{id}/cancel"));
     assert_eq!(http.post(&cancel).send().await?.status().as_u16(), 200);
     expect_error(http.post(&cancel), 409).await?;
     expect_error(http.post(&extend).json(&json!({"add_spp": 8})), 409).await?;
 
     // Still serving, and a good job is still accepted and works end to end.
-    assert_eq!(http.get(api.url("/healthz")).send().await?.status().as_u16(), 200);
-    let openapi: Value = http.get(api.url("/api/v1/openapi.json")).send().await?.json().await?;
+    assert_eq!(
+        http.get(api.url("/healthz"))
+            .send()
+            .await?
+            .status()
+            .as_u16(),
+        200
+    );
+    let openapi: Value = http
+        .get(api.url("/api/v1/openapi.json"))
+        .send()
+        .await?
+        .json()
+        .await?;
     assert!(openapi["paths"]["/api/v1/jobs"].is_object());
     let mut small = Render::small();
     small.width = 8;
@@ -274,13 +359,26 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     small.spp = 4;
     small.pass_spp = 4;
     small.tile_size = 8;
-    let ok = api.submit(&small.job_body()).await?["id"].as_str().unwrap().to_string();
+    let ok = api.submit(&small.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let worker = InProcessWorker::start(&farm.grpc, 1, "w");
     api.wait_done(&ok).await?;
-    let png = http.get(api.url(&format!("/api/v1/jobs/{ok}/image.png"))).send().await?;
+    let png = http
+        .get(api.url(&format!("/api/v1/jobs/{ok}/image.png")))
+        .send()
+        .await?;
     assert_eq!(png.status().as_u16(), 200);
     assert_eq!(&png.bytes().await?[..4], b"\x89PNG");
-    assert_eq!(http.delete(api.url(&format!("/api/v1/jobs/{ok}"))).send().await?.status().as_u16(), 204);
+    assert_eq!(
+        http.delete(api.url(&format!("/api/v1/jobs/{ok}")))
+            .send()
+            .await?
+            .status()
+            .as_u16(),
+        204
+    );
     expect_error(http.get(api.url(&format!("/api/v1/jobs/{ok}"))), 404).await?;
     worker.stop().await?;
     farm.stop().await

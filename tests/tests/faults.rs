@@ -1,0 +1,132 @@
+//! Crashes: real worker and coordinator processes killed with SIGKILL in the
+//! middle of a job. The job still completes with the local render's bits.
+
+use std::time::Duration;
+
+use anyhow::Result;
+use farm_tests::{
+    Api, ChildProcess, InProcessCoordinator, InProcessWorker, Render, assert_same_image,
+};
+
+const COORDINATOR: &str = env!("CARGO_BIN_EXE_farm-test-coordinator");
+const WORKER: &str = env!("CARGO_BIN_EXE_farm-test-worker");
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_worker_holding_a_lease_only_delays_the_job() -> Result<()> {
+    let farm = InProcessCoordinator::start(|c| {
+        c.scheduler.lease_timeout = Duration::from_millis(1500);
+    })
+    .await?;
+    let api = farm.api();
+    // One tile, two long passes, so the killed worker is mid-render.
+    let mut render = Render::small();
+    render.width = 48;
+    render.height = 48;
+    render.tile_size = 48;
+    render.spp = 64;
+    render.pass_spp = 32;
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+
+    let doomed = ChildProcess::worker(WORKER, &farm.grpc, 1, "doomed")?;
+    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    loop {
+        let workers = api.workers().await?;
+        let holding =
+            workers.as_array().unwrap().iter().any(|w| {
+                w["name"] == "doomed" && !w["current_tasks"].as_array().unwrap().is_empty()
+            });
+        if holding {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "worker never leased: {workers}"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let expired_before = api.metric("farm_leases_expired_total").await?;
+    doomed.kill().await?;
+
+    let survivor = InProcessWorker::start(&farm.grpc, 2, "survivor");
+    let local = render.local_exr().await?;
+    let done = api.wait_done(&id).await?;
+    assert_eq!(done["spp_reached"], 64);
+    assert!(
+        api.metric("farm_leases_expired_total").await? > expired_before,
+        "the killed worker's lease expired and its task was requeued"
+    );
+    assert_same_image(&api.exr(&id).await?, &local)?;
+    survivor.stop().await?;
+    farm.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_coordinator_resumes_from_its_store_with_the_same_bits() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let data_dir = dir.path().to_str().unwrap().to_string();
+    let args = |grpc: &str| {
+        vec![
+            "--http".to_string(),
+            "127.0.0.1:0".to_string(),
+            "--grpc".to_string(),
+            grpc.to_string(),
+            "--data-dir".to_string(),
+            data_dir.clone(),
+            "--lease-timeout-ms".to_string(),
+            "2000".to_string(),
+        ]
+    };
+    let first_args = args("127.0.0.1:0");
+    let first = ChildProcess::coordinator(
+        COORDINATOR,
+        &first_args.iter().map(String::as_str).collect::<Vec<_>>(),
+    )
+    .await?;
+    let grpc = first.grpc.clone();
+    let api = Api::new(&first.http);
+    let mut render = Render::small();
+    render.spp = 64;
+    render.pass_spp = 8;
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let total = 4 * 8;
+
+    // A worker that lives through the crash: it retries with backoff and
+    // registers again with the restarted coordinator.
+    let worker = InProcessWorker::start(&grpc, 1, "steady");
+    let before = api
+        .wait_for(&id, |j| j["tasks_done"].as_u64().unwrap_or(0) >= 6)
+        .await?;
+    let acknowledged = before["tasks_done"].as_u64().unwrap();
+    assert!(acknowledged < total, "killed mid-job: {before}");
+    first.kill().await?;
+
+    // Same data directory and gRPC address; a new HTTP port.
+    let again_args = args(grpc.trim_start_matches("http://"));
+    let second = ChildProcess::coordinator(
+        COORDINATOR,
+        &again_args.iter().map(String::as_str).collect::<Vec<_>>(),
+    )
+    .await?;
+    let api = Api::new(&second.http);
+    let resumed = api.job(&id).await?;
+    assert!(
+        resumed["tasks_done"].as_u64().unwrap() >= acknowledged,
+        "no acknowledged pass is lost: {acknowledged} before, {resumed} after"
+    );
+    let local = render.local_exr().await?;
+    let done = api.wait_done(&id).await?;
+    assert_eq!(done["tasks_done"], total);
+    assert_eq!(done["spp_reached"], 64);
+    // Bits equal to the local render, sample counts included: a pass merged
+    // twice or lost would change both.
+    assert_same_image(&api.exr(&id).await?, &local)?;
+    worker.stop().await?;
+    second.kill().await?;
+    Ok(())
+}
