@@ -152,7 +152,7 @@ pub async fn run(
         let threads = if config.local_worker_threads > 0 {
             config.local_worker_threads
         } else {
-            (cores / config.local_workers).max(1)
+            cores.checked_div(config.local_workers).unwrap_or(1).max(1)
         };
         for i in 0..config.local_workers {
             let mut wc = farm_worker::WorkerConfig::new(format!("http://{grpc_addr}"));

@@ -34,15 +34,15 @@ impl SceneCache {
 
     pub fn insert(&mut self, hash: String, scene: Arc<Scene>) {
         self.clock += 1;
-        if !self.entries.contains_key(&hash) && self.entries.len() >= self.capacity {
-            if let Some(oldest) = self
+        if !self.entries.contains_key(&hash)
+            && self.entries.len() >= self.capacity
+            && let Some(oldest) = self
                 .entries
                 .iter()
                 .min_by_key(|(_, (_, used))| *used)
                 .map(|(h, _)| h.clone())
-            {
-                self.entries.remove(&oldest);
-            }
+        {
+            self.entries.remove(&oldest);
         }
         self.entries.insert(hash, (scene, self.clock));
     }
