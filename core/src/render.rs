@@ -4,6 +4,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
+use glam::Vec2;
 use rayon::prelude::*;
 
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
@@ -70,7 +71,8 @@ pub fn render_tile_cancellable(
                 let x = tile.x() + col as u32;
                 for index in samples.first()..samples.end() {
                     let sampler = Sampler::new(settings.seed, x, y, index);
-                    let (org, dir) = camera.ray(x, y, sampler.get2(0), sampler.get2(2));
+                    let c = sampler.group(0);
+                    let (org, dir) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
                     let l = radiance(scene, &params, org, dir, &sampler, &mut row_rays);
                     sums.add_sample(l.to_array());
                 }
@@ -147,7 +149,8 @@ pub fn render_pixel_sample(
     );
     let params = Params::new(settings);
     let sampler = Sampler::new(settings.seed, x, y, index);
-    let (org, dir) = camera.ray(x, y, sampler.get2(0), sampler.get2(2));
+    let c = sampler.group(0);
+    let (org, dir) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
     let mut rays = 0;
     radiance(scene, &params, org, dir, &sampler, &mut rays).to_array()
 }

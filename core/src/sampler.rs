@@ -46,16 +46,16 @@ const DIRECTIONS: [[u32; 32]; 4] = {
     v
 };
 
+/// All four dimensions of Sobol point `index`: one pass over its set bits.
 #[inline]
-fn sobol(mut index: u32, dim: usize) -> u32 {
-    let mut x = 0;
-    let mut bit = 0;
+fn sobol4(mut index: u32) -> [u32; 4] {
+    let mut x = [0u32; 4];
     while index != 0 {
-        if index & 1 != 0 {
-            x ^= DIRECTIONS[dim][bit];
+        let bit = index.trailing_zeros() as usize;
+        for (d, v) in x.iter_mut().enumerate() {
+            *v ^= DIRECTIONS[d][bit];
         }
-        index >>= 1;
-        bit += 1;
+        index &= index - 1;
     }
     x
 }
@@ -114,20 +114,22 @@ impl Sampler {
         }
     }
 
-    /// Dimension `dim` of this sample, in [0, 1).
+    /// Dimensions `4·group .. 4·group + 4` of this sample, in [0, 1).
     #[inline]
-    pub(crate) fn get(&self, dim: u32) -> f32 {
-        let group = dim >> 2;
+    pub(crate) fn group(&self, group: u32) -> [f32; 4] {
         let key = mix64(self.pixel_key ^ (group as u64).wrapping_mul(0xd1b54a32d192ed03));
         let shuffled = owen_scramble(self.index, key as u32);
-        let d = (dim & 3) as usize;
-        let dim_seed = mix64(key ^ (d as u64 + 1)) as u32;
-        to_unit(owen_scramble(sobol(shuffled, d), dim_seed))
+        let x = sobol4(shuffled);
+        std::array::from_fn(|d| {
+            let dim_seed = mix64(key ^ (d as u64 + 1)) as u32;
+            to_unit(owen_scramble(x[d], dim_seed))
+        })
     }
 
-    #[inline]
-    pub(crate) fn get2(&self, dim: u32) -> glam::Vec2 {
-        glam::Vec2::new(self.get(dim), self.get(dim + 1))
+    /// Dimension `dim` of this sample, in [0, 1) (prefer [`group`](Self::group) on hot paths).
+    #[cfg(test)]
+    pub(crate) fn get(&self, dim: u32) -> f32 {
+        self.group(dim >> 2)[(dim & 3) as usize]
     }
 }
 

@@ -7,11 +7,12 @@
 //! events have happened, with survival q = min(max(β)·η², 0.95) and β /= q:
 //! unbiased, since E[β·[survive]/q] = β.
 //!
-//! Sample dimensions: 0–1 pixel position, 2–3 lens, then eight per vertex
-//! v starting at 4 + 8v: light position (2), BSDF direction (2), light
-//! choice, BSDF lobe, roulette, spare.
+//! Sample dimensions come in groups of four (one Sobol point each): group 0
+//! is the pixel position (2) and lens (2); vertex v uses groups 1 + 2v
+//! (light position 2, BSDF direction 2) and 2 + 2v (light choice, BSDF
+//! lobe, roulette, spare).
 
-use glam::Vec3;
+use glam::{Vec2, Vec3};
 
 use super::{Params, Strategy};
 use crate::bsdf::Material;
@@ -21,8 +22,30 @@ use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
 use crate::shape::{NO_LIGHT, Primitive, Shape};
 
-pub(crate) const CAMERA_DIMS: u32 = 4;
-const DIMS_PER_VERTEX: u32 = 8;
+/// The random numbers one path vertex consumes.
+#[derive(Clone, Copy)]
+struct VertexSamples {
+    light: Vec2,
+    bsdf: Vec2,
+    light_choice: f32,
+    lobe: f32,
+    roulette: f32,
+}
+
+impl VertexSamples {
+    #[inline]
+    fn new(sampler: &Sampler, vertex: u32) -> VertexSamples {
+        let a = sampler.group(1 + 2 * vertex);
+        let b = sampler.group(2 + 2 * vertex);
+        VertexSamples {
+            light: Vec2::new(a[0], a[1]),
+            bsdf: Vec2::new(a[2], a[3]),
+            light_choice: b[0],
+            lobe: b[1],
+            roulette: b[2],
+        }
+    }
+}
 
 /// Offset that keeps a spawned ray from re-hitting its own surface,
 /// relative to the magnitude of the coordinates.
@@ -63,15 +86,14 @@ fn sample_direct(
     frame: &Frame,
     p: Vec3,
     wo: Vec3,
-    sampler: &Sampler,
-    base: u32,
+    u: &VertexSamples,
     rays: &mut u64,
 ) -> Vec3 {
-    let Some((index, pmf)) = choice.sample(sampler.get(base + 4)) else {
+    let Some((index, pmf)) = choice.sample(u.light_choice) else {
         return Vec3::ZERO;
     };
     let light = &scene.lights[index as usize];
-    let Some(ls) = light.sample(p, sampler.get2(base), params.rect) else {
+    let Some(ls) = light.sample(p, u.light, params.rect) else {
         return Vec3::ZERO;
     };
     if ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite() {
@@ -176,15 +198,12 @@ pub(crate) fn radiance(
         }
         let frame = Frame::new(n);
         let wo = frame.to_local(-dir);
-        let base = CAMERA_DIMS + vertex * DIMS_PER_VERTEX;
+        let u = VertexSamples::new(sampler, vertex);
         if !mat.is_delta() {
-            l += beta
-                * sample_direct(
-                    scene, params, choice, mat, &frame, p, wo, sampler, base, rays,
-                );
+            l += beta * sample_direct(scene, params, choice, mat, &frame, p, wo, &u, rays);
             last_segment = params.first_vertex_only;
         }
-        let Some(bs) = mat.sample(wo, sampler.get(base + 5), sampler.get2(base + 2)) else {
+        let Some(bs) = mat.sample(wo, u.lobe, u.bsdf) else {
             break;
         };
         beta *= bs.weight();
@@ -198,7 +217,7 @@ pub(crate) fn radiance(
         vertex += 1;
         if vertex >= params.rr_depth {
             let q = (beta.max_element() * eta_scale).min(0.95);
-            if sampler.get(base + 6) >= q {
+            if u.roulette >= q {
                 break;
             }
             beta /= q;

@@ -1,7 +1,11 @@
 //! OpenEXR output. Part 0, `beauty`, holds the mean radiance as f32 `R`,
 //! `G`, `B` (what every viewer shows); part 1, `noise`, holds `variance`
 //! (of the pixel's mean luminance, σ²/n) and `samples` (sample count).
-//! Render metadata travel as header attributes of part 0.
+//! Render metadata travel in part 0's header as one `renderSettings`
+//! attribute (a text vector of `key=value` entries). One attribute, not
+//! five: the exr crate keeps custom attributes in a `HashMap` and writes
+//! them in its random iteration order, and the same image must always be
+//! the same bytes.
 
 use std::collections::BTreeMap;
 use std::io::Cursor;
@@ -11,6 +15,9 @@ use std::result::Result;
 
 use super::OutputError;
 use crate::accum::TileSums;
+
+/// Name of the header attribute holding [`ExrMetadata`].
+pub const SETTINGS_ATTRIBUTE: &str = "renderSettings";
 
 /// Header attributes written with every image.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -33,7 +40,8 @@ pub struct ExrImage {
     pub variance: Option<Vec<f32>>,
     /// Per-pixel sample counts, when present.
     pub samples: Option<Vec<f32>>,
-    /// Text form of the beauty part's custom attributes.
+    /// The beauty part's custom attributes as text; the entries of
+    /// [`SETTINGS_ATTRIBUTE`] appear under their own keys (`spp`, `seed`, …).
     pub attributes: BTreeMap<String, String>,
 }
 
@@ -59,26 +67,17 @@ pub fn encode(sums: &TileSums, meta: &ExrMetadata) -> Result<Vec<u8>, OutputErro
         samples.push(p.count as f32);
     }
     let mut beauty_attrs = LayerAttributes::named("beauty");
-    let other = &mut beauty_attrs.other;
-    other.insert(
-        Text::from("spp"),
-        AttributeValue::I32(meta.spp.min(i32::MAX as u32) as i32),
-    );
-    other.insert(
-        Text::from("seed"),
-        AttributeValue::Text(Text::from(meta.seed.to_string().as_str())),
-    );
-    other.insert(
-        Text::from("integrator"),
-        AttributeValue::Text(Text::from(meta.integrator.as_str())),
-    );
-    other.insert(
-        Text::from("maxDepth"),
-        AttributeValue::I32(meta.max_depth.min(i32::MAX as u32) as i32),
-    );
-    other.insert(
-        Text::from("sceneHash"),
-        AttributeValue::Text(Text::from(meta.scene_hash.as_str())),
+    beauty_attrs.software_name = Some(Text::from("farm-core"));
+    let settings = [
+        format!("spp={}", meta.spp),
+        format!("seed={}", meta.seed),
+        format!("integrator={}", meta.integrator),
+        format!("maxDepth={}", meta.max_depth),
+        format!("sceneHash={}", meta.scene_hash),
+    ];
+    beauty_attrs.other.insert(
+        Text::from(SETTINGS_ATTRIBUTE),
+        AttributeValue::TextVector(settings.iter().map(|s| Text::from(s.as_str())).collect()),
     );
     let beauty = Layer::new(
         size,
@@ -158,20 +157,25 @@ pub fn decode(bytes: &[u8]) -> Result<ExrImage, OutputError> {
         .layer_data
         .iter()
         .find(|l| l.attributes.layer_name == Some(Text::from("noise")));
-    let attributes = first
-        .attributes
-        .other
-        .iter()
-        .map(|(k, v)| {
-            let v = match v {
-                AttributeValue::Text(t) => t.to_string(),
-                AttributeValue::I32(i) => i.to_string(),
-                AttributeValue::F32(f) => f.to_string(),
-                other => format!("{other:?}"),
-            };
-            (k.to_string(), v)
-        })
-        .collect();
+    let mut attributes = BTreeMap::new();
+    for (k, v) in &first.attributes.other {
+        match v {
+            AttributeValue::TextVector(entries) if k.eq(SETTINGS_ATTRIBUTE) => {
+                for e in entries {
+                    let e = e.to_string();
+                    if let Some((key, value)) = e.split_once('=') {
+                        attributes.insert(key.to_string(), value.to_string());
+                    }
+                }
+            }
+            AttributeValue::Text(t) => {
+                attributes.insert(k.to_string(), t.to_string());
+            }
+            other => {
+                attributes.insert(k.to_string(), format!("{other:?}"));
+            }
+        }
+    }
     Ok(ExrImage {
         width,
         height,
@@ -226,5 +230,10 @@ mod tests {
         assert_eq!(back.attributes["integrator"], "path");
         assert_eq!(back.attributes["spp"], "4");
         assert_eq!(back.attributes["sceneHash"], "abc");
+        assert_eq!(
+            encode(&sums, &meta).unwrap(),
+            encode(&sums, &meta).unwrap(),
+            "same image, same bytes"
+        );
     }
 }
