@@ -46,18 +46,42 @@ const DIRECTIONS: [[u32; 32]; 4] = {
     v
 };
 
-/// All four dimensions of Sobol point `index`: one pass over its set bits.
-#[inline]
-fn sobol4(mut index: u32) -> [u32; 4] {
-    let mut x = [0u32; 4];
-    while index != 0 {
-        let bit = index.trailing_zeros() as usize;
-        for (d, v) in x.iter_mut().enumerate() {
-            *v ^= DIRECTIONS[d][bit];
+/// [`DIRECTIONS`] bit-reversed, and indexed by the bit of a bit-reversed
+/// index: `REVERSED[d][31 − k] = reverse(DIRECTIONS[d][k])`. Owen scrambling
+/// works on reversed bits, so computing in the reversed domain saves two
+/// bit reversals per value.
+const REVERSED: [[u32; 32]; 4] = {
+    let mut r = [[0u32; 32]; 4];
+    let mut d = 0;
+    while d < 4 {
+        let mut k = 0;
+        while k < 32 {
+            r[d][31 - k] = DIRECTIONS[d][k].reverse_bits();
+            k += 1;
         }
-        index &= index - 1;
+        d += 1;
+    }
+    r
+};
+
+/// The four dimensions of Sobol point `reverse(rev_index)`, each bit-reversed:
+/// one pass over the set bits.
+#[inline]
+fn sobol4_reversed(mut rev_index: u32) -> [u32; 4] {
+    let mut x = [0u32; 4];
+    while rev_index != 0 {
+        let bit = rev_index.trailing_zeros() as usize;
+        for (d, v) in x.iter_mut().enumerate() {
+            *v ^= REVERSED[d][bit];
+        }
+        rev_index &= rev_index - 1;
     }
     x
+}
+
+#[cfg(test)]
+fn sobol(index: u32, dim: usize) -> u32 {
+    sobol4_reversed(index.reverse_bits())[dim].reverse_bits()
 }
 
 /// Laine–Karras-style hash permutation (constants from Vegdahl's improved
@@ -71,11 +95,6 @@ fn lk_permutation(mut x: u32, seed: u32) -> u32 {
     x ^= x.wrapping_mul(0x05526c56);
     x ^= x.wrapping_mul(0x53a22864);
     x
-}
-
-#[inline]
-fn owen_scramble(x: u32, seed: u32) -> u32 {
-    lk_permutation(x.reverse_bits(), seed).reverse_bits()
 }
 
 /// 64-bit finaliser of MurmurHash3: a strong avalanche for seed mixing.
@@ -118,11 +137,13 @@ impl Sampler {
     #[inline]
     pub(crate) fn group(&self, group: u32) -> [f32; 4] {
         let key = mix64(self.pixel_key ^ (group as u64).wrapping_mul(0xd1b54a32d192ed03));
-        let shuffled = owen_scramble(self.index, key as u32);
-        let x = sobol4(shuffled);
+        // Nested uniform scramble of the index (the shuffle), kept reversed…
+        let rev_shuffled = lk_permutation(self.index.reverse_bits(), key as u32);
+        // …so the Sobol values come out reversed, ready for their own scramble.
+        let x = sobol4_reversed(rev_shuffled);
         std::array::from_fn(|d| {
             let dim_seed = mix64(key ^ (d as u64 + 1)) as u32;
-            to_unit(owen_scramble(x[d], dim_seed))
+            to_unit(lk_permutation(x[d], dim_seed).reverse_bits())
         })
     }
 
