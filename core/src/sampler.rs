@@ -80,7 +80,7 @@ fn sobol4_reversed(mut rev_index: u32) -> [u32; 4] {
 }
 
 #[cfg(test)]
-fn sobol(index: u32, dim: usize) -> u32 {
+pub(crate) fn sobol(index: u32, dim: usize) -> u32 {
     sobol4_reversed(index.reverse_bits())[dim].reverse_bits()
 }
 
