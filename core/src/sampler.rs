@@ -80,7 +80,7 @@ fn sobol4_reversed(mut rev_index: u32) -> [u32; 4] {
 }
 
 #[cfg(test)]
-pub(crate) fn sobol(index: u32, dim: usize) -> u32 {
+fn sobol(index: u32, dim: usize) -> u32 {
     sobol4_reversed(index.reverse_bits())[dim].reverse_bits()
 }
 
@@ -168,6 +168,11 @@ mod tests {
             0x88000000,
         ];
         assert_eq!(&DIRECTIONS[1][..5], &expected);
+        // Points 1, 2, 3 of dimension 1: 1/2, 3/4, 1/4.
+        assert_eq!(
+            [sobol(1, 1), sobol(2, 1), sobol(3, 1)],
+            [0x80000000, 0xc0000000, 0x40000000]
+        );
     }
 
     #[test]
