@@ -22,7 +22,6 @@ use std::time::Duration;
 use farm_proto::FarmServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
-use tokio_stream::wrappers::TcpListenerStream;
 
 pub use crate::api::JobLimits;
 pub use crate::error::{CoordinatorError, FarmError};
@@ -129,7 +128,10 @@ pub async fn run(
         tonic::transport::Server::builder()
             .add_service(service)
             .serve_with_incoming_shutdown(
-                TcpListenerStream::new(listeners.grpc),
+                // No Nagle: small responses would otherwise wait for the
+                // client's delayed ACK (~40 ms per call).
+                tonic::transport::server::TcpIncoming::from(listeners.grpc)
+                    .with_nodelay(Some(true)),
                 stopped(servers_rx.clone()),
             ),
     );

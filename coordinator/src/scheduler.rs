@@ -101,8 +101,6 @@ struct MergeRequest {
     pass: u32,
     /// Decoded and validated sums.
     sums: TileSums,
-    /// The same sums as received, stored as-is when the pass must wait.
-    bytes: Vec<u8>,
     worker: String,
     lease_id: String,
     reply: oneshot::Sender<Result<bool, FarmError>>,
@@ -133,8 +131,13 @@ struct JobRun {
     in_flight: HashMap<(u32, u32), String>,
     /// Failures reported per task, for the retry budget.
     failures: HashMap<(u32, u32), u32>,
-    /// The accumulated image, `TileSums::add` of every merged pass.
-    image: TileSums,
+    /// Per tile, the sum of its merged passes (`TileSums::add` in pass
+    /// order). The image is these tiles added into a full-image `TileSums`.
+    acc: Vec<TileSums>,
+    /// Per tile, (Σ relative standard error, pixels counted), for the
+    /// job's noise figure without assembling the image; `None` when stale
+    /// (computed when next viewed, not on the commit path).
+    noise: Mutex<Vec<Option<(f64, u64)>>>,
     /// Tiles whose every pass is merged.
     tiles_complete: usize,
     /// Tasks done (merged or stored early).
@@ -241,7 +244,7 @@ impl JobRun {
     fn new(record: JobRecord) -> JobRun {
         let grid = record.grid();
         let passes = record.passes();
-        let image = TileSums::new(grid.image());
+        let acc: Vec<TileSums> = grid.tiles().map(TileSums::new).collect();
         JobRun {
             tiles: vec![TileRun::default(); grid.len()],
             passes,
@@ -249,7 +252,8 @@ impl JobRun {
             queue: BTreeSet::new(),
             in_flight: HashMap::new(),
             failures: HashMap::new(),
-            image,
+            noise: Mutex::new(vec![None; acc.len()]),
+            acc,
             tiles_complete: 0,
             tasks_done: 0,
             started: false,
@@ -280,6 +284,18 @@ impl JobRun {
             }
         }
         self.started |= self.tasks_done > 0;
+    }
+
+    /// Mean relative standard error over the image's pixels.
+    fn noise(&self) -> f64 {
+        let mut cache = self.noise.lock().unwrap_or_else(|e| e.into_inner());
+        let (mut sum, mut n) = (0.0, 0);
+        for (t, entry) in cache.iter_mut().enumerate() {
+            let (ts, tn) = *entry.get_or_insert_with(|| tile_noise(&self.acc[t]));
+            sum += ts;
+            n += tn;
+        }
+        if n == 0 { 0.0 } else { sum / n as f64 }
     }
 
     fn is_task_done(&self, pass: u32, tile: u32) -> bool {
@@ -362,7 +378,7 @@ impl JobRun {
             },
             samples_per_second: rate,
             eta_seconds,
-            noise: self.image.mean_relative_error(),
+            noise: self.noise(),
             created_at_ms: r.created_at_ms,
             finished_at_ms: r.finished_at_ms,
             failure: r.failure.clone(),
@@ -448,6 +464,21 @@ impl State {
     }
 }
 
+/// (Σ relative standard error, pixels) of a tile, the terms of
+/// `TileSums::mean_relative_error` so tiles add up to the image's figure.
+fn tile_noise(t: &TileSums) -> (f64, u64) {
+    let mut sum = 0.0;
+    let mut n = 0;
+    for p in t.pixels() {
+        let m = p.mean_luminance();
+        if p.count >= 2 && m > 1e-6 {
+            sum += p.standard_error() / m;
+            n += 1;
+        }
+    }
+    (sum, n)
+}
+
 fn rect_of(r: &v1::Rect) -> Option<TileRect> {
     TileRect::new(r.x, r.y, r.width, r.height)
 }
@@ -474,9 +505,7 @@ impl Scheduler {
             };
             let sums = TileSums::decode(rect, &bytes)
                 .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))?;
-            j.image
-                .add(&sums)
-                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))?;
+            j.acc[tile as usize] = sums;
             j.tiles[tile as usize].merged = merged;
         }
         for (job, tile, pass) in snapshot.pending {
@@ -836,7 +865,6 @@ impl Scheduler {
             tile,
             pass,
             sums,
-            bytes: r.sums,
             worker: r.worker_id,
             lease_id: r.lease_id,
             reply,
@@ -1156,7 +1184,11 @@ impl Scheduler {
             .jobs
             .get(&job)
             .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
-        Ok((j.image.clone(), j.record.clone()))
+        let mut image = TileSums::new(j.grid.image());
+        for tile in &j.acc {
+            image.add(tile).expect("tiles lie inside their image");
+        }
+        Ok((image, j.record.clone()))
     }
 
     pub fn workers(&self) -> Vec<WorkerView> {
@@ -1233,8 +1265,8 @@ struct TileWork {
     acc: TileSums,
     /// Whether `merged`/`acc` changed (the tile row must be written).
     dirty: bool,
-    /// Pass sums merged by the batch, in order, to add to the image.
-    pieces: Vec<TileSums>,
+    /// Pixel samples the batch merged into this tile.
+    samples: u64,
     /// Passes done by the batch (merged or stored), to clear from the queue.
     done: Vec<u32>,
     was_complete: bool,
@@ -1299,9 +1331,9 @@ impl Inner {
                         rect,
                         merged: t.merged,
                         pending: t.pending.clone(),
-                        acc: j.image.crop(rect).expect("tile inside image"),
+                        acc: j.acc[m.tile as usize].clone(),
                         dirty: false,
-                        pieces: Vec::new(),
+                        samples: 0,
                         done: Vec::new(),
                         was_complete: t.merged as usize >= j.passes.len(),
                     }
@@ -1318,13 +1350,12 @@ impl Inner {
                 if m.pass < w.merged || w.pending.contains(&m.pass) {
                     *outcome = Outcome::Duplicate;
                 } else if m.pass == w.merged {
-                    let mut acc = w.acc.clone();
-                    if let Err(e) = acc.add(&m.sums) {
+                    // `add` changes nothing when it fails (overflow).
+                    if let Err(e) = w.acc.add(&m.sums) {
                         *outcome = Outcome::Refused(FarmError::MalformedResult(e.to_string()));
                         continue;
                     }
-                    w.acc = acc;
-                    w.pieces.push(m.sums.clone());
+                    w.samples += m.sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
                     w.done.push(m.pass);
                     w.merged += 1;
                     w.dirty = true;
@@ -1341,12 +1372,12 @@ impl Inner {
                         w.acc
                             .add(&sums)
                             .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-                        w.pieces.push(sums);
+                        w.samples += sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
                         w.merged += 1;
                     }
                     *outcome = Outcome::Merged;
                 } else {
-                    txn.put_pending(m.job, m.tile, m.pass, &m.bytes)?;
+                    txn.put_pending(m.job, m.tile, m.pass, &m.sums)?;
                     w.pending.insert(m.pass);
                     w.done.push(m.pass);
                     *outcome = Outcome::Stored;
@@ -1354,7 +1385,7 @@ impl Inner {
             }
             for ((job, tile), w) in &works {
                 if w.dirty {
-                    txn.put_tile(*job, *tile, w.merged, &w.acc.encode())?;
+                    txn.put_tile(*job, *tile, w.merged, &w.acc)?;
                 }
             }
             // Jobs this batch completes are marked done in the same transaction.
@@ -1382,7 +1413,9 @@ impl Inner {
             for record in &finished {
                 txn.put_job(record)?;
             }
+            let t = Instant::now();
             txn.commit()?;
+            metrics::histogram!("farm_commit_fsync_seconds").record(t.elapsed().as_secs_f64());
             Ok(finished)
         })();
         let finished = match committed {
@@ -1412,11 +1445,11 @@ impl Inner {
                     continue;
                 };
                 changed.insert(job);
-                for piece in &w.pieces {
-                    j.image.add(piece).expect("same add as committed");
-                    let samples = piece.pixels().iter().map(|p| p.count as u64).sum::<u64>();
-                    j.rate.add(now, samples);
-                    samples_count += samples;
+                if w.dirty {
+                    j.rate.add(now, w.samples);
+                    samples_count += w.samples;
+                    j.noise.get_mut().unwrap_or_else(|e| e.into_inner())[tile as usize] = None;
+                    j.acc[tile as usize] = w.acc;
                 }
                 let passes = j.passes.len();
                 let t = &mut j.tiles[tile as usize];

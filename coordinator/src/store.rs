@@ -4,9 +4,9 @@
 //! - `scenes`: content hash → scene description bytes;
 //! - `jobs`: job id → [`JobRecord`] as JSON;
 //! - `tiles`: (job, tile) → merged pass count (u32 LE) + the tile's
-//!   accumulated `TileSums::encode()` — the tile's state and its sums in one
-//!   value, so a merge is one write;
-//! - `pending`: (job, tile, pass) → encoded sums of a pass that arrived before
+//!   accumulated sums, packed (see [`pack`]) — the tile's state and its sums
+//!   in one value, so a merge is one write;
+//! - `pending`: (job, tile, pass) → packed sums of a pass that arrived before
 //!   its predecessors and waits for its in-order merge;
 //! - `meta`: counters (next job id).
 //!
@@ -16,6 +16,7 @@
 
 use std::path::Path;
 
+use farm_core::{ENCODED_PIXEL_BYTES, TileSums};
 use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
 use thiserror::Error;
 
@@ -108,7 +109,7 @@ impl Store {
             let (k, v) = row?;
             let (job, tile) = k.value();
             let (merged, sums) = split_tile_value(v.value())?;
-            tiles.push((JobId(job), tile, merged, sums.to_vec()));
+            tiles.push((JobId(job), tile, merged, unpack(sums)?));
         }
         let mut pending = Vec::new();
         for row in txn.open_table(PENDING)?.iter()? {
@@ -213,11 +214,11 @@ impl StoreTxn {
         job: JobId,
         tile: u32,
         merged: u32,
-        sums: &[u8],
+        sums: &TileSums,
     ) -> Result<(), StoreError> {
-        let mut value = Vec::with_capacity(4 + sums.len());
+        let mut value = Vec::with_capacity(4 + sums.pixels().len() * 32);
         value.extend_from_slice(&merged.to_le_bytes());
-        value.extend_from_slice(sums);
+        pack(sums, &mut value);
         self.txn
             .open_table(TILES)?
             .insert((job.0, tile), value.as_slice())?;
@@ -229,15 +230,17 @@ impl StoreTxn {
         job: JobId,
         tile: u32,
         pass: u32,
-        sums: &[u8],
+        sums: &TileSums,
     ) -> Result<(), StoreError> {
+        let mut value = Vec::with_capacity(sums.pixels().len() * 32);
+        pack(sums, &mut value);
         self.txn
             .open_table(PENDING)?
-            .insert((job.0, tile, pass), sums)?;
+            .insert((job.0, tile, pass), value.as_slice())?;
         Ok(())
     }
 
-    /// Removes and returns a stored early pass.
+    /// Removes and returns a stored early pass, in `TileSums::encode` form.
     pub fn take_pending(
         &mut self,
         job: JobId,
@@ -245,8 +248,8 @@ impl StoreTxn {
         pass: u32,
     ) -> Result<Option<Vec<u8>>, StoreError> {
         let mut t = self.txn.open_table(PENDING)?;
-        let v = t.remove((job.0, tile, pass))?.map(|v| v.value().to_vec());
-        Ok(v)
+        let v = t.remove((job.0, tile, pass))?;
+        v.map(|v| unpack(v.value())).transpose()
     }
 
     /// Makes everything of this transaction durable (fsync) at once.
@@ -256,26 +259,91 @@ impl StoreTxn {
     }
 }
 
+/// Packs sums for the store: per pixel one byte `w`, the width in bytes of
+/// its largest sum, then its four sums (R, G, B, luminance²) as `w`
+/// little-endian bytes each, then the count as u32. The i128 sums are far
+/// from full, so a pixel takes about 33 bytes instead of the wire format's
+/// 68: the store writes half as many bytes per merge.
+pub fn pack(sums: &TileSums, out: &mut Vec<u8>) {
+    for p in sums.pixels() {
+        let words = [p.rgb[0], p.rgb[1], p.rgb[2], p.lum2];
+        let widest = words.iter().fold(0u128, |m, &v| m | v as u128);
+        let w = 16 - (widest.leading_zeros() / 8) as usize;
+        out.push(w as u8);
+        for v in words {
+            out.extend_from_slice(&v.to_le_bytes()[..w]);
+        }
+        out.extend_from_slice(&p.count.to_le_bytes());
+    }
+}
+
+/// Inverse of [`pack`], into the `TileSums::encode` format.
+pub fn unpack(mut bytes: &[u8]) -> Result<Vec<u8>, StoreError> {
+    let truncated = || StoreError::Corrupt("truncated packed sums".into());
+    let mut out = Vec::with_capacity(bytes.len() * 2 + ENCODED_PIXEL_BYTES);
+    while let Some((&w, rest)) = bytes.split_first() {
+        let w = w as usize;
+        if w > 16 {
+            return Err(StoreError::Corrupt(format!("packed width {w} > 16")));
+        }
+        if rest.len() < 4 * w + 4 {
+            return Err(truncated());
+        }
+        for k in 0..4 {
+            let mut word = [0u8; 16];
+            word[..w].copy_from_slice(&rest[k * w..(k + 1) * w]);
+            out.extend_from_slice(&word);
+        }
+        out.extend_from_slice(&rest[4 * w..4 * w + 4]);
+        bytes = &rest[4 * w + 4..];
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use farm_core::TileRect;
+
+    fn sample_sums(rect: TileRect) -> TileSums {
+        let mut bytes = Vec::new();
+        for i in 0..rect.pixel_count() as i128 {
+            for v in [i << 47, 3, 0, (i * i) << 40] {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+            bytes.extend_from_slice(&(i as u32 * 7).to_le_bytes());
+        }
+        TileSums::decode(rect, &bytes).unwrap()
+    }
+
+    #[test]
+    fn packing_round_trips_and_halves_the_size() {
+        let rect = TileRect::new(0, 0, 9, 5).unwrap();
+        let sums = sample_sums(rect);
+        let mut packed = Vec::new();
+        pack(&sums, &mut packed);
+        assert!(packed.len() < sums.encode().len() * 2 / 3);
+        assert_eq!(unpack(&packed).unwrap(), sums.encode());
+        assert!(unpack(&packed[..packed.len() - 1]).is_err());
+    }
 
     #[test]
     fn committed_tiles_survive_reopening() {
         let dir = tempfile::tempdir().unwrap();
+        let sums = sample_sums(TileRect::new(0, 0, 4, 4).unwrap());
         {
             let store = Store::open(dir.path()).unwrap();
             let mut txn = store.write().unwrap();
-            txn.put_tile(JobId(7), 3, 2, &[1, 2, 3]).unwrap();
-            txn.put_pending(JobId(7), 3, 5, &[9]).unwrap();
+            txn.put_tile(JobId(7), 3, 2, &sums).unwrap();
+            txn.put_pending(JobId(7), 3, 5, &sums).unwrap();
             txn.commit().unwrap();
             let mut dropped = store.write().unwrap();
-            dropped.put_tile(JobId(7), 4, 1, &[4]).unwrap();
+            dropped.put_tile(JobId(7), 4, 1, &sums).unwrap();
             drop(dropped);
         }
         let store = Store::open(dir.path()).unwrap();
         let snap = store.load().unwrap();
-        assert_eq!(snap.tiles, vec![(JobId(7), 3, 2, vec![1, 2, 3])]);
+        assert_eq!(snap.tiles, vec![(JobId(7), 3, 2, sums.encode())]);
         assert_eq!(snap.pending, vec![(JobId(7), 3, 5)]);
     }
 }
