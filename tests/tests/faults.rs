@@ -130,3 +130,45 @@ async fn killed_coordinator_resumes_from_its_store_with_the_same_bits() -> Resul
     second.kill().await?;
     Ok(())
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_worker_hands_its_task_back_at_once() -> Result<()> {
+    // Leases that would take a minute to expire: the job can only finish in
+    // time if the worker reports the abandoned task itself.
+    let farm = InProcessCoordinator::start(|c| {
+        c.scheduler.lease_timeout = Duration::from_secs(600);
+    })
+    .await?;
+    let api = farm.api();
+    let mut render = Render::small();
+    render.width = 48;
+    render.height = 48;
+    render.tile_size = 48;
+    render.spp = 64;
+    render.pass_spp = 32;
+    let id = api.submit(&render.job_body()).await?["id"].as_str().unwrap().to_string();
+    let mut leaving = ChildProcess::worker(WORKER, &farm.grpc, 1, "leaving")?;
+    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    loop {
+        let workers = api.workers().await?;
+        let holding = workers.as_array().unwrap().iter().any(|w| {
+            w["name"] == "leaving" && !w["current_tasks"].as_array().unwrap().is_empty()
+        });
+        if holding {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "worker never leased: {workers}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let pid = leaving.child.id().expect("running").to_string();
+    let status = std::process::Command::new("kill").args(["-TERM", &pid]).status()?;
+    assert!(status.success());
+    let exit = tokio::time::timeout(Duration::from_secs(30), leaving.child.wait()).await??;
+    assert!(exit.success(), "clean exit on SIGTERM: {exit:?}");
+    let survivor = InProcessWorker::start(&farm.grpc, 2, "survivor");
+    let done = tokio::time::timeout(Duration::from_secs(120), api.wait_done(&id)).await??;
+    assert_eq!(done["spp_reached"], 64);
+    assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
+    survivor.stop().await?;
+    farm.stop().await
+}
