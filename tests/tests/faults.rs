@@ -146,22 +146,31 @@ async fn sigterm_worker_hands_its_task_back_at_once() -> Result<()> {
     render.tile_size = 48;
     render.spp = 64;
     render.pass_spp = 32;
-    let id = api.submit(&render.job_body()).await?["id"].as_str().unwrap().to_string();
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     let mut leaving = ChildProcess::worker(WORKER, &farm.grpc, 1, "leaving")?;
     let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
     loop {
         let workers = api.workers().await?;
-        let holding = workers.as_array().unwrap().iter().any(|w| {
-            w["name"] == "leaving" && !w["current_tasks"].as_array().unwrap().is_empty()
-        });
+        let holding =
+            workers.as_array().unwrap().iter().any(|w| {
+                w["name"] == "leaving" && !w["current_tasks"].as_array().unwrap().is_empty()
+            });
         if holding {
             break;
         }
-        assert!(std::time::Instant::now() < deadline, "worker never leased: {workers}");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "worker never leased: {workers}"
+        );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let pid = leaving.child.id().expect("running").to_string();
-    let status = std::process::Command::new("kill").args(["-TERM", &pid]).status()?;
+    let status = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()?;
     assert!(status.success());
     let exit = tokio::time::timeout(Duration::from_secs(30), leaving.child.wait()).await??;
     assert!(exit.success(), "clean exit on SIGTERM: {exit:?}");

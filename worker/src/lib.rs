@@ -116,6 +116,7 @@ pub async fn run(
         backoff: Backoff::new(config.backoff_base, config.backoff_cap),
         id: None,
         heartbeat: Duration::from_secs(5),
+        uploads: tokio::task::JoinSet::new(),
         config,
     };
     let mut shutdown: Pin<Box<dyn Future<Output = ()> + Send + '_>> = Box::pin(shutdown);
@@ -134,6 +135,7 @@ pub async fn run(
             }
         }
     }
+    worker.drain_uploads().await;
     tracing::info!(name = %worker.config.name, "worker stopped");
     Ok(())
 }
@@ -156,7 +158,42 @@ struct Worker {
     id: Option<String>,
     /// Heartbeat period the coordinator asked for.
     heartbeat: Duration,
+    /// Results being delivered in the background.
+    uploads: tokio::task::JoinSet<Result<(), Status>>,
     config: WorkerConfig,
+}
+
+/// Results delivered in the background at once; one more renders meanwhile.
+const MAX_UPLOADS: usize = 2;
+
+/// Sends a result, retrying while the coordinator is unreachable. Returns the
+/// coordinator's refusal, if any.
+async fn deliver(
+    mut client: FarmClient<Channel>,
+    request: v1::ResultRequest,
+    mut backoff: Backoff,
+) -> Result<(), Status> {
+    // Past this, the lease has long expired and someone else has the task.
+    let give_up = Instant::now() + Duration::from_secs(120);
+    loop {
+        match client.submit_result(request.clone()).await {
+            Ok(_) => return Ok(()),
+            Err(s)
+                if matches!(
+                    s.code(),
+                    Code::Unavailable | Code::Unknown | Code::Cancelled | Code::DeadlineExceeded
+                ) && Instant::now() < give_up =>
+            {
+                let delay = backoff.next_delay();
+                tracing::warn!(error = %s.message(), ?delay, "result not delivered; retrying");
+                tokio::time::sleep(delay).await;
+            }
+            Err(s) => {
+                tracing::warn!(code = ?s.code(), error = %s.message(), "result refused");
+                return Err(s);
+            }
+        }
+    }
 }
 
 /// One leased task, parsed.
@@ -170,6 +207,7 @@ struct Job {
 
 impl Worker {
     async fn step(&mut self, mut shutdown: Shutdown<'_>) -> Result<Step, StepError> {
+        self.reap_uploads()?;
         let id = match &self.id {
             Some(id) => id.clone(),
             None => {
@@ -349,50 +387,68 @@ impl Worker {
             rays: stats.rays,
             render_ms: started.elapsed().as_millis() as u64,
         };
-        self.submit(request, shutdown).await
+        self.submit(request).await
     }
 
-    /// Sends a result, retrying while the coordinator is unreachable.
-    async fn submit(
-        &mut self,
-        request: v1::ResultRequest,
-        mut shutdown: Shutdown<'_>,
-    ) -> Result<Step, StepError> {
-        let mut backoff = Backoff::new(self.config.backoff_base, self.config.backoff_cap);
-        // Past this, the lease has long expired and someone else has the task.
-        let give_up = Instant::now() + Duration::from_secs(120);
-        loop {
-            let r = tokio::select! {
-                _ = &mut shutdown => return Ok(Step::Shutdown),
-                r = self.client.submit_result(request.clone()) => r,
-            };
-            match r {
-                Ok(_) => return Ok(Step::Continue),
-                Err(s)
-                    if matches!(
-                        s.code(),
-                        Code::Unavailable
-                            | Code::Unknown
-                            | Code::Cancelled
-                            | Code::DeadlineExceeded
-                    ) && Instant::now() < give_up =>
-                {
-                    let delay = backoff.next_delay();
-                    tracing::warn!(error = %s.message(), ?delay, "result not delivered; retrying");
-                    tokio::select! {
-                        _ = &mut shutdown => return Ok(Step::Shutdown),
-                        _ = tokio::time::sleep(delay) => {}
-                    }
-                }
-                Err(s) if s.code() == Code::PermissionDenied => return Err(s.into()),
-                Err(s) => {
-                    if s.message().contains("unknown worker") {
-                        self.id = None;
-                    }
-                    tracing::warn!(code = ?s.code(), error = %s.message(), "result refused");
-                    return Ok(Step::Continue);
-                }
+    /// Hands a result to a background upload and returns at once, so the
+    /// next task renders while this one is merged and committed. At most
+    /// [`MAX_UPLOADS`] are in flight.
+    async fn submit(&mut self, request: v1::ResultRequest) -> Result<Step, StepError> {
+        while self.uploads.len() >= MAX_UPLOADS {
+            if let Some(r) = self.uploads.join_next().await {
+                self.uploaded(r)?;
             }
+        }
+        let (client, base, cap) = (
+            self.client.clone(),
+            self.config.backoff_base,
+            self.config.backoff_cap,
+        );
+        self.uploads
+            .spawn(deliver(client, request, Backoff::new(base, cap)));
+        Ok(Step::Continue)
+    }
+
+    /// Takes note of finished uploads.
+    fn reap_uploads(&mut self) -> Result<(), StepError> {
+        while let Some(r) = self.uploads.try_join_next() {
+            self.uploaded(r)?;
+        }
+        Ok(())
+    }
+
+    fn uploaded(
+        &mut self,
+        r: Result<Result<(), Status>, tokio::task::JoinError>,
+    ) -> Result<(), StepError> {
+        match r {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(s)) if s.code() == Code::PermissionDenied => Err(s.into()),
+            Ok(Err(s)) => {
+                if s.message().contains("unknown worker") {
+                    self.id = None;
+                }
+                Ok(())
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "upload task failed");
+                Ok(())
+            }
+        }
+    }
+
+    /// Waits (bounded) for results still being uploaded.
+    async fn drain_uploads(&mut self) {
+        let wait = async {
+            while let Some(r) = self.uploads.join_next().await {
+                let _ = self.uploaded(r);
+            }
+        };
+        if tokio::time::timeout(Duration::from_secs(10), wait)
+            .await
+            .is_err()
+        {
+            tracing::warn!("results still undelivered at shutdown");
         }
     }
 
