@@ -266,6 +266,18 @@ impl Api {
             .await?)
     }
 
+    /// Waits until `n` workers have registered.
+    pub async fn wait_workers(&self, n: usize) -> Result<()> {
+        let deadline = Instant::now() + JOB_TIMEOUT;
+        while self.workers().await?.as_array().map_or(0, Vec::len) < n {
+            if Instant::now() > deadline {
+                bail!("{n} workers did not register");
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        Ok(())
+    }
+
     pub async fn extend(&self, id: &str, body: &Value) -> Result<Value> {
         Ok(self
             .client

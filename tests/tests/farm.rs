@@ -14,6 +14,7 @@ async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Resul
     let w1 = InProcessWorker::start(&farm.grpc, 1, "w1");
     let w2 = InProcessWorker::start(&farm.grpc, 1, "w2");
     let api = farm.api();
+    api.wait_workers(2).await?;
     let render = Render::small();
     let job = api.submit(&render.job_body()).await?;
     let id = job["id"].as_str().unwrap().to_string();
@@ -99,9 +100,14 @@ fn state(j: &serde_json::Value) -> String {
 async fn higher_priority_finishes_first_and_equal_priorities_share_workers() -> Result<()> {
     let farm = InProcessCoordinator::start(|_| {}).await?;
     let api = farm.api();
+    // Eight tasks of 32² × 16 samples each: long enough that the poll below
+    // sees the low-priority job still running when the high one is done.
     let mut r = Render::small();
-    r.spp = 16;
-    r.pass_spp = 8;
+    r.width = 64;
+    r.height = 64;
+    r.tile_size = 32;
+    r.spp = 32;
+    r.pass_spp = 16;
     // Submitted before any worker exists, the low-priority job first.
     let mut low = r.job_body();
     low["priority"] = json!(0);
@@ -117,7 +123,7 @@ async fn higher_priority_finishes_first_and_equal_priorities_share_workers() -> 
         "the low-priority job must still be running when the high one is done: {low_then}"
     );
     let low_done = api.wait_done(&low).await?;
-    assert!(high_done["finished_at_ms"].as_u64() <= low_done["finished_at_ms"].as_u64());
+    assert!(high_done["finished_at_ms"].as_u64() < low_done["finished_at_ms"].as_u64());
 
     // Equal priorities: neither waits for the other. When the first is done
     // the second has most of its tasks done too (strict FIFO would leave it
@@ -149,6 +155,91 @@ async fn higher_priority_finishes_first_and_equal_priorities_share_workers() -> 
         first["id"],
         other["id"]
     );
+    worker.stop().await?;
+    farm.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn uploaded_scene_renders_by_hash_with_the_builtin_bits() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let api = farm.api();
+    let bytes = farm_core::scene::SceneDesc::builtin("cornell-box")
+        .unwrap()
+        .to_json();
+    let r = api
+        .client()
+        .post(api.url("/api/v1/scenes"))
+        .body(bytes.clone())
+        .send()
+        .await?;
+    assert_eq!(r.status().as_u16(), 201);
+    let hash = r.json::<serde_json::Value>().await?["hash"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(hash, farm_core::scene::content_hash(&bytes));
+    let stored = api
+        .client()
+        .get(api.url(&format!("/api/v1/scenes/{hash}")))
+        .send()
+        .await?
+        .bytes()
+        .await?;
+    assert_eq!(stored.as_ref(), bytes.as_slice());
+
+    let mut render = Render::small();
+    render.width = 16;
+    render.height = 16;
+    let mut body = render.job_body();
+    body["scene"] = json!(hash);
+    let id = api.submit(&body).await?["id"].as_str().unwrap().to_string();
+    let worker = InProcessWorker::start(&farm.grpc, 2, "w");
+    api.wait_done(&id).await?;
+    assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
+    worker.stop().await?;
+    farm.stop().await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn event_stream_reports_progress_until_done() -> Result<()> {
+    use futures_util::StreamExt;
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let api = farm.api();
+    let mut render = Render::small();
+    render.spp = 16;
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let response = api
+        .client()
+        .get(api.url(&format!("/api/v1/jobs/{id}/events")))
+        .send()
+        .await?;
+    assert_eq!(
+        response.headers()["content-type"].to_str()?,
+        "text/event-stream"
+    );
+    let worker = InProcessWorker::start(&farm.grpc, 2, "w");
+    let mut stream = response.bytes_stream();
+    let mut text = String::new();
+    let deadline = tokio::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    while !text.contains("event: done") {
+        let chunk = tokio::time::timeout_at(deadline, stream.next())
+            .await?
+            .expect("stream ends only after the done event")?;
+        text.push_str(std::str::from_utf8(&chunk)?);
+    }
+    // Progress is reported along the way, ending with the finished job.
+    let progress: Vec<f64> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("data: "))
+        .filter_map(|d| serde_json::from_str::<serde_json::Value>(d).ok())
+        .filter_map(|v| v["progress"].as_f64())
+        .collect();
+    assert!(progress.len() >= 2, "{text}");
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
+    assert_eq!(*progress.last().unwrap(), 1.0);
     worker.stop().await?;
     farm.stop().await
 }
