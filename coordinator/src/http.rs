@@ -113,6 +113,7 @@ pub fn router(state: AppState) -> Router {
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(MAX_JSON_BYTES))
         .with_state(state)
 }
@@ -179,6 +180,13 @@ async fn not_found() -> ApiError {
     ApiError::request(
         StatusCode::NOT_FOUND,
         "no such endpoint: see /api/v1/openapi.json for the API",
+    )
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::request(
+        StatusCode::METHOD_NOT_ALLOWED,
+        "method not allowed on this endpoint: see /api/v1/openapi.json for the API",
     )
 }
 

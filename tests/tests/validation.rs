@@ -269,6 +269,7 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     .await?;
     assert!(m.contains("POST /api/v1/scenes"), "{m}");
     expect_error(http.get(api.url("/api/v1/no-such-endpoint")), 404).await?;
+    expect_error(http.put(api.url("/api/v1/jobs")), 405).await?;
 
     // Zero or absurd sizes and spp, unknown integrator: 422.
     for (field, value, needle) in [
