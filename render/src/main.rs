@@ -1,7 +1,11 @@
-//! `render`: renders a scene locally with farm-core and writes EXR/PNG.
+//! `render`: renders a scene locally with farm-core and writes EXR/PNG, or
+//! has a farm render it (`--farm URL`) — the same bits either way.
 //!
 //! Exit codes: 0 success, 2 bad arguments (clap), 3 scene could not be
-//! loaded or is invalid, 4 invalid settings, 5 output could not be written.
+//! loaded or is invalid, 4 invalid settings, 5 output could not be written,
+//! 6 the farm refused or failed the job (or could not be reached).
+
+mod farm;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -68,6 +72,15 @@ struct Args {
     /// Write the scene as JSON to this file and exit.
     #[arg(long)]
     export_scene: Option<PathBuf>,
+    /// Render on a farm: the coordinator's HTTP URL, e.g. http://127.0.0.1:8080.
+    #[arg(long)]
+    farm: Option<String>,
+    /// With --farm: extend this job instead of submitting a new one.
+    #[arg(long, requires = "farm", requires = "add_spp")]
+    extend: Option<String>,
+    /// With --extend: samples per pixel to add.
+    #[arg(long, requires = "extend")]
+    add_spp: Option<u32>,
 }
 
 fn parse_rect(s: &str) -> Result<RectLightSampling, String> {
@@ -82,6 +95,7 @@ enum Failure {
     Scene(String),
     Settings(String),
     Output(String),
+    Farm(String),
 }
 
 fn load_scene(name: &str) -> Result<(SceneDesc, Vec<u8>), Failure> {
@@ -125,6 +139,9 @@ fn run(args: Args) -> Result<(), Failure> {
         return Err(Failure::Settings(
             "spp, tile and pass-spp must be at least 1".into(),
         ));
+    }
+    if let Some(url) = &args.farm {
+        return run_on_farm(&args, url, &settings, bytes);
     }
     if let Some(threads) = args.threads {
         rayon::ThreadPoolBuilder::new()
@@ -188,6 +205,59 @@ fn run(args: Args) -> Result<(), Failure> {
     Ok(())
 }
 
+fn run_on_farm(
+    args: &Args,
+    url: &str,
+    settings: &RenderSettings,
+    scene_bytes: Vec<u8>,
+) -> Result<(), Failure> {
+    let builtin = SceneDesc::builtin(&args.scene).is_some();
+    let mut job = serde_json::json!({
+        "scene": if builtin { args.scene.clone() } else { String::new() },
+        "width": settings.width,
+        "height": settings.height,
+        "spp": args.spp,
+        "max_depth": settings.max_depth,
+        "rr_depth": settings.rr_depth,
+        "integrator": settings.integrator.name(),
+        "rect_light_sampling": match settings.rect_light_sampling {
+            RectLightSampling::SolidAngle => "solid-angle",
+            RectLightSampling::Area => "area",
+        },
+        "seed": settings.seed,
+        "tile_size": args.tile,
+    });
+    if let Some(pass) = args.pass_spp {
+        job["pass_spp"] = pass.into();
+    }
+    let request = farm::FarmRequest {
+        url: url.to_string(),
+        extend: args.extend.clone().zip(args.add_spp),
+        job,
+        scene_file: (!builtin).then_some(scene_bytes),
+        out: args.out.clone(),
+        png: args.png.clone(),
+        show_progress: std::io::stderr().is_terminal(),
+    };
+    let start = Instant::now();
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Failure::Farm(format!("cannot start the HTTP client: {e}")))?;
+    let job = runtime
+        .block_on(farm::run(request))
+        .map_err(|e| Failure::Farm(e.0))?;
+    println!(
+        "job {} on {url}: {} spp, {:.3} s, {:.3} M samples/s on the farm (noise {:.4})",
+        job["id"].as_str().unwrap_or("?"),
+        job["spp_reached"],
+        start.elapsed().as_secs_f64(),
+        job["samples_per_second"].as_f64().unwrap_or(0.0) / 1e6,
+        job["noise"].as_f64().unwrap_or(0.0),
+    );
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let args = Args::parse();
     match run(args) {
@@ -197,6 +267,7 @@ fn main() -> ExitCode {
                 Failure::Scene(m) => (3, m),
                 Failure::Settings(m) => (4, m),
                 Failure::Output(m) => (5, m),
+                Failure::Farm(m) => (6, m),
             };
             eprintln!("render: error: {msg}");
             ExitCode::from(code)
