@@ -4,7 +4,7 @@
 
 use std::f32::consts::PI;
 
-use glam::{Vec2, Vec3};
+use glam::{DVec3, Vec2, Vec3};
 
 use crate::accum::LUMINANCE;
 use crate::sampling::{Frame, uniform_cone, uniform_sphere, uniform_triangle};
@@ -51,6 +51,9 @@ pub(crate) struct LightSample {
     /// Solid-angle density; 1 for delta lights.
     pub pdf: f32,
     pub delta: bool,
+    /// Surface normal at the sampled point (zero for points and lights at
+    /// infinity): shadow rays stop short of the surface along it.
+    pub n: Vec3,
 }
 
 fn luminance(v: Vec3) -> f32 {
@@ -68,30 +71,39 @@ fn area_to_solid_angle(pdf_area: f32, dist: f32, cos_light: f32) -> f32 {
 }
 
 /// Spherical rectangle seen from a point (Ureña, Fajardo & King 2013,
-/// "An Area-Preserving Parametrization for Spherical Rectangles").
+/// "An Area-Preserving Parametrization for Spherical Rectangles"). Computed
+/// in double precision: the solid angle is a difference of nearly equal
+/// angles, and in f32 a rectangle seen at a grazing angle was sampled
+/// ~0.6 % too bright (measured against the analytic irradiance).
 struct SphericalRect {
-    o: Vec3,
-    x: Vec3,
-    y: Vec3,
-    z: Vec3,
-    z0: f32,
-    x0: f32,
-    y0: f32,
-    x1: f32,
-    y1: f32,
-    b0: f32,
-    b1: f32,
-    k: f32,
+    o: DVec3,
+    x: DVec3,
+    y: DVec3,
+    z: DVec3,
+    z0: f64,
+    x0: f64,
+    y0: f64,
+    x1: f64,
+    y1: f64,
+    b0: f64,
+    b1: f64,
+    k: f64,
     /// Solid angle.
-    s: f32,
+    s: f64,
 }
 
 /// Below this solid angle the spherical-rectangle map loses precision and
 /// area sampling is used instead (the pdf follows the same rule).
-const MIN_SOLID_ANGLE: f32 = 1e-4;
+const MIN_SOLID_ANGLE: f64 = 1e-5;
 
 impl SphericalRect {
     fn new(corner: Vec3, ex: Vec3, ey: Vec3, o: Vec3) -> SphericalRect {
+        let (corner, ex, ey, o) = (
+            corner.as_dvec3(),
+            ex.as_dvec3(),
+            ey.as_dvec3(),
+            o.as_dvec3(),
+        );
         let exl = ex.length();
         let eyl = ey.length();
         let x = ex / exl;
@@ -107,15 +119,15 @@ impl SphericalRect {
         let y0 = d.dot(y);
         let x1 = x0 + exl;
         let y1 = y0 + eyl;
-        let n0 = Vec3::new(0.0, z0, -y0).normalize();
-        let n1 = Vec3::new(-z0, 0.0, x1).normalize();
-        let n2 = Vec3::new(0.0, -z0, y1).normalize();
-        let n3 = Vec3::new(z0, 0.0, -x0).normalize();
+        let n0 = DVec3::new(0.0, z0, -y0).normalize();
+        let n1 = DVec3::new(-z0, 0.0, x1).normalize();
+        let n2 = DVec3::new(0.0, -z0, y1).normalize();
+        let n3 = DVec3::new(z0, 0.0, -x0).normalize();
         let g0 = (-n0.dot(n1)).clamp(-1.0, 1.0).acos();
         let g1 = (-n1.dot(n2)).clamp(-1.0, 1.0).acos();
         let g2 = (-n2.dot(n3)).clamp(-1.0, 1.0).acos();
         let g3 = (-n3.dot(n0)).clamp(-1.0, 1.0).acos();
-        let k = 2.0 * PI - g2 - g3;
+        let k = 2.0 * std::f64::consts::PI - g2 - g3;
         SphericalRect {
             o,
             x,
@@ -134,21 +146,22 @@ impl SphericalRect {
     }
 
     fn sample(&self, u: Vec2) -> Vec3 {
-        let au = u.x * self.s + self.k;
+        let (u, v) = (u.x as f64, u.y as f64);
+        let au = u * self.s + self.k;
         let fu = (au.cos() * self.b0 - self.b1) / au.sin();
         let cu = ((1.0 / (fu * fu + self.b0 * self.b0).sqrt()).copysign(fu)).clamp(-1.0, 1.0);
-        let xu = (-(cu * self.z0) / (1.0 - cu * cu).max(1e-12).sqrt()).clamp(self.x0, self.x1);
+        let xu = (-(cu * self.z0) / (1.0 - cu * cu).max(1e-300).sqrt()).clamp(self.x0, self.x1);
         let d = (xu * xu + self.z0 * self.z0).sqrt();
         let h0 = self.y0 / (d * d + self.y0 * self.y0).sqrt();
         let h1 = self.y1 / (d * d + self.y1 * self.y1).sqrt();
-        let hv = h0 + u.y * (h1 - h0);
+        let hv = h0 + v * (h1 - h0);
         let hv2 = hv * hv;
-        let yv = if hv2 < 1.0 - 1e-6 {
+        let yv = if hv2 < 1.0 - 1e-12 {
             (hv * d) / (1.0 - hv2).sqrt()
         } else {
             self.y1
         };
-        self.o + xu * self.x + yv.clamp(self.y0, self.y1) * self.y + self.z0 * self.z
+        (self.o + xu * self.x + yv.clamp(self.y0, self.y1) * self.y + self.z0 * self.z).as_vec3()
     }
 }
 
@@ -207,6 +220,7 @@ impl Light {
                     li: intensity / dist2,
                     pdf: 1.0,
                     delta: true,
+                    n: Vec3::ZERO,
                 })
             }
             Light::Distant {
@@ -218,6 +232,7 @@ impl Light {
                 li: irradiance,
                 pdf: 1.0,
                 delta: true,
+                n: Vec3::ZERO,
             }),
             Light::Environment { radiance } => Some(LightSample {
                 wi: uniform_sphere(u),
@@ -225,6 +240,7 @@ impl Light {
                 li: radiance,
                 pdf: 1.0 / (4.0 * PI),
                 delta: false,
+                n: Vec3::ZERO,
             }),
             Light::Rect {
                 corner,
@@ -240,7 +256,7 @@ impl Light {
                     .then(|| SphericalRect::new(corner, ex, ey, p))
                     .filter(|s| s.s > MIN_SOLID_ANGLE);
                 let (target, solid_pdf) = match sph {
-                    Some(s) => (s.sample(u), Some(1.0 / s.s)),
+                    Some(s) => (s.sample(u), Some((1.0 / s.s) as f32)),
                     None => (corner + u.x * ex + u.y * ey, None),
                 };
                 let d = target - p;
@@ -260,6 +276,7 @@ impl Light {
                     li: radiance,
                     pdf,
                     delta: false,
+                    n: normal,
                 })
             }
             Light::Triangle {
@@ -284,6 +301,7 @@ impl Light {
                     li: radiance,
                     pdf,
                     delta: false,
+                    n: normal,
                 })
             }
             Light::Sphere {
@@ -304,13 +322,14 @@ impl Light {
                 // Distance to the near intersection of the sampled direction.
                 let b = (center - p).dot(wi);
                 let disc = (r2 - (dc2 - b * b)).max(0.0);
-                let dist = b - disc.sqrt();
+                let dist = (b - disc.sqrt()).max(0.0);
                 Some(LightSample {
                     wi,
-                    dist: dist.max(0.0),
+                    dist,
                     li: radiance,
                     pdf: 1.0 / (2.0 * PI * one_minus),
                     delta: false,
+                    n: (p + wi * dist - center).normalize_or_zero(),
                 })
             }
         }
@@ -343,7 +362,7 @@ impl Light {
                 if rect == RectLightSampling::SolidAngle {
                     let s = SphericalRect::new(corner, ex, ey, p);
                     if s.s > MIN_SOLID_ANGLE {
-                        return 1.0 / s.s;
+                        return (1.0 / s.s) as f32;
                     }
                 }
                 area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, -wi.dot(normal))
@@ -548,7 +567,7 @@ mod tests {
             Vec3::ZERO,
         );
         let want = 4.0 * (a * a / (a * a + d * d)).asin();
-        assert!((s.s - want).abs() < 1e-5, "{} vs {want}", s.s);
+        assert!((s.s as f32 - want).abs() < 1e-5, "{} vs {want}", s.s);
     }
 
     #[test]

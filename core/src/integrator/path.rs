@@ -104,15 +104,30 @@ fn sample_direct(
     if f.max_element() <= 0.0 {
         return Vec3::ZERO;
     }
+    // The shadow ray runs between the two surfaces, each end pulled off its
+    // surface along its normal: otherwise, at grazing angles, rounding lets
+    // the ray hit the light itself just before the sampled point and light
+    // near the emitter's plane is lost (a bias of several per cent seen on
+    // the Cornell box's walls just below the light).
     let origin = spawn_origin(p, frame.n, ls.wi);
-    let tmax = if ls.dist.is_finite() {
+    let (shadow_dir, tmax) = if ls.dist.is_finite() {
         let target = p + ls.wi * ls.dist;
-        (target - origin).length() * (1.0 - 1e-4)
+        let target = if ls.n == Vec3::ZERO {
+            target
+        } else {
+            spawn_origin(target, ls.n, -ls.wi)
+        };
+        let d = target - origin;
+        let len = d.length();
+        if !(len > 0.0) {
+            return Vec3::ZERO;
+        }
+        (d / len, len * (1.0 - 1e-4))
     } else {
-        f32::INFINITY
+        (ls.wi, f32::INFINITY)
     };
     *rays += 1;
-    if scene.geometry.occluded(origin, ls.wi, tmax) {
+    if scene.geometry.occluded(origin, shadow_dir, tmax) {
         return Vec3::ZERO;
     }
     let light_pdf = pmf * ls.pdf;
