@@ -119,7 +119,7 @@ fn sample_direct(
         };
         let d = target - origin;
         let len = d.length();
-        if !(len > 0.0) {
+        if len.is_nan() || len <= 0.0 {
             return Vec3::ZERO;
         }
         (d / len, len * (1.0 - 1e-4))
