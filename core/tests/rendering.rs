@@ -384,3 +384,50 @@ fn cornell_box_looks_like_the_cornell_box() {
         px(32, 8)
     );
 }
+
+/// Irradiance at `p` (normal +x) from the cornell-box light, by a 600×600
+/// midpoint rule over the light's area: E = ∫ L cosθ cosθ' / r² dA.
+fn cornell_light_irradiance_on_left_wall(y: f64) -> f64 {
+    let n = 600;
+    let (w, d) = (0.46 / n as f64, 0.38 / n as f64);
+    let mut e = 0.0;
+    for i in 0..n {
+        for j in 0..n {
+            let (lx, lz) = (-0.23 + (i as f64 + 0.5) * w, -0.18 + (j as f64 + 0.5) * d);
+            let (dx, dy, dz) = (lx + 1.0, 0.99 - y, lz);
+            let r2 = dx * dx + dy * dy + dz * dz;
+            e += (dx / r2.sqrt()) * (dy / r2.sqrt()) / r2 * w * d;
+        }
+    }
+    e
+}
+
+#[test]
+fn light_sampling_is_exact_at_grazing_angles_below_the_light() {
+    // A wall point 3 mm below the light's plane sees it almost edge-on:
+    // where f32 spherical-rectangle sampling and self-occluding shadow rays
+    // once lost light (found against Mitsuba 3).
+    let y = 0.987f32;
+    let mut desc = SceneDesc::builtin("cornell-box").unwrap();
+    desc.camera = CameraDesc {
+        position: [0.0, y, 0.5],
+        look_at: [-1.0, y, 0.0],
+        up: [0.0, 1.0, 0.0],
+        fov_y_degrees: 0.2,
+        aperture_radius: 0.0,
+        focus_distance: None,
+    };
+    let red = 0.570068 / std::f64::consts::PI;
+    let expected = red * 18.387 * cornell_light_irradiance_on_left_wall(y as f64);
+    for mode in [RectLightSampling::SolidAngle, RectLightSampling::Area] {
+        let s = RenderSettings {
+            rect_light_sampling: mode,
+            ..settings(1, 1, IntegratorKind::PathNee, 2)
+        };
+        let got = render(&desc, &s, 1 << 16).pixels()[0].mean()[0] as f64;
+        assert!(
+            (got - expected).abs() < 2e-3 * expected,
+            "{mode:?}: {got} vs analytic {expected}"
+        );
+    }
+}
