@@ -182,19 +182,38 @@ pub async fn run(
     }
     let _ = stop_servers.send(true);
     let _ = reaper.await;
-    // Long-polls and event streams end with the servers; do not wait forever
-    // for remote clients.
+    // Long-polls, event streams and idle client connections end with the
+    // servers; do not wait forever for remote clients. Aborting drops the
+    // servers' handles on the scheduler, so the store is closed on return.
     let grace = Duration::from_secs(3);
-    match tokio::time::timeout(grace, grpc_server).await {
-        Ok(Ok(r)) => r?,
-        Ok(Err(e)) => tracing::warn!(error = %e, "gRPC server task failed"),
-        Err(_) => tracing::warn!("gRPC server did not drain in time"),
-    }
-    match tokio::time::timeout(grace, http_server).await {
-        Ok(Ok(r)) => r?,
-        Ok(Err(e)) => tracing::warn!(error = %e, "HTTP server task failed"),
-        Err(_) => tracing::warn!("HTTP server did not drain in time"),
-    }
+    let grpc_result = finish(grpc_server, grace, "gRPC").await;
+    let http_result = finish(http_server, grace, "HTTP").await;
     scheduler.stop().await;
+    grpc_result?;
+    http_result?;
     Ok(())
+}
+
+/// Waits `grace` for a server task to drain, then aborts it.
+async fn finish<E>(
+    mut task: tokio::task::JoinHandle<Result<(), E>>,
+    grace: Duration,
+    what: &str,
+) -> Result<(), CoordinatorError>
+where
+    CoordinatorError: From<E>,
+{
+    match tokio::time::timeout(grace, &mut task).await {
+        Ok(Ok(r)) => Ok(r?),
+        Ok(Err(e)) => {
+            tracing::warn!(error = %e, "{what} server task failed");
+            Ok(())
+        }
+        Err(_) => {
+            tracing::info!("{what} server did not drain within {grace:?}; closing connections");
+            task.abort();
+            let _ = task.await;
+            Ok(())
+        }
+    }
 }

@@ -92,7 +92,9 @@ struct Inner {
 enum Command {
     Merge(Box<MergeRequest>),
     Control(Box<dyn FnOnce(&Inner) + Send>),
-    Stop,
+    /// Stop after the commands before this one; answered once the thread
+    /// has let go of the store.
+    Stop(oneshot::Sender<()>),
 }
 
 struct MergeRequest {
@@ -551,9 +553,13 @@ impl Scheduler {
         &self.inner.config
     }
 
-    /// Stops the committer thread after the commands already sent.
+    /// Stops the committer thread after the commands already sent, and
+    /// waits until it has let go of the store.
     pub async fn stop(&self) {
-        let _ = self.inner.commands.send(Command::Stop).await;
+        let (tx, rx) = oneshot::channel();
+        if self.inner.commands.send(Command::Stop(tx)).await.is_ok() {
+            let _ = rx.await;
+        }
     }
 
     pub fn subscribe(&self) -> broadcast::Receiver<JobId> {
@@ -1277,11 +1283,11 @@ impl Inner {
         while let Some(first) = rx.blocking_recv() {
             let mut merges = Vec::new();
             let mut controls = Vec::new();
-            let mut stop = false;
+            let mut stop = None;
             let mut take = |c: Command, merges: &mut Vec<MergeRequest>| match c {
                 Command::Merge(m) => merges.push(*m),
                 Command::Control(f) => controls.push(f),
-                Command::Stop => stop = true,
+                Command::Stop(reply) => stop = Some(reply),
             };
             take(first, &mut merges);
             while merges.len() < MAX_BATCH {
@@ -1296,11 +1302,13 @@ impl Inner {
             for f in controls {
                 f(&self);
             }
-            if stop {
-                break;
+            if let Some(reply) = stop {
+                tracing::debug!("committer stopped");
+                drop(self);
+                let _ = reply.send(());
+                return;
             }
         }
-        tracing::debug!("committer stopped");
     }
 
     /// Merges (or stores for later) a batch of validated results in one

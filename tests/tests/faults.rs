@@ -181,3 +181,110 @@ async fn sigterm_worker_hands_its_task_back_at_once() -> Result<()> {
     survivor.stop().await?;
     farm.stop().await
 }
+
+/// Renders a leased task with the core, as a worker would.
+fn render_task(task: &farm_proto::v1::Task) -> Vec<u8> {
+    use farm_core::scene::{Scene, SceneDesc};
+    let t = task.tile.unwrap();
+    let s = task.samples.unwrap();
+    let settings: farm_core::RenderSettings = serde_json::from_slice(&task.settings_json).unwrap();
+    let scene = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
+    farm_core::render::render_tile(
+        &scene,
+        &settings,
+        farm_core::TileRect::new(t.x, t.y, t.width, t.height).unwrap(),
+        farm_core::SampleRange::new(s.first, s.count).unwrap(),
+    )
+    .encode()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn early_pass_waits_for_its_predecessor_across_a_restart() -> Result<()> {
+    use farm_proto::{FarmClient, v1};
+    let dir = tempfile::tempdir()?;
+    let mut render = Render::small();
+    render.width = 16;
+    render.height = 16;
+    render.tile_size = 16;
+    render.spp = 16;
+    render.pass_spp = 8;
+
+    let farm = InProcessCoordinator::start_in(dir.path(), |_| {}).await?;
+    let api = farm.api();
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let register = v1::RegisterRequest {
+        name: "by-hand".into(),
+        threads: 1,
+        version: "test".into(),
+    };
+    let me = client
+        .register(register.clone())
+        .await?
+        .into_inner()
+        .worker_id;
+    let lease = |worker: String| v1::LeaseRequest {
+        worker_id: worker,
+        wait_ms: 5000,
+    };
+    let pass0 = client
+        .lease(lease(me.clone()))
+        .await?
+        .into_inner()
+        .task
+        .unwrap();
+    let pass1 = client
+        .lease(lease(me.clone()))
+        .await?
+        .into_inner()
+        .task
+        .unwrap();
+    assert_eq!(
+        (pass0.samples.unwrap().first, pass1.samples.unwrap().first),
+        (0, 8)
+    );
+    let result = |worker: &str, task: &v1::Task| v1::ResultRequest {
+        worker_id: worker.to_string(),
+        lease_id: task.lease_id.clone(),
+        tile: task.tile,
+        samples: task.samples,
+        sums: render_task(task),
+        rays: 0,
+        render_ms: 0,
+    };
+    // Pass 1 first: acknowledged (stored durably) but not merged yet.
+    client.submit_result(result(&me, &pass1)).await?;
+    let job = api.job(&id).await?;
+    assert_eq!(
+        (job["tasks_done"].as_u64(), job["spp_reached"].as_u64()),
+        (Some(1), Some(0))
+    );
+    drop(client);
+    farm.stop().await?;
+
+    let farm = InProcessCoordinator::start_in(dir.path(), |_| {}).await?;
+    let api = farm.api();
+    let job = api.job(&id).await?;
+    assert_eq!(
+        (job["tasks_done"].as_u64(), job["spp_reached"].as_u64()),
+        (Some(1), Some(0))
+    );
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let me = client.register(register).await?.into_inner().worker_id;
+    // Only pass 0 is left to do; its merge pulls in the stored pass 1.
+    let again = client
+        .lease(lease(me.clone()))
+        .await?
+        .into_inner()
+        .task
+        .unwrap();
+    assert_eq!(again.samples.unwrap().first, 0);
+    client.submit_result(result(&me, &again)).await?;
+    let done = api.wait_done(&id).await?;
+    assert_eq!(done["spp_reached"], 16);
+    assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
+    farm.stop().await
+}
