@@ -255,29 +255,18 @@ impl Light {
                 let sph = (rect == RectLightSampling::SolidAngle)
                     .then(|| SphericalRect::new(corner, ex, ey, p))
                     .filter(|s| s.s > MIN_SOLID_ANGLE);
-                let (target, solid_pdf) = match sph {
-                    Some(s) => (s.sample(u), Some((1.0 / s.s) as f32)),
-                    None => (corner + u.x * ex + u.y * ey, None),
-                };
-                let d = target - p;
-                let dist = d.length();
-                if dist == 0.0 {
-                    return None;
+                match sph {
+                    Some(s) => {
+                        towards_surface(p, s.sample(u), normal, radiance, |_, _| (1.0 / s.s) as f32)
+                    }
+                    None => towards_surface(
+                        p,
+                        corner + u.x * ex + u.y * ey,
+                        normal,
+                        radiance,
+                        |dist, cos_l| area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, cos_l),
+                    ),
                 }
-                let wi = d / dist;
-                let cos_l = -wi.dot(normal);
-                let pdf = match solid_pdf {
-                    Some(pdf) => pdf,
-                    None => area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, cos_l),
-                };
-                (cos_l > 0.0 && pdf > 0.0).then_some(LightSample {
-                    wi,
-                    dist,
-                    li: radiance,
-                    pdf,
-                    delta: false,
-                    n: normal,
-                })
             }
             Light::Triangle {
                 p: tri,
@@ -286,22 +275,9 @@ impl Light {
             } => {
                 let (b0, b1, b2) = uniform_triangle(u);
                 let target = b0 * tri[0] + b1 * tri[1] + b2 * tri[2];
-                let d = target - p;
-                let dist = d.length();
-                if dist == 0.0 {
-                    return None;
-                }
-                let wi = d / dist;
-                let cos_l = -wi.dot(normal);
                 let area = 0.5 * (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
-                let pdf = area_to_solid_angle(1.0 / area, dist, cos_l);
-                (pdf > 0.0).then_some(LightSample {
-                    wi,
-                    dist,
-                    li: radiance,
-                    pdf,
-                    delta: false,
-                    n: normal,
+                towards_surface(p, target, normal, radiance, |dist, cos_l| {
+                    area_to_solid_angle(1.0 / area, dist, cos_l)
                 })
             }
             Light::Sphere {
@@ -382,6 +358,35 @@ impl Light {
             }
         }
     }
+}
+
+/// The sample towards `target` on a one-sided emitter with normal `normal`;
+/// `pdf(dist, cos θ')` gives its solid-angle density. `None` when the point
+/// faces away or the density vanishes.
+#[inline]
+fn towards_surface(
+    p: Vec3,
+    target: Vec3,
+    normal: Vec3,
+    radiance: Vec3,
+    pdf: impl FnOnce(f32, f32) -> f32,
+) -> Option<LightSample> {
+    let d = target - p;
+    let dist = d.length();
+    if dist == 0.0 {
+        return None;
+    }
+    let wi = d / dist;
+    let cos_l = -wi.dot(normal);
+    let pdf = pdf(dist, cos_l);
+    (cos_l > 0.0 && pdf > 0.0).then_some(LightSample {
+        wi,
+        dist,
+        li: radiance,
+        pdf,
+        delta: false,
+        n: normal,
+    })
 }
 
 /// cos θmax of the cone a sphere subtends and 1 − cos θmax, the latter by
