@@ -77,6 +77,7 @@ impl Camera {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scene::CameraDesc;
 
     #[test]
     fn centre_pixel_looks_at_target_and_red_wall_is_left() {
@@ -91,5 +92,43 @@ mod tests {
         assert!(left.x < 0.0, "column 0 must look towards −x (red wall)");
         let (_, top) = cam.ray(128, 0, Vec2::ZERO, Vec2::ZERO);
         assert!(top.y > 0.0, "row 0 must look up");
+    }
+
+    #[test]
+    fn thin_lens_rays_of_one_pixel_meet_on_the_focus_plane() {
+        let mut desc = crate::scene::SceneDesc::builtin("cornell-box")
+            .unwrap()
+            .camera;
+        desc.aperture_radius = 0.2;
+        desc.focus_distance = Some(2.5);
+        let cam = Camera::new(&desc, 64, 64);
+        let offset = Vec2::new(0.3, 0.7);
+        // Where the pinhole ray of this pixel position crosses the focus plane z = 3.9 − 2.5.
+        let (o, d) = Camera::new(
+            &CameraDesc {
+                aperture_radius: 0.0,
+                ..desc.clone()
+            },
+            64,
+            64,
+        )
+        .ray(10, 50, offset, Vec2::ZERO);
+        let focus = o + d * (2.5 / -d.z);
+        let mut origins = Vec::new();
+        for lens in [
+            Vec2::new(0.1, 0.2),
+            Vec2::new(0.9, 0.5),
+            Vec2::new(0.4, 0.95),
+        ] {
+            let (o, d) = cam.ray(10, 50, offset, lens);
+            let hit = o + d * ((focus.z - o.z) / d.z);
+            assert!((hit - focus).length() < 1e-5, "{hit} vs {focus}");
+            assert!(
+                (o - Vec3::new(0.0, 0.0, 3.9)).length() <= 0.2 + 1e-6,
+                "origin on the lens disk"
+            );
+            origins.push(o);
+        }
+        assert!(origins[0] != origins[1], "a lens, not a pinhole");
     }
 }
