@@ -14,6 +14,23 @@ use farm_core::render::{ImageJob, render_image};
 use farm_core::scene::{Scene, SceneDesc};
 use farm_tests::{InProcessCoordinator, Render};
 
+/// CPU seconds (user + system) this process has used, from /proc (Linux):
+/// wall time on a shared machine is noisy, CPU time per sample is not.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields overall, in clock ticks (100 per second on Linux).
+    let rest = stat.rsplit(')').next().unwrap_or("");
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        fields
+            .get(i)
+            .and_then(|f| f.parse::<f64>().ok())
+            .unwrap_or(0.0)
+    };
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 fn env_u32(name: &str, default: u32) -> u32 {
     std::env::var(name)
         .ok()
@@ -41,7 +58,7 @@ async fn farm_overhead_against_local_render() -> Result<()> {
 
     let local = {
         let r = render.clone();
-        tokio::task::spawn_blocking(move || -> Result<f64> {
+        tokio::task::spawn_blocking(move || -> Result<(f64, f64)> {
             let scene = Scene::build(&SceneDesc::builtin(r.scene).unwrap())?;
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
@@ -51,12 +68,13 @@ async fn farm_overhead_against_local_render() -> Result<()> {
                 pass_spp: r.pass_spp,
                 tile_size: r.tile_size,
             };
-            let t = Instant::now();
+            let (t, cpu) = (Instant::now(), cpu_seconds());
             pool.install(|| render_image(&scene, &r.settings(), &job, &|_, _| {}));
-            Ok(t.elapsed().as_secs_f64())
+            Ok((t.elapsed().as_secs_f64(), cpu_seconds() - cpu))
         })
         .await??
     };
+    let (local, local_cpu) = local;
 
     let farm = InProcessCoordinator::start(|c| {
         c.local_workers = 1;
@@ -68,18 +86,25 @@ async fn farm_overhead_against_local_render() -> Result<()> {
     while api.workers().await?.as_array().unwrap().is_empty() {
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
-    let t = Instant::now();
+    let (t, cpu) = (Instant::now(), cpu_seconds());
     let id = api.submit(&render.job_body()).await?["id"]
         .as_str()
         .unwrap()
         .to_string();
     api.wait_done(&id).await?;
     let farm_s = t.elapsed().as_secs_f64();
+    let farm_cpu = cpu_seconds() - cpu;
     println!(
         "overhead: cornell-box {size}x{size} {spp} spp, {threads} threads: local {:.0} samples/s ({local:.2} s), farm --local-workers 1 {:.0} samples/s ({farm_s:.2} s) = {:.1} % of local",
         samples / local,
         samples / farm_s,
         100.0 * local / farm_s
+    );
+    println!(
+        "  per CPU second (robust on a shared machine): local {:.0} samples/cpu-s, farm {:.0} samples/cpu-s = {:.1} % of local",
+        samples / local_cpu,
+        samples / farm_cpu,
+        100.0 * local_cpu / farm_cpu
     );
     farm.stop().await
 }

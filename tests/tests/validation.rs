@@ -384,3 +384,68 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     worker.stop().await?;
     farm.stop().await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_task_failing_three_times_fails_its_job_with_the_reason() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let api = farm.api();
+    let mut render = Render::small();
+    render.width = 8;
+    render.height = 8;
+    render.tile_size = 8;
+    render.spp = 8;
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let me = client
+        .register(v1::RegisterRequest {
+            name: "unlucky".into(),
+            threads: 1,
+            version: "test".into(),
+        })
+        .await?
+        .into_inner()
+        .worker_id;
+    for attempt in 1..=3 {
+        let task = lease(&mut client, &me).await?;
+        assert_eq!(
+            task.samples.unwrap().first,
+            0,
+            "the failed task comes back first"
+        );
+        client
+            .report_failure(v1::FailureRequest {
+                worker_id: me.clone(),
+                lease_id: task.lease_id,
+                kind: v1::FailureKind::Failed as i32,
+                message: format!("out of memory (attempt {attempt})"),
+            })
+            .await?;
+    }
+    let job = api
+        .wait_for(&id, |j| j["state"] != "queued" && j["state"] != "rendering")
+        .await;
+    let job = match job {
+        Ok(j) => j,
+        Err(_) => api.job(&id).await?,
+    };
+    assert_eq!(job["state"], "failed", "{job}");
+    let reason = job["failure"].as_str().unwrap();
+    assert!(
+        reason.contains("failed 3 times") && reason.contains("out of memory (attempt 3)"),
+        "{reason}"
+    );
+    // Nothing more to lease.
+    let none = client
+        .lease(v1::LeaseRequest {
+            worker_id: me,
+            wait_ms: 200,
+        })
+        .await?
+        .into_inner()
+        .task;
+    assert!(none.is_none());
+    farm.stop().await
+}
