@@ -261,6 +261,9 @@ pub struct WorkerView {
     pub samples_per_second: f64,
     /// Malformed results sent.
     pub strikes: u32,
+    /// Audits (re-renders by another worker) whose bits disagreed with this
+    /// worker's: a sign of broken hardware or a miscompiled build.
+    pub audit_mismatches: u32,
     pub registered_at_ms: u64,
     pub last_seen_ms_ago: u64,
 }

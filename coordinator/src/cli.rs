@@ -35,6 +35,9 @@ pub struct Args {
     /// Failures of one task after which its job fails.
     #[arg(long, env = "FARM_RETRY_BUDGET", default_value_t = 3)]
     pub retry_budget: u32,
+    /// Fraction of results that idle workers re-render to audit determinism.
+    #[arg(long, env = "FARM_AUDIT_FRACTION", default_value_t = 0.01)]
+    pub audit_fraction: f64,
     /// Largest target spp a job may ask for.
     #[arg(long, env = "FARM_MAX_SPP", default_value_t = 1 << 20)]
     pub max_spp: u32,
@@ -55,6 +58,7 @@ impl Args {
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
         c.scheduler.strike_limit = self.strike_limit.max(1);
         c.scheduler.retry_budget = self.retry_budget.max(1);
+        c.scheduler.audit_fraction = self.audit_fraction.clamp(0.0, 1.0);
         c.scheduler.limits.max_spp = self.max_spp.max(1);
         c.scheduler.limits.render.max_width = self.max_size.max(1);
         c.scheduler.limits.render.max_height = self.max_size.max(1);

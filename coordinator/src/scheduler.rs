@@ -37,6 +37,9 @@ pub struct SchedulerConfig {
     pub strike_limit: u32,
     /// Failures of one task after which its job fails.
     pub retry_budget: u32,
+    /// Fraction of merged results that idle workers re-render to audit
+    /// determinism (a different worker must produce the same bits).
+    pub audit_fraction: f64,
     pub limits: JobLimits,
 }
 
@@ -47,6 +50,7 @@ impl Default for SchedulerConfig {
             max_lease_wait: Duration::from_secs(10),
             strike_limit: 3,
             retry_budget: 3,
+            audit_fraction: 0.01,
             limits: JobLimits::default(),
         }
     }
@@ -105,7 +109,26 @@ struct MergeRequest {
     sums: TileSums,
     worker: String,
     lease_id: String,
+    /// Digest of the sums when this result is picked for an audit.
+    audit: Option<u64>,
     reply: oneshot::Sender<Result<bool, FarmError>>,
+}
+
+/// A merged result waiting for a second worker to reproduce it.
+struct Audit {
+    /// Who computed the merged result (the audit must go to someone else).
+    first_worker: String,
+    /// Digest of its encoded sums.
+    digest: u64,
+    /// The audit lease in flight, if any.
+    leased: Option<String>,
+}
+
+fn digest(bytes: &[u8]) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    bytes.hash(&mut h);
+    h.finish()
 }
 
 struct State {
@@ -148,6 +171,8 @@ struct JobRun {
     started: bool,
     /// Leases granted, so equal-priority jobs take turns even on one worker.
     served: u64,
+    /// Merged tasks picked for an audit, `(pass, tile)`.
+    audits: BTreeMap<(u32, u32), Audit>,
     /// Pixel samples merged recently, for samples/s and ETA.
     rate: RateWindow,
 }
@@ -167,6 +192,8 @@ struct Lease {
     worker: String,
     deadline: Instant,
     status: LeaseStatus,
+    /// An audit of a merged task, not a task of the job's queue.
+    audit: bool,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -193,6 +220,8 @@ struct WorkerRun {
     /// Active leases held.
     leases: HashSet<String>,
     strikes: u32,
+    /// Audits in which this worker's bits disagreed with another's.
+    mismatches: u32,
     quarantined: bool,
     tasks_done: u64,
     samples: u64,
@@ -260,6 +289,7 @@ impl JobRun {
             tasks_done: 0,
             started: false,
             served: 0,
+            audits: BTreeMap::new(),
             rate: RateWindow::default(),
             record,
         }
@@ -403,6 +433,7 @@ impl State {
         if let Some(j) = self.jobs.get_mut(&job) {
             j.queue.clear();
             j.in_flight.clear();
+            j.audits.clear();
         }
     }
 
@@ -419,6 +450,15 @@ impl State {
         if let Some(w) = self.workers.get_mut(&lease.worker) {
             w.leases.remove(id);
         }
+        if lease.audit
+            && let Some(a) = self
+                .jobs
+                .get_mut(&lease.job)
+                .and_then(|j| j.audits.get_mut(&(lease.pass, lease.tile)))
+            && a.leased.as_deref() == Some(id)
+        {
+            a.leased = None;
+        }
     }
 
     /// Returns the lease's task to the queue if nothing else covers it.
@@ -426,6 +466,9 @@ impl State {
         let Some(lease) = self.leases.get(id) else {
             return false;
         };
+        if lease.audit {
+            return false;
+        }
         let (job, key) = (lease.job, (lease.pass, lease.tile));
         let Some(j) = self.jobs.get_mut(&job) else {
             return false;
@@ -581,6 +624,7 @@ impl Scheduler {
                 last_seen: Instant::now(),
                 leases: HashSet::new(),
                 strikes: 0,
+                mismatches: 0,
                 quarantined: false,
                 tasks_done: 0,
                 samples: 0,
@@ -644,16 +688,57 @@ impl Scheduler {
             })
             .map(|j| j.record.id)
         else {
-            return Ok(None);
+            return Ok(self.try_audit(st, worker));
         };
         let lease_id = format!("{}-{}", inner.epoch, st.next_lease);
         st.next_lease += 1;
-        let timeout = inner.config.lease_timeout;
         let j = st.jobs.get_mut(&job_id).expect("picked job exists");
         let (pass, tile) = j.queue.pop_first().expect("picked job has queued tasks");
         j.in_flight.insert((pass, tile), lease_id.clone());
         j.started = true;
         j.served += 1;
+        metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
+        Ok(Some(
+            self.grant(st, worker, job_id, pass, tile, lease_id, false),
+        ))
+    }
+
+    /// With no queued work, an idle worker audits a merged task that another
+    /// worker computed: by determinism it must reproduce the same bits.
+    fn try_audit(&self, st: &mut State, worker: &str) -> Option<v1::Task> {
+        let (job_id, (pass, tile)) = st
+            .jobs
+            .values()
+            .filter(|j| matches!(j.record.lifecycle, Lifecycle::Active | Lifecycle::Done))
+            .flat_map(|j| {
+                j.audits
+                    .iter()
+                    .filter(|(_, a)| a.leased.is_none() && a.first_worker != worker)
+                    .map(move |(k, _)| (j.record.id, *k))
+                    .take(1)
+            })
+            .next()?;
+        let lease_id = format!("{}-{}", self.inner.epoch, st.next_lease);
+        st.next_lease += 1;
+        let j = st.jobs.get_mut(&job_id).expect("job of the audit");
+        j.audits.get_mut(&(pass, tile)).expect("audit").leased = Some(lease_id.clone());
+        Some(self.grant(st, worker, job_id, pass, tile, lease_id, true))
+    }
+
+    /// Records a lease and builds its task.
+    #[allow(clippy::too_many_arguments)]
+    fn grant(
+        &self,
+        st: &mut State,
+        worker: &str,
+        job_id: JobId,
+        pass: u32,
+        tile: u32,
+        lease_id: String,
+        audit: bool,
+    ) -> v1::Task {
+        let timeout = self.inner.config.lease_timeout;
+        let j = &st.jobs[&job_id];
         let rect = j.grid.tile(tile as usize).expect("queued tile in grid");
         let range = j.passes[pass as usize];
         let task = v1::Task {
@@ -682,6 +767,7 @@ impl Scheduler {
                 worker: worker.to_string(),
                 deadline: Instant::now() + timeout,
                 status: LeaseStatus::Active,
+                audit,
             },
         );
         st.active.insert(lease_id.clone());
@@ -689,8 +775,7 @@ impl Scheduler {
             w.leases.insert(lease_id);
         }
         metrics::counter!("farm_leases_granted_total").increment(1);
-        metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
-        Ok(Some(task))
+        task
     }
 
     /// Extends `leases` of `worker`; returns the ones it must abandon.
@@ -713,6 +798,13 @@ impl Scheduler {
             let key = (lease.pass, lease.tile);
             let job = st.jobs.get_mut(&lease.job);
             match (&lease.status, job) {
+                (LeaseStatus::Active, Some(j)) if lease.audit => {
+                    if j.audits.get(&key).and_then(|a| a.leased.as_deref()) == Some(id.as_str()) {
+                        lease.deadline = deadline;
+                    } else {
+                        abandon.push(id.clone());
+                    }
+                }
                 // Expired but nobody took the task over: the worker may carry on.
                 (LeaseStatus::Expired, Some(j))
                     if j.record.lifecycle == Lifecycle::Active && j.queue.contains(&key) =>
@@ -834,7 +926,7 @@ impl Scheduler {
     /// it was merged (false: a duplicate of a task already done).
     pub async fn submit_result(&self, r: ResultSubmission) -> Result<bool, FarmError> {
         let limit = self.inner.config.strike_limit;
-        let (job, tile, pass, rect, range) = {
+        let (job, tile, pass, rect, range, is_audit) = {
             let mut guard = lock(&self.inner.state);
             let st = &mut *guard;
             Self::touch_worker(st, &r.worker_id)?;
@@ -865,6 +957,12 @@ impl Scheduler {
             }
         };
         metrics::counter!("farm_rays_total").increment(r.rays);
+        if is_audit {
+            self.finish_audit(&r.worker_id, &r.lease_id, job, pass, tile, digest(&r.sums));
+            return Ok(false);
+        }
+        let audit =
+            (rand::random::<f64>() < self.inner.config.audit_fraction).then(|| digest(&r.sums));
         let (reply, rx) = oneshot::channel();
         let request = MergeRequest {
             job,
@@ -873,6 +971,7 @@ impl Scheduler {
             sums,
             worker: r.worker_id,
             lease_id: r.lease_id,
+            audit,
             reply,
         };
         self.inner
@@ -883,6 +982,32 @@ impl Scheduler {
         rx.await.map_err(|_| FarmError::ShuttingDown)?
     }
 
+    /// Compares an audit's result with the merged one.
+    fn finish_audit(&self, worker: &str, lease: &str, job: JobId, pass: u32, tile: u32, got: u64) {
+        let mut guard = lock(&self.inner.state);
+        let st = &mut *guard;
+        st.end_lease(lease, LeaseStatus::Completed);
+        let Some(audit) = st
+            .jobs
+            .get_mut(&job)
+            .and_then(|j| j.audits.remove(&(pass, tile)))
+        else {
+            return;
+        };
+        if audit.digest == got {
+            metrics::counter!("farm_audits_total", "outcome" => "match").increment(1);
+            return;
+        }
+        metrics::counter!("farm_audits_total", "outcome" => "mismatch").increment(1);
+        tracing::error!(%job, pass, tile, first = %audit.first_worker, second = worker,
+            "audit mismatch: two workers rendered different bits for the same task");
+        for w in [audit.first_worker.as_str(), worker] {
+            if let Some(w) = st.workers.get_mut(w) {
+                w.mismatches += 1;
+            }
+        }
+    }
+
     /// Checks a result against its lease. The error carries the strike reason
     /// when the worker is at fault.
     #[allow(clippy::type_complexity)]
@@ -890,7 +1015,8 @@ impl Scheduler {
         &self,
         st: &State,
         r: &ResultSubmission,
-    ) -> Result<(JobId, u32, u32, TileRect, SampleRange), (FarmError, Option<&'static str>)> {
+    ) -> Result<(JobId, u32, u32, TileRect, SampleRange, bool), (FarmError, Option<&'static str>)>
+    {
         let Some(lease) = st.leases.get(&r.lease_id) else {
             return Err((FarmError::UnknownLease(r.lease_id.clone()), None));
         };
@@ -951,7 +1077,7 @@ impl Scheduler {
                 Some("wrong_samples"),
             ));
         }
-        Ok((lease.job, lease.tile, lease.pass, rect, range))
+        Ok((lease.job, lease.tile, lease.pass, rect, range, lease.audit))
     }
 
     // ----- jobs ----------------------------------------------------------
@@ -1240,6 +1366,7 @@ impl Scheduler {
                     samples_total: w.samples,
                     samples_per_second: w.rate.per_second(now),
                     strikes: w.strikes,
+                    audit_mismatches: w.mismatches,
                     registered_at_ms: w.registered_at_ms,
                     last_seen_ms_ago: idle_for.as_millis() as u64,
                 }
@@ -1445,6 +1572,7 @@ impl Inner {
         let mut changed: BTreeSet<JobId> = BTreeSet::new();
         let mut merged_count = 0u64;
         let mut samples_count = 0u64;
+        let mut audits_added = false;
         {
             let mut guard = lock(&self.state);
             let st = &mut *guard;
@@ -1494,6 +1622,19 @@ impl Inner {
                 }
                 // The submitter's lease is over whatever the outcome.
                 st.end_lease(&m.lease_id, LeaseStatus::Completed);
+                if let (Some(digest), Outcome::Merged | Outcome::Stored) = (m.audit, outcome)
+                    && let Some(j) = st.jobs.get_mut(&m.job)
+                {
+                    audits_added = true;
+                    j.audits.insert(
+                        (m.pass, m.tile),
+                        Audit {
+                            first_worker: m.worker.clone(),
+                            digest,
+                            leased: None,
+                        },
+                    );
+                }
             }
             metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
         }
@@ -1503,6 +1644,9 @@ impl Inner {
         metrics::histogram!("farm_commit_seconds").record(started.elapsed().as_secs_f64());
         for job in changed {
             let _ = self.events.send(job);
+        }
+        if audits_added {
+            self.work_available.notify_waiters();
         }
         for (m, outcome) in batch.into_iter().zip(outcomes) {
             let _ = m.reply.send(match outcome {

@@ -10,7 +10,9 @@ use serde_json::json;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Result<()> {
-    let farm = InProcessCoordinator::start(|_| {}).await?;
+    // Every result is also audited: re-rendered by the other worker when it
+    // is idle, which must give the same bits.
+    let farm = InProcessCoordinator::start(|c| c.scheduler.audit_fraction = 1.0).await?;
     let w1 = InProcessWorker::start(&farm.grpc, 1, "w1");
     let w2 = InProcessWorker::start(&farm.grpc, 1, "w2");
     let api = farm.api();
@@ -32,6 +34,16 @@ async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Resul
         .count();
     assert_eq!(busy, 2, "both workers rendered tasks: {workers}");
     assert_same_image(&api.exr(&id).await?, &local)?;
+    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    while api.metric("farm_audits_total{outcome=\"match\"}").await? < 1.0 {
+        assert!(std::time::Instant::now() < deadline, "no audit completed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        api.metric("farm_audits_total{outcome=\"mismatch\"}")
+            .await?,
+        0.0
+    );
     w1.stop().await?;
     w2.stop().await?;
     farm.stop().await

@@ -449,3 +449,64 @@ async fn a_task_failing_three_times_fails_its_job_with_the_reason() -> Result<()
     assert!(none.is_none());
     farm.stop().await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_audit_that_reproduces_different_bits_is_flagged_on_both_workers() -> Result<()> {
+    let farm = InProcessCoordinator::start(|c| c.scheduler.audit_fraction = 1.0).await?;
+    let api = farm.api();
+    let mut render = Render::small();
+    render.width = 8;
+    render.height = 8;
+    render.tile_size = 8;
+    render.spp = 8;
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let honest = InProcessWorker::start(&farm.grpc, 1, "honest");
+    api.wait_done(&id).await?;
+    honest.stop().await?;
+
+    // The only task is done; an idle worker is handed its audit.
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let me = client
+        .register(v1::RegisterRequest {
+            name: "auditor".into(),
+            threads: 1,
+            version: "test".into(),
+        })
+        .await?
+        .into_inner()
+        .worker_id;
+    let task = lease(&mut client, &me).await?;
+    assert_eq!(task.job_id, id);
+    // Well-formed (right size, non-negative, right counts) but different bits.
+    let t = task.tile.unwrap();
+    let rect = TileRect::new(t.x, t.y, t.width, t.height).unwrap();
+    let count = task.samples.unwrap().count;
+    let mut sums = TileSums::new(rect).encode();
+    for px in sums.chunks_exact_mut(ENCODED_PIXEL_BYTES) {
+        px[64..68].copy_from_slice(&count.to_le_bytes());
+    }
+    let merged = client
+        .submit_result(result_for(&me, &task, sums))
+        .await?
+        .into_inner()
+        .merged;
+    assert!(!merged, "an audit never changes the image");
+    let workers = api.workers().await?;
+    let mismatches: Vec<u64> = workers
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w["audit_mismatches"].as_u64().unwrap())
+        .collect();
+    assert_eq!(mismatches, vec![1, 1], "{workers}");
+    assert!(
+        api.metric("farm_audits_total{outcome=\"mismatch\"}")
+            .await?
+            >= 1.0
+    );
+    farm_tests::assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
+    farm.stop().await
+}
