@@ -133,7 +133,7 @@ fn digest(bytes: &[u8]) -> u64 {
 
 struct State {
     jobs: BTreeMap<JobId, JobRun>,
-    /// Every lease of this run, by id, until its job is deleted.
+    /// Every lease of this run, by id, until its job is done or deleted.
     leases: HashMap<String, Lease>,
     /// Ids of the leases in [`LeaseStatus::Active`], scanned for expiry.
     active: HashSet<String>,
@@ -1605,6 +1605,10 @@ impl Inner {
             for record in finished {
                 let id = record.id;
                 tracing::info!(job = %id, "job done");
+                // Spent leases of a finished job are only memory now; a late
+                // result for one is answered "unknown lease" and dropped.
+                st.leases
+                    .retain(|_, l| l.job != id || l.status == LeaseStatus::Active);
                 if let Some(j) = st.jobs.get_mut(&id) {
                     j.record = record;
                 }
