@@ -184,6 +184,9 @@ pub struct ExtendRequest {
     pub spp: Option<u64>,
     /// Samples per pixel to add to the current target.
     pub add_spp: Option<u64>,
+    /// A noise target (mean relative standard error of a tile's pixels,
+    /// e.g. 0.02): only tiles above it get more passes.
+    pub noise: Option<f64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, ToSchema)]
@@ -237,6 +240,8 @@ pub struct JobView {
     pub created_at_ms: u64,
     pub finished_at_ms: Option<u64>,
     pub failure: Option<String>,
+    /// The noise level of the last extend, when it asked for one.
+    pub noise_target: Option<f64>,
 }
 
 /// A task a worker is working on.

@@ -26,7 +26,7 @@ use crate::api::{
 };
 use crate::error::{ApiError, FarmError};
 use crate::job::JobId;
-use crate::scheduler::Scheduler;
+use crate::scheduler::{ExtendTo, Scheduler};
 
 /// Largest JSON request body.
 pub const MAX_JSON_BYTES: usize = 1 << 20;
@@ -246,17 +246,18 @@ async fn extend_job(
     ApiJson(request): ApiJson<ExtendRequest>,
 ) -> Result<Json<JobView>, ApiError> {
     let job = job_id(&id)?;
-    let (spp, add) = match (request.spp, request.add_spp) {
-        (Some(spp), None) => (spp, false),
-        (None, Some(add)) => (add, true),
+    let to = match (request.spp, request.add_spp, request.noise) {
+        (Some(spp), None, None) => ExtendTo::Total(spp),
+        (None, Some(add), None) => ExtendTo::Add(add),
+        (None, None, Some(noise)) => ExtendTo::Noise(noise),
         _ => {
             return Err(FarmError::Invalid(
-                "give exactly one of `spp` (new total) or `add_spp` (samples to add)".into(),
+                "give exactly one of `spp` (new total), `add_spp` (samples to add) or `noise` (target relative standard error)".into(),
             )
             .into());
         }
     };
-    Ok(Json(app.scheduler.extend(job, spp, add).await?))
+    Ok(Json(app.scheduler.extend(job, to).await?))
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", params(("id" = String, Path)),

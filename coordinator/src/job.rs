@@ -57,6 +57,13 @@ pub struct JobRecord {
     /// target. Earlier off-grid targets stay pass boundaries, because the
     /// passes up to them may already be merged (see [`passes`]).
     pub spp_history: Vec<u32>,
+    /// Per tile, how many of [`passes`] it must merge; `None`: all of them.
+    /// Set by an extend to a noise target, where only noisy tiles get more.
+    #[serde(default)]
+    pub tile_passes: Option<Vec<u32>>,
+    /// The noise level the last extend asked for, if it asked for one.
+    #[serde(default)]
+    pub noise_target: Option<f64>,
     pub lifecycle: Lifecycle,
     /// Why the job failed, in words a user can act on.
     pub failure: Option<String>,

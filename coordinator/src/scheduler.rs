@@ -56,6 +56,18 @@ impl Default for SchedulerConfig {
     }
 }
 
+/// What an extend asks for.
+#[derive(Clone, Copy, Debug)]
+pub enum ExtendTo {
+    /// A new total spp for every tile.
+    Total(u64),
+    /// More spp for every tile.
+    Add(u64),
+    /// Only tiles whose mean relative standard error is above this get
+    /// more passes, as many as should bring them to it.
+    Noise(f64),
+}
+
 /// A result as received, before validation.
 pub struct ResultSubmission {
     pub worker_id: String,
@@ -147,6 +159,9 @@ struct JobRun {
     record: JobRecord,
     /// The job's sample ranges in merge order.
     passes: Vec<SampleRange>,
+    /// Per tile, the passes it must merge (all of `passes` unless a noise
+    /// target spared it some).
+    targets: Vec<u32>,
     grid: TileGrid,
     tiles: Vec<TileRun>,
     /// Tasks ready to lease, `(pass, tile)`: the lowest pass first, which is
@@ -277,6 +292,7 @@ impl JobRun {
         let passes = record.passes();
         let acc: Vec<TileSums> = grid.tiles().map(TileSums::new).collect();
         JobRun {
+            targets: Vec::new(),
             tiles: vec![TileRun::default(); grid.len()],
             passes,
             grid,
@@ -297,11 +313,16 @@ impl JobRun {
 
     /// Recomputes the queue and counters from the tiles' merge state.
     fn rebuild(&mut self) {
-        let n = self.passes.len() as u32;
+        let all = self.passes.len() as u32;
+        self.targets = match &self.record.tile_passes {
+            Some(v) if v.len() == self.tiles.len() => v.iter().map(|&n| n.min(all)).collect(),
+            _ => vec![all; self.tiles.len()],
+        };
         self.queue.clear();
         self.tiles_complete = 0;
         self.tasks_done = 0;
         for (t, tile) in self.tiles.iter().enumerate() {
+            let n = self.targets[t];
             if tile.merged >= n {
                 self.tiles_complete += 1;
             }
@@ -336,7 +357,24 @@ impl JobRun {
     }
 
     fn tasks_total(&self) -> u64 {
-        self.passes.len() as u64 * self.grid.len() as u64
+        self.targets.iter().map(|&n| n as u64).sum()
+    }
+
+    /// Samples per pixel tile `t` has when all its target passes are merged.
+    fn tile_target_spp(&self, t: usize) -> u32 {
+        self.targets[t]
+            .checked_sub(1)
+            .and_then(|k| self.passes.get(k as usize))
+            .map_or(0, |p| p.end())
+    }
+
+    /// Samples per pixel tile `t` has merged.
+    fn tile_spp(&self, t: usize) -> u32 {
+        self.tiles[t]
+            .merged
+            .checked_sub(1)
+            .and_then(|k| self.passes.get(k as usize))
+            .map_or(0, |p| p.end())
     }
 
     fn state_view(&self) -> JobStateView {
@@ -371,12 +409,9 @@ impl JobRun {
             .enumerate()
             .map(|(t, tile)| {
                 let rect = self.grid.tile(t).expect("tile in grid");
-                let done = tile
-                    .merged
-                    .checked_sub(1)
-                    .and_then(|k| self.passes.get(k as usize))
-                    .map_or(0, |p| p.end());
-                (r.target_spp() - done.min(r.target_spp())) as u64 * rect.pixel_count() as u64
+                let _ = tile;
+                let (done, target) = (self.tile_spp(t), self.tile_target_spp(t));
+                (target - done.min(target)) as u64 * rect.pixel_count() as u64
             })
             .sum();
         let _ = pixels;
@@ -414,6 +449,7 @@ impl JobRun {
             created_at_ms: r.created_at_ms,
             finished_at_ms: r.finished_at_ms,
             failure: r.failure.clone(),
+            noise_target: r.noise_target,
         }
     }
 }
@@ -1152,6 +1188,8 @@ impl Scheduler {
                     tile_size: spec.tile_size,
                     priority: spec.priority,
                     spp_history: vec![spec.spp],
+                    tile_passes: None,
+                    noise_target: None,
                     lifecycle: Lifecycle::Active,
                     failure: None,
                     created_at_ms: now_ms(),
@@ -1176,8 +1214,8 @@ impl Scheduler {
         Ok(view)
     }
 
-    /// Raises the job's target to `spp` (`add`: by `spp`).
-    pub async fn extend(&self, job: JobId, spp: u64, add: bool) -> Result<JobView, FarmError> {
+    /// Gives a running or finished job more passes.
+    pub async fn extend(&self, job: JobId, to: ExtendTo) -> Result<JobView, FarmError> {
         let limits = self.inner.config.limits;
         self.control(move |inner| {
             let mut record = {
@@ -1202,15 +1240,45 @@ impl Scheduler {
                 }
             }
             let current = record.target_spp() as u64;
-            let target = if add {
-                current.saturating_add(spp)
-            } else {
-                spp
+            let (target, needs): (u64, Option<Vec<u32>>) = match to {
+                ExtendTo::Total(spp) => (spp, None),
+                ExtendTo::Add(0) => {
+                    return Err(FarmError::Invalid("add_spp must be at least 1".into()));
+                }
+                ExtendTo::Add(n) => (current.saturating_add(n), None),
+                ExtendTo::Noise(x) => {
+                    if !(x.is_finite() && x > 0.0) {
+                        return Err(FarmError::Invalid(format!(
+                            "noise must be a positive number (a relative standard error, e.g. 0.02), got {x}"
+                        )));
+                    }
+                    let st = lock(&inner.state);
+                    let j = &st.jobs[&job];
+                    // Noise falls as 1/sqrt(spp): a tile above the target
+                    // needs spp * (noise / target)^2; the others keep theirs.
+                    let needs: Vec<u32> = (0..j.tiles.len())
+                        .map(|t| {
+                            let planned = j.tile_target_spp(t);
+                            let (sum, n) = tile_noise(&j.acc[t]);
+                            let noise = if n == 0 { 0.0 } else { sum / n as f64 };
+                            if noise <= x {
+                                return planned;
+                            }
+                            let have = j.tile_spp(t).max(1) as f64;
+                            let need = (have * (noise / x).powi(2)).ceil();
+                            (need.min(limits.max_spp as f64) as u32).max(planned)
+                        })
+                        .collect();
+                    if needs.iter().enumerate().all(|(t, &n)| n <= j.tile_target_spp(t)) {
+                        return Err(FarmError::Invalid(format!(
+                            "every tile is already at or below noise {x} (or at the spp limit): nothing to add"
+                        )));
+                    }
+                    let max = needs.iter().copied().max().unwrap_or(0) as u64;
+                    (max.max(current), Some(needs))
+                }
             };
-            if add && spp == 0 {
-                return Err(FarmError::Invalid("add_spp must be at least 1".into()));
-            }
-            if target <= current {
+            if needs.is_none() && target <= current {
                 return Err(FarmError::Invalid(format!(
                     "the new total spp {target} must exceed the current target {current}"
                 )));
@@ -1231,7 +1299,25 @@ impl Scheduler {
                     limits.max_tasks
                 )));
             }
-            record.spp_history.push(target);
+            if target as u64 > current {
+                record.spp_history.push(target);
+            }
+            let all = passes(record.pass_spp, &record.spp_history);
+            // A tile's target is the first pass boundary at or past its need.
+            record.tile_passes = needs.map(|needs| {
+                needs
+                    .iter()
+                    .map(|&need| {
+                        all.iter()
+                            .position(|p| p.end() >= need)
+                            .map_or(all.len(), |i| i + 1) as u32
+                    })
+                    .collect()
+            });
+            record.noise_target = match to {
+                ExtendTo::Noise(x) => Some(x),
+                _ => None,
+            };
             record.lifecycle = Lifecycle::Active;
             record.finished_at_ms = None;
             let mut txn = inner.store.write()?;
@@ -1470,7 +1556,7 @@ impl Inner {
                         dirty: false,
                         samples: 0,
                         done: Vec::new(),
-                        was_complete: t.merged as usize >= j.passes.len(),
+                        was_complete: t.merged >= j.targets[m.tile as usize],
                     }
                 });
             }
@@ -1528,9 +1614,9 @@ impl Inner {
             {
                 let st = lock(&self.state);
                 let mut newly: HashMap<JobId, i64> = HashMap::new();
-                for ((job, _), w) in &works {
+                for ((job, tile), w) in &works {
                     let Some(j) = st.jobs.get(job) else { continue };
-                    let now_complete = w.merged as usize >= j.passes.len();
+                    let now_complete = w.merged >= j.targets[*tile as usize];
                     *newly.entry(*job).or_default() += now_complete as i64 - w.was_complete as i64;
                 }
                 for (job, delta) in newly {
@@ -1587,11 +1673,11 @@ impl Inner {
                     j.noise.get_mut().unwrap_or_else(|e| e.into_inner())[tile as usize] = None;
                     j.acc[tile as usize] = w.acc;
                 }
-                let passes = j.passes.len();
+                let target = j.targets[tile as usize];
                 let t = &mut j.tiles[tile as usize];
                 t.merged = w.merged;
                 t.pending = w.pending;
-                let now_complete = t.merged as usize >= passes;
+                let now_complete = t.merged >= target;
                 if now_complete && !w.was_complete {
                     j.tiles_complete += 1;
                 }

@@ -255,3 +255,58 @@ async fn event_stream_reports_progress_until_done() -> Result<()> {
     worker.stop().await?;
     farm.stop().await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn extending_to_a_noise_target_adds_passes_only_to_noisy_tiles() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let worker = InProcessWorker::start(&farm.grpc, 2, "w");
+    let api = farm.api();
+    let mut render = Render::small();
+    render.spp = 16;
+    render.pass_spp = 8;
+    let id = api.submit(&render.job_body()).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let before = api.wait_done(&id).await?;
+    let noise = before["noise"].as_f64().unwrap();
+    assert!(noise > 0.0);
+    // The job's mean: some tiles are above it, some below.
+    let after = api.extend(&id, &json!({ "noise": noise })).await?;
+    assert_eq!(after["noise_target"].as_f64(), Some(noise));
+    assert!(after["spp"].as_u64().unwrap() > 16, "{after}");
+    let done = api.wait_done(&id).await?;
+    assert_eq!(
+        done["spp_reached"], 16,
+        "quiet tiles got no more samples: {done}"
+    );
+    assert!(done["noise"].as_f64().unwrap() < noise, "{done}");
+    // Per tile the sample counts are uniform; quiet tiles stayed at 16.
+    let exr = farm_core::output::exr::decode(&api.exr(&id).await?)?;
+    let samples = exr.samples.expect("sample-count layer");
+    let mut per_tile = std::collections::BTreeMap::new();
+    for y in 0..32usize {
+        for x in 0..32usize {
+            per_tile
+                .entry((x / 16, y / 16))
+                .or_insert_with(std::collections::BTreeSet::new)
+                .insert(samples[y * 32 + x] as u32);
+        }
+    }
+    assert!(per_tile.values().all(|s| s.len() == 1), "{per_tile:?}");
+    let counts: std::collections::BTreeSet<u32> = per_tile
+        .values()
+        .map(|s| *s.iter().next().unwrap())
+        .collect();
+    assert!(counts.contains(&16) && counts.len() >= 2, "{counts:?}");
+    // Asking for a level every tile already meets is refused.
+    let r = api
+        .client()
+        .post(api.url(&format!("/api/v1/jobs/{id}/extend")))
+        .json(&json!({ "noise": 1000.0 }))
+        .send()
+        .await?;
+    assert_eq!(r.status().as_u16(), 422);
+    worker.stop().await?;
+    farm.stop().await
+}
