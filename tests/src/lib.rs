@@ -310,7 +310,7 @@ impl Api {
             if Instant::now() > deadline {
                 bail!("job {id} did not get there within {JOB_TIMEOUT:?}");
             }
-            tokio::time::sleep(Duration::from_millis(50)).await;
+            tokio::time::sleep(Duration::from_millis(20)).await;
         }
     }
 

@@ -87,14 +87,15 @@ async fn killed_coordinator_resumes_from_its_store_with_the_same_bits() -> Resul
     .await?;
     let grpc = first.grpc.clone();
     let api = Api::new(&first.http);
+    // 4 tiles x 32 passes: long enough to be killed in the middle.
     let mut render = Render::small();
-    render.spp = 64;
+    render.spp = 256;
     render.pass_spp = 8;
     let id = api.submit(&render.job_body()).await?["id"]
         .as_str()
         .unwrap()
         .to_string();
-    let total = 4 * 8;
+    let total = 4 * 32;
 
     // A worker that lives through the crash: it retries with backoff and
     // registers again with the restarted coordinator.
@@ -122,7 +123,7 @@ async fn killed_coordinator_resumes_from_its_store_with_the_same_bits() -> Resul
     let local = render.local_exr().await?;
     let done = api.wait_done(&id).await?;
     assert_eq!(done["tasks_done"], total);
-    assert_eq!(done["spp_reached"], 64);
+    assert_eq!(done["spp_reached"], 256);
     // Bits equal to the local render, sample counts included: a pass merged
     // twice or lost would change both.
     assert_same_image(&api.exr(&id).await?, &local)?;
