@@ -431,3 +431,107 @@ fn light_sampling_is_exact_at_grazing_angles_below_the_light() {
         );
     }
 }
+
+/// Every material and light type in one scene, with thin lens.
+fn kitchen_sink() -> SceneDesc {
+    let mut desc = SceneDesc::builtin("cornell-seed").unwrap();
+    desc.camera.aperture_radius = 0.05;
+    desc.camera.focus_distance = Some(3.5);
+    let m = &mut desc.materials;
+    m.insert(
+        "mirror".into(),
+        MaterialDesc::Conductor {
+            eta: [0.2, 0.9, 1.1],
+            k: [3.9, 2.4, 2.2],
+            roughness: 0.0,
+        },
+    );
+    m.insert(
+        "gold".into(),
+        MaterialDesc::Conductor {
+            eta: [0.143, 0.374, 1.442],
+            k: [3.983, 2.385, 1.603],
+            roughness: 0.3,
+        },
+    );
+    m.insert(
+        "glass".into(),
+        MaterialDesc::Dielectric {
+            ior: 1.5,
+            roughness: 0.0,
+        },
+    );
+    m.insert(
+        "frosted".into(),
+        MaterialDesc::Dielectric {
+            ior: 1.33,
+            roughness: 0.4,
+        },
+    );
+    desc.shapes[6] = ShapeDesc::Sphere {
+        center: [0.335, -0.7, 0.38],
+        radius: 0.3,
+        material: "glass".into(),
+        emission: None,
+    };
+    desc.shapes.push(ShapeDesc::Sphere {
+        center: [-0.5, 0.5, 0.3],
+        radius: 0.15,
+        material: "frosted".into(),
+        emission: None,
+    });
+    desc.shapes.push(ShapeDesc::Sphere {
+        center: [0.5, 0.4, -0.5],
+        radius: 0.2,
+        material: "gold".into(),
+        emission: None,
+    });
+    desc.shapes.push(ShapeDesc::Sphere {
+        center: [0.0, 0.6, -0.6],
+        radius: 0.05,
+        material: "white".into(),
+        emission: Some([20.0, 20.0, 20.0]),
+    });
+    desc.shapes.push(ShapeDesc::Mesh {
+        positions: vec![[-0.9, -0.9, -0.9], [-0.5, -0.9, -0.9], [-0.7, -0.3, -0.9]],
+        triangles: vec![[0, 1, 2]],
+        material: "mirror".into(),
+        emission: Some([2.0, 1.0, 0.5]),
+        transform: None,
+    });
+    desc.lights.push(LightDesc::Distant {
+        direction: [0.3, -1.0, -0.2],
+        irradiance: [0.5, 0.5, 0.5],
+    });
+    desc.lights.push(LightDesc::Environment {
+        radiance: [0.05, 0.05, 0.08],
+    });
+    desc
+}
+
+#[test]
+fn every_material_and_light_gives_finite_non_negative_radiance() {
+    let desc = kitchen_sink();
+    let scene = Scene::build(&desc).unwrap();
+    for integrator in IntegratorKind::ALL {
+        let s = settings(32, 32, integrator, 12);
+        let sums = render_tile(
+            &scene,
+            &s,
+            TileRect::full(32, 32).unwrap(),
+            SampleRange::new(0, 16).unwrap(),
+        );
+        for p in sums.pixels() {
+            let m = p.mean();
+            assert!(
+                m.iter().all(|v| v.is_finite() && *v >= 0.0),
+                "{integrator}: {m:?}"
+            );
+        }
+        let all: Vec<&PixelSums> = sums.pixels().iter().collect();
+        assert!(
+            mean_and_error(&all, 1).0 > 0.01,
+            "{integrator}: the scene is lit"
+        );
+    }
+}
