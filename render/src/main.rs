@@ -27,7 +27,7 @@ use indicatif::{ProgressBar, ProgressStyle};
     about = "Render a scene with the farm's path tracer"
 )]
 struct Args {
-    /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json).
+    /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json, .obj).
     #[arg(long, default_value = "cornell-box")]
     scene: String,
     #[arg(long, default_value_t = 256)]
@@ -110,6 +110,20 @@ fn load_scene(name: &str) -> Result<(SceneDesc, Vec<u8>), Failure> {
             BUILTIN_NAMES.join(", ")
         ))
     })?;
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("obj"))
+    {
+        // References resolve next to the OBJ file only (checked by the importer).
+        let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+        let desc = farm_core::import::obj::import(name, &bytes, &|reference| {
+            std::fs::read(dir.join(reference)).ok()
+        })
+        .map_err(|e| Failure::Scene(e.to_string()))?;
+        // The farm (and the EXR's scene hash) see the scene in our JSON format.
+        let json = desc.to_json();
+        return Ok((desc, json));
+    }
     let desc = SceneDesc::from_json(&bytes).map_err(|e| Failure::Scene(format!("{name}: {e}")))?;
     Ok((desc, bytes))
 }

@@ -1,0 +1,59 @@
+//! Importers: scenes from other tools' formats, mapped onto [`SceneDesc`] so
+//! that nothing renders differently because of the format it came from.
+//! Every file an importer reads besides the main one goes through a
+//! resolver, so a caller decides where references may point (a bundle, a
+//! directory) and paths cannot escape it.
+
+pub mod obj;
+
+use thiserror::Error;
+
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum ImportError {
+    #[error("{file}: {message}")]
+    Malformed { file: String, message: String },
+    #[error("{file} refers to `{reference}`, which {reason}")]
+    Reference {
+        file: String,
+        reference: String,
+        reason: String,
+    },
+    #[error("{file}: {0}", file = .1)]
+    Scene(crate::scene::SceneError, String),
+}
+
+/// A reference inside a scene file is allowed only as a plain relative path
+/// below the scene's own directory: no absolute paths, no `..`, no URLs.
+pub fn check_relative_reference(reference: &str) -> Result<(), String> {
+    if reference.contains("://") {
+        return Err("is a URL; only files next to the scene can be referenced".into());
+    }
+    let path = std::path::Path::new(reference);
+    if path.is_absolute() || reference.starts_with('/') || reference.starts_with('\\') {
+        return Err("is an absolute path; only relative paths are allowed".into());
+    }
+    if path
+        .components()
+        .any(|c| matches!(c, std::path::Component::ParentDir))
+    {
+        return Err("leaves the scene's directory (`..`)".into());
+    }
+    Ok(())
+}
+
+/// A camera that frames the axis-aligned box `[min, max]` from +z with a
+/// 40° vertical field of view: the default for formats without cameras.
+pub(crate) fn framing_camera(min: glam::Vec3, max: glam::Vec3) -> crate::scene::CameraDesc {
+    let center = (min + max) * 0.5;
+    let radius = ((max - min).length() * 0.5).max(1e-3);
+    let fov = 40.0f32;
+    let distance = radius / (fov.to_radians() * 0.5).sin();
+    crate::scene::CameraDesc {
+        position: (center + glam::Vec3::new(0.0, 0.0, distance)).to_array(),
+        look_at: center.to_array(),
+        up: [0.0, 1.0, 0.0],
+        fov_y_degrees: fov,
+        aperture_radius: 0.0,
+        focus_distance: None,
+    }
+}
