@@ -27,7 +27,7 @@ use indicatif::{ProgressBar, ProgressStyle};
     about = "Render a scene with the farm's path tracer"
 )]
 struct Args {
-    /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json, .obj).
+    /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json, .obj, .gltf, .glb).
     #[arg(long, default_value = "cornell-box")]
     scene: String,
     #[arg(long, default_value_t = 256)]
@@ -98,6 +98,12 @@ enum Failure {
     Farm(String),
 }
 
+type Importer = fn(
+    &str,
+    &[u8],
+    &dyn Fn(&str) -> Option<Vec<u8>>,
+) -> Result<SceneDesc, farm_core::import::ImportError>;
+
 fn load_scene(name: &str) -> Result<(SceneDesc, Vec<u8>), Failure> {
     if let Some(desc) = SceneDesc::builtin(name) {
         let bytes = desc.to_json();
@@ -110,13 +116,18 @@ fn load_scene(name: &str) -> Result<(SceneDesc, Vec<u8>), Failure> {
             BUILTIN_NAMES.join(", ")
         ))
     })?;
-    if path
+    let extension = path
         .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("obj"))
-    {
-        // References resolve next to the OBJ file only (checked by the importer).
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    let importer: Option<Importer> = match extension.as_deref() {
+        Some("obj") => Some(farm_core::import::obj::import),
+        Some("gltf" | "glb") => Some(farm_core::import::gltf::import),
+        _ => None,
+    };
+    if let Some(importer) = importer {
+        // References resolve next to the scene file only (checked by the importer).
         let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-        let desc = farm_core::import::obj::import(name, &bytes, &|reference| {
+        let desc = importer(name, &bytes, &|reference| {
             std::fs::read(dir.join(reference)).ok()
         })
         .map_err(|e| Failure::Scene(e.to_string()))?;

@@ -4,6 +4,7 @@
 //! resolver, so a caller decides where references may point (a bundle, a
 //! directory) and paths cannot escape it.
 
+pub mod gltf;
 pub mod obj;
 
 use thiserror::Error;
@@ -56,4 +57,22 @@ pub(crate) fn framing_camera(min: glam::Vec3, max: glam::Vec3) -> crate::scene::
         aperture_radius: 0.0,
         focus_distance: None,
     }
+}
+
+/// GGX roughness for a Blinn–Phong exponent: α = √(2/(n+2)), roughness = √α.
+pub(crate) fn roughness_from_shininess(ns: Option<f32>) -> f32 {
+    match ns {
+        Some(ns) if ns.is_finite() && ns >= 0.0 => (2.0 / (ns + 2.0)).sqrt().sqrt().clamp(0.0, 1.0),
+        _ => 1.0,
+    }
+}
+
+/// (η, κ) of a conductor with normal-incidence reflectance `r` and edge tint `g`.
+pub(crate) fn artist_friendly_conductor(r: f32, g: f32) -> (f32, f32) {
+    let r = r.clamp(0.0, 0.99);
+    let n_min = (1.0 - r) / (1.0 + r);
+    let n_max = (1.0 + r.sqrt()) / (1.0 - r.sqrt());
+    let n = g * n_min + (1.0 - g) * n_max;
+    let k2 = ((n + 1.0) * (n + 1.0) * r - (n - 1.0) * (n - 1.0)) / (1.0 - r);
+    (n, k2.max(0.0).sqrt())
 }

@@ -16,25 +16,11 @@ use std::path::Path;
 
 use glam::Vec3;
 
-use super::{ImportError, check_relative_reference, framing_camera};
+use super::{
+    ImportError, artist_friendly_conductor, check_relative_reference, framing_camera,
+    roughness_from_shininess,
+};
 use crate::scene::{FORMAT, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
-
-fn roughness_from_shininess(ns: Option<f32>) -> f32 {
-    match ns {
-        Some(ns) if ns.is_finite() && ns >= 0.0 => (2.0 / (ns + 2.0)).sqrt().sqrt().clamp(0.0, 1.0),
-        _ => 1.0,
-    }
-}
-
-/// (η, κ) of a conductor with normal-incidence reflectance `r` and edge tint `g`.
-fn artist_friendly_conductor(r: f32, g: f32) -> (f32, f32) {
-    let r = r.clamp(0.0, 0.99);
-    let n_min = (1.0 - r) / (1.0 + r);
-    let n_max = (1.0 + r.sqrt()) / (1.0 - r.sqrt());
-    let n = g * n_min + (1.0 - g) * n_max;
-    let k2 = ((n + 1.0) * (n + 1.0) * r - (n - 1.0) * (n - 1.0)) / (1.0 - r);
-    (n, k2.max(0.0).sqrt())
-}
 
 fn finite3(v: Option<[f32; 3]>) -> Option<[f32; 3]> {
     v.filter(|c| c.iter().all(|x| x.is_finite()))
@@ -287,6 +273,7 @@ newmtl lamp\nKd 0.5 0.5 0.5\nKe 4 4 4\n";
 
     #[test]
     fn metal_fit_reproduces_its_reflectance_at_normal_incidence() {
+        use super::super::artist_friendly_conductor;
         for r in [0.04f32, 0.5, 0.95] {
             let (n, k) = artist_friendly_conductor(r, r);
             let f = ((n - 1.0).powi(2) + k * k) / ((n + 1.0).powi(2) + k * k);

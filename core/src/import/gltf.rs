@@ -1,0 +1,423 @@
+//! glTF 2.0 (`.gltf` with its buffers, `.glb`) through the `gltf` crate.
+//!
+//! The default scene's node hierarchy is flattened (world transforms applied
+//! to the positions). Materials: `KHR_materials_transmission` ≥ 0.5 →
+//! dielectric with `KHR_materials_ior` (default 1.5); metallic ≥ 0.5 →
+//! conductor reproducing the base colour at normal incidence (Gulbrandsen
+//! 2014); otherwise diffuse base colour. Roughness is glTF's perceptual
+//! roughness, as in our format. `emissiveFactor × emissive_strength` makes an
+//! emitter. `KHR_lights_punctual`: point → point light, directional →
+//! distant light, spot → point light (cone falloff not supported). The
+//! first camera in the scene is used; otherwise one frames the geometry.
+//! Textures are not read (base-colour textures come with issue 4's rest).
+
+use glam::{Mat4, Vec3, Vec4};
+
+use super::{ImportError, artist_friendly_conductor, check_relative_reference, framing_camera};
+use crate::scene::{CameraDesc, FORMAT, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
+
+/// Deepest node hierarchy accepted (glTF forbids cycles; this bounds the walk anyway).
+const MAX_DEPTH: usize = 64;
+
+fn malformed(file: &str, message: impl Into<String>) -> ImportError {
+    ImportError::Malformed {
+        file: file.to_string(),
+        message: message.into(),
+    }
+}
+
+fn decode_data_uri(file: &str, uri: &str) -> Result<Vec<u8>, ImportError> {
+    use base64::Engine;
+    let (header, data) = uri
+        .split_once(',')
+        .ok_or_else(|| malformed(file, "data URI without a comma"))?;
+    if !header.ends_with(";base64") {
+        return Err(malformed(file, "only base64 data URIs are supported"));
+    }
+    base64::engine::general_purpose::STANDARD
+        .decode(data)
+        .map_err(|e| malformed(file, format!("data URI: {e}")))
+}
+
+fn material_of(m: &gltf::Material) -> (MaterialDesc, Option<[f32; 3]>) {
+    let pbr = m.pbr_metallic_roughness();
+    let base = pbr.base_color_factor();
+    let rgb = [base[0], base[1], base[2]].map(|c| {
+        if c.is_finite() {
+            c.clamp(0.0, 1.0)
+        } else {
+            0.8
+        }
+    });
+    let roughness = pbr.roughness_factor();
+    let roughness = if roughness.is_finite() {
+        roughness.clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
+    let metallic = pbr.metallic_factor();
+    let transmission = m.transmission().map_or(0.0, |t| t.transmission_factor());
+    let desc = if transmission >= 0.5 {
+        let ior = m
+            .ior()
+            .filter(|n| n.is_finite() && *n >= 1.0 / 8.0 && *n <= 8.0)
+            .unwrap_or(1.5);
+        MaterialDesc::Dielectric { ior, roughness }
+    } else if metallic >= 0.5 {
+        let (mut eta, mut k) = ([0.0; 3], [0.0; 3]);
+        for c in 0..3 {
+            (eta[c], k[c]) = artist_friendly_conductor(rgb[c], rgb[c]);
+        }
+        MaterialDesc::Conductor { eta, k, roughness }
+    } else {
+        MaterialDesc::Diffuse { albedo: rgb }
+    };
+    let strength = m.emissive_strength().unwrap_or(1.0);
+    let emission = m.emissive_factor().map(|c| c * strength);
+    let emission = (emission.iter().all(|c| c.is_finite() && *c >= 0.0)
+        && emission.iter().any(|&c| c > 0.0))
+    .then_some(emission);
+    (desc, emission)
+}
+
+/// Imports glTF JSON or GLB bytes; `resolve` returns the bytes of a
+/// referenced buffer file (a plain relative path, already checked).
+pub fn import(
+    file_name: &str,
+    bytes: &[u8],
+    resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+) -> Result<SceneDesc, ImportError> {
+    let document =
+        gltf::Gltf::from_slice(bytes).map_err(|e| malformed(file_name, e.to_string()))?;
+    let mut buffers = Vec::new();
+    for buffer in document.buffers() {
+        let data = match buffer.source() {
+            gltf::buffer::Source::Bin => document.blob.clone().ok_or_else(|| {
+                malformed(
+                    file_name,
+                    "buffer refers to a GLB binary chunk that is missing",
+                )
+            })?,
+            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => {
+                decode_data_uri(file_name, uri)?
+            }
+            gltf::buffer::Source::Uri(uri) => {
+                let reference = urlencoding_decode(uri);
+                check_relative_reference(&reference).map_err(|reason| ImportError::Reference {
+                    file: file_name.to_string(),
+                    reference: reference.clone(),
+                    reason,
+                })?;
+                resolve(&reference).ok_or_else(|| ImportError::Reference {
+                    file: file_name.to_string(),
+                    reference: reference.clone(),
+                    reason: "was not found next to it".into(),
+                })?
+            }
+        };
+        if data.len() < buffer.length() {
+            return Err(malformed(
+                file_name,
+                format!(
+                    "buffer {} has {} bytes, the file declares {}",
+                    buffer.index(),
+                    data.len(),
+                    buffer.length()
+                ),
+            ));
+        }
+        buffers.push(data);
+    }
+
+    let mut materials = std::collections::BTreeMap::from([(
+        "default".to_string(),
+        MaterialDesc::Diffuse { albedo: [0.8; 3] },
+    )]);
+    let mut emission_of = std::collections::HashMap::new();
+    for m in document.materials() {
+        let (desc, emission) = material_of(&m);
+        let name = format!(
+            "{}:{}",
+            m.index().unwrap_or(0),
+            m.name().unwrap_or("material")
+        );
+        materials.insert(name.clone(), desc);
+        emission_of.insert(m.index(), (name, emission));
+    }
+
+    let scene = document
+        .default_scene()
+        .or_else(|| document.scenes().next())
+        .ok_or_else(|| malformed(file_name, "no scene"))?;
+    let mut shapes = Vec::new();
+    let mut lights = Vec::new();
+    let mut camera: Option<CameraDesc> = None;
+    let (mut min, mut max) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+    let mut stack: Vec<(gltf::Node, Mat4, usize)> =
+        scene.nodes().map(|n| (n, Mat4::IDENTITY, 0)).collect();
+    while let Some((node, parent, depth)) = stack.pop() {
+        if depth > MAX_DEPTH {
+            return Err(malformed(
+                file_name,
+                format!("node hierarchy deeper than {MAX_DEPTH} (a cycle?)"),
+            ));
+        }
+        let world = parent * Mat4::from_cols_array_2d(&node.transform().matrix());
+        if !world.is_finite() {
+            return Err(malformed(
+                file_name,
+                format!("node {} has a non-finite transform", node.index()),
+            ));
+        }
+        for child in node.children() {
+            stack.push((child, world, depth + 1));
+        }
+        if let Some(mesh) = node.mesh() {
+            for primitive in mesh.primitives() {
+                if primitive.mode() != gltf::mesh::Mode::Triangles {
+                    continue; // points and lines have no area
+                }
+                let reader = primitive.reader(|b| buffers.get(b.index()).map(Vec::as_slice));
+                let positions: Vec<[f32; 3]> = reader
+                    .read_positions()
+                    .ok_or_else(|| {
+                        malformed(
+                            file_name,
+                            format!("mesh {} has a primitive without positions", mesh.index()),
+                        )
+                    })?
+                    .map(|p| world.transform_point3(Vec3::from(p)).to_array())
+                    .collect();
+                let indices: Vec<u32> = match reader.read_indices() {
+                    Some(i) => i.into_u32().collect(),
+                    None => (0..positions.len() as u32).collect(),
+                };
+                let triangles: Vec<[u32; 3]> = indices
+                    .chunks_exact(3)
+                    .map(|t| [t[0], t[1], t[2]])
+                    .collect();
+                for p in &positions {
+                    min = min.min(Vec3::from(*p));
+                    max = max.max(Vec3::from(*p));
+                }
+                let (material, emission) = emission_of
+                    .get(&primitive.material().index())
+                    .cloned()
+                    .unwrap_or(("default".to_string(), None));
+                shapes.push(ShapeDesc::Mesh {
+                    positions,
+                    triangles,
+                    material,
+                    emission,
+                    transform: None,
+                });
+            }
+        }
+        if camera.is_none()
+            && let Some(cam) = node.camera()
+            && let gltf::camera::Projection::Perspective(p) = cam.projection()
+        {
+            let eye = world.transform_point3(Vec3::ZERO);
+            let forward = world.transform_vector3(Vec3::NEG_Z).normalize_or_zero();
+            let up = world.transform_vector3(Vec3::Y).normalize_or_zero();
+            camera = Some(CameraDesc {
+                position: eye.to_array(),
+                look_at: (eye + forward).to_array(),
+                up: up.to_array(),
+                fov_y_degrees: p.yfov().to_degrees(),
+                aperture_radius: 0.0,
+                focus_distance: None,
+            });
+        }
+        if let Some(light) = node.light() {
+            let color = Vec3::from(light.color()) * light.intensity();
+            let position = world.transform_point3(Vec3::ZERO);
+            lights.push(match light.kind() {
+                gltf::khr_lights_punctual::Kind::Directional => LightDesc::Distant {
+                    direction: (world * Vec4::new(0.0, 0.0, -1.0, 0.0))
+                        .truncate()
+                        .normalize_or_zero()
+                        .to_array(),
+                    irradiance: color.to_array(),
+                },
+                _ => LightDesc::Point {
+                    position: position.to_array(),
+                    intensity: color.to_array(),
+                },
+            });
+        }
+    }
+    if shapes.is_empty() {
+        return Err(malformed(file_name, "the scene has no triangles"));
+    }
+    if lights.is_empty() && !shapes.iter().any(|s| s.emission().is_some()) {
+        lights.push(LightDesc::Environment { radiance: [1.0; 3] });
+    }
+    let desc = SceneDesc {
+        format: FORMAT,
+        camera: camera.unwrap_or_else(|| framing_camera(min, max)),
+        materials,
+        shapes,
+        lights,
+    };
+    desc.validate()
+        .map_err(|e| ImportError::Scene(e, file_name.to_string()))?;
+    Ok(desc)
+}
+
+/// Percent-decoding of a URI path (glTF URIs are RFC 3986 references).
+fn urlencoding_decode(uri: &str) -> String {
+    let bytes = uri.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        if bytes[i] == b'%'
+            && i + 2 < bytes.len()
+            && let Some(hex) = uri.get(i + 1..i + 3)
+            && let Ok(v) = u8::from_str_radix(hex, 16)
+        {
+            out.push(v);
+            i += 3;
+            continue;
+        }
+        out.push(bytes[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+#[cfg(test)]
+mod tests {
+    use base64::Engine;
+
+    use super::*;
+    use crate::scene::Scene;
+
+    /// A unit quad (two triangles) at z = 0 facing +z, under a node that
+    /// moves it by +1 in x, a camera node, a point light, and `buffer_uri`.
+    fn quad_gltf(buffer_uri: &str, byte_length: usize) -> String {
+        format!(
+            r#"{{"asset":{{"version":"2.0"}},"scene":0,
+            "scenes":[{{"nodes":[0,1,2]}}],
+            "nodes":[{{"mesh":0,"translation":[1,0,0]}},
+                     {{"camera":0,"translation":[1,0,3]}},
+                     {{"extensions":{{"KHR_lights_punctual":{{"light":0}}}},"translation":[1,0,1]}}],
+            "extensionsUsed":["KHR_lights_punctual"],
+            "extensions":{{"KHR_lights_punctual":{{"lights":[{{"type":"point","intensity":2.0,"color":[1,0.5,0.25]}}]}}}},
+            "cameras":[{{"type":"perspective","perspective":{{"yfov":0.8,"znear":0.01}}}}],
+            "materials":[{{"name":"gold","pbrMetallicRoughness":{{"baseColorFactor":[1,0.78,0.34,1],"metallicFactor":1,"roughnessFactor":0.3}}}}],
+            "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"indices":1,"material":0}}]}}],
+            "buffers":[{{"uri":"{buffer_uri}","byteLength":{byte_length}}}],
+            "bufferViews":[{{"buffer":0,"byteOffset":0,"byteLength":48}},{{"buffer":0,"byteOffset":48,"byteLength":12}}],
+            "accessors":[{{"bufferView":0,"componentType":5126,"count":4,"type":"VEC3","min":[-0.5,-0.5,0],"max":[0.5,0.5,0]}},
+                         {{"bufferView":1,"componentType":5123,"count":6,"type":"SCALAR"}}]}}"#
+        )
+    }
+
+    fn quad_buffer() -> Vec<u8> {
+        let mut b = Vec::new();
+        for p in [
+            [-0.5f32, -0.5, 0.0],
+            [0.5, -0.5, 0.0],
+            [0.5, 0.5, 0.0],
+            [-0.5, 0.5, 0.0],
+        ] {
+            for c in p {
+                b.extend_from_slice(&c.to_le_bytes());
+            }
+        }
+        for i in [0u16, 1, 2, 0, 2, 3] {
+            b.extend_from_slice(&i.to_le_bytes());
+        }
+        b
+    }
+
+    #[test]
+    fn gltf_with_embedded_buffer_imports_mesh_camera_light_and_material() {
+        let data = base64::engine::general_purpose::STANDARD.encode(quad_buffer());
+        let json = quad_gltf(&format!("data:application/octet-stream;base64,{data}"), 60);
+        let desc = import("quad.gltf", json.as_bytes(), &|_| None).unwrap();
+        let ShapeDesc::Mesh {
+            positions,
+            triangles,
+            material,
+            ..
+        } = &desc.shapes[0]
+        else {
+            panic!("a mesh")
+        };
+        assert_eq!(triangles.len(), 2);
+        assert_eq!(positions[0], [0.5, -0.5, 0.0], "node translation applied");
+        assert!(
+            matches!(desc.materials[material], MaterialDesc::Conductor { roughness, .. } if (roughness - 0.3).abs() < 1e-6)
+        );
+        assert_eq!(desc.camera.position, [1.0, 0.0, 3.0]);
+        assert!((desc.camera.fov_y_degrees - 0.8f32.to_degrees()).abs() < 1e-4);
+        assert_eq!(
+            desc.lights,
+            vec![LightDesc::Point {
+                position: [1.0, 0.0, 1.0],
+                intensity: [2.0, 1.0, 0.5]
+            }]
+        );
+        let scene = Scene::build(&desc).unwrap();
+        let s = crate::RenderSettings::new(8, 8);
+        let sums = crate::render_tile(
+            &scene,
+            &s,
+            crate::TileRect::full(8, 8).unwrap(),
+            crate::SampleRange::new(0, 4).unwrap(),
+        );
+        assert!(sums.mean_rgb().iter().all(|v| v.is_finite()));
+        assert!(
+            sums.mean_rgb().iter().any(|&v| v > 0.0),
+            "the lit quad is visible"
+        );
+    }
+
+    #[test]
+    fn external_buffers_resolve_next_to_the_file_only() {
+        let json = quad_gltf("quad%20data.bin", 60);
+        let desc = import("quad.gltf", json.as_bytes(), &|name| {
+            (name == "quad data.bin").then(quad_buffer)
+        })
+        .unwrap();
+        assert_eq!(desc.shapes.len(), 1);
+        for bad in [
+            "../quad.bin",
+            "/tmp/quad.bin",
+            "https://example.invalid/quad.bin",
+        ] {
+            let err = import("quad.gltf", quad_gltf(bad, 60).as_bytes(), &|_| {
+                Some(quad_buffer())
+            })
+            .unwrap_err();
+            assert!(matches!(err, ImportError::Reference { .. }), "{bad}: {err}");
+        }
+    }
+
+    #[test]
+    fn malformed_gltf_gives_an_error_not_a_panic() {
+        let data = base64::engine::general_purpose::STANDARD.encode(&quad_buffer()[..30]);
+        let truncated = quad_gltf(&format!("data:application/octet-stream;base64,{data}"), 60);
+        assert!(
+            import("t.gltf", truncated.as_bytes(), &|_| None).is_err(),
+            "truncated buffer"
+        );
+        assert!(
+            import("t.gltf", b"{\"asset\":", &|_| None).is_err(),
+            "truncated JSON"
+        );
+        assert!(
+            import("t.glb", b"glTF\x02\x00\x00\x00\xff\xff\xff\xff", &|_| None).is_err(),
+            "bad GLB header"
+        );
+        let full = base64::engine::general_purpose::STANDARD.encode(quad_buffer());
+        let bad_index = quad_gltf(&format!("data:application/octet-stream;base64,{full}"), 60)
+            .replace("\"indices\":1", "\"indices\":7");
+        assert!(
+            import("t.gltf", bad_index.as_bytes(), &|_| None).is_err(),
+            "accessor index out of range"
+        );
+    }
+}
