@@ -26,10 +26,12 @@ pub struct JobLimits {
 impl Default for JobLimits {
     fn default() -> Self {
         Self {
+            // The coordinator keeps a job's sums in memory (80 bytes a
+            // pixel once rendered): 8K UHD is about 2.7 GB.
             render: Limits {
                 max_width: 16384,
                 max_height: 16384,
-                max_pixels: 16384 * 16384,
+                max_pixels: 7680 * 4320,
                 max_depth: 1024,
             },
             max_spp: 1 << 20,

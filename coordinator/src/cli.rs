@@ -44,6 +44,9 @@ pub struct Args {
     /// Largest image width and height.
     #[arg(long, env = "FARM_MAX_SIZE", default_value_t = 16384)]
     pub max_size: u32,
+    /// Largest image in pixels (the coordinator holds 80 bytes a pixel).
+    #[arg(long, env = "FARM_MAX_PIXELS", default_value_t = 7680 * 4320)]
+    pub max_pixels: u64,
     /// Largest scene upload in bytes.
     #[arg(long, env = "FARM_MAX_SCENE_BYTES", default_value_t = 256 << 20)]
     pub max_scene_bytes: usize,
@@ -62,6 +65,7 @@ impl Args {
         c.scheduler.limits.max_spp = self.max_spp.max(1);
         c.scheduler.limits.render.max_width = self.max_size.max(1);
         c.scheduler.limits.render.max_height = self.max_size.max(1);
+        c.scheduler.limits.render.max_pixels = self.max_pixels.max(1);
         c
     }
 }

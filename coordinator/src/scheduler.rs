@@ -173,7 +173,8 @@ struct JobRun {
     failures: HashMap<(u32, u32), u32>,
     /// Per tile, the sum of its merged passes (`TileSums::add` in pass
     /// order). The image is these tiles added into a full-image `TileSums`.
-    acc: Vec<TileSums>,
+    /// `None` until the tile's first merge, so a queued job costs no memory.
+    acc: Vec<Option<TileSums>>,
     /// Per tile, (Σ relative standard error, pixels counted), for the
     /// job's noise figure without assembling the image; `None` when stale
     /// (computed when next viewed, not on the commit path).
@@ -290,7 +291,7 @@ impl JobRun {
     fn new(record: JobRecord) -> JobRun {
         let grid = record.grid();
         let passes = record.passes();
-        let acc: Vec<TileSums> = grid.tiles().map(TileSums::new).collect();
+        let acc: Vec<Option<TileSums>> = vec![None; grid.len()];
         JobRun {
             targets: Vec::new(),
             tiles: vec![TileRun::default(); grid.len()],
@@ -344,7 +345,8 @@ impl JobRun {
         let mut cache = self.noise.lock().unwrap_or_else(|e| e.into_inner());
         let (mut sum, mut n) = (0.0, 0);
         for (t, entry) in cache.iter_mut().enumerate() {
-            let (ts, tn) = *entry.get_or_insert_with(|| tile_noise(&self.acc[t]));
+            let (ts, tn) =
+                *entry.get_or_insert_with(|| self.acc[t].as_ref().map_or((0.0, 0), tile_noise));
             sum += ts;
             n += tn;
         }
@@ -586,7 +588,7 @@ impl Scheduler {
             };
             let sums = TileSums::decode(rect, &bytes)
                 .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))?;
-            j.acc[tile as usize] = sums;
+            j.acc[tile as usize] = Some(sums);
             j.tiles[tile as usize].merged = merged;
         }
         for (job, tile, pass) in snapshot.pending {
@@ -1259,7 +1261,7 @@ impl Scheduler {
                     let needs: Vec<u32> = (0..j.tiles.len())
                         .map(|t| {
                             let planned = j.tile_target_spp(t);
-                            let (sum, n) = tile_noise(&j.acc[t]);
+                            let (sum, n) = j.acc[t].as_ref().map_or((0.0, 0), tile_noise);
                             let noise = if n == 0 { 0.0 } else { sum / n as f64 };
                             if noise <= x {
                                 return planned;
@@ -1403,7 +1405,7 @@ impl Scheduler {
             .get(&job)
             .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
         let mut image = TileSums::new(j.grid.image());
-        for tile in &j.acc {
+        for tile in j.acc.iter().flatten() {
             image.add(tile).expect("tiles lie inside their image");
         }
         Ok((image, j.record.clone()))
@@ -1552,7 +1554,9 @@ impl Inner {
                         rect,
                         merged: t.merged,
                         pending: t.pending.clone(),
-                        acc: j.acc[m.tile as usize].clone(),
+                        acc: j.acc[m.tile as usize]
+                            .clone()
+                            .unwrap_or_else(|| TileSums::new(rect)),
                         dirty: false,
                         samples: 0,
                         done: Vec::new(),
@@ -1671,7 +1675,7 @@ impl Inner {
                     j.rate.add(now, w.samples);
                     samples_count += w.samples;
                     j.noise.get_mut().unwrap_or_else(|e| e.into_inner())[tile as usize] = None;
-                    j.acc[tile as usize] = w.acc;
+                    j.acc[tile as usize] = Some(w.acc);
                 }
                 let target = j.targets[tile as usize];
                 let t = &mut j.tiles[tile as usize];

@@ -287,6 +287,11 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
         let m = expect_error(http.post(&job_url).json(&with(field, value)), 422).await?;
         assert!(m.contains(needle), "{field}: {m}");
     }
+    let mut too_many = good.clone();
+    too_many["width"] = json!(16000);
+    too_many["height"] = json!(16000);
+    let m = expect_error(http.post(&job_url).json(&too_many), 422).await?;
+    assert!(m.contains("pixels"), "{m}");
     let m = expect_error(http.post(&job_url).json(&with("width", json!(-3))), 422).await?;
     assert!(m.contains("width"), "{m}");
     // Malformed JSON: 400.
