@@ -40,6 +40,7 @@ pub struct SchedulerConfig {
     /// Fraction of merged results that idle workers re-render to audit
     /// determinism (a different worker must produce the same bits).
     pub audit_fraction: f64,
+    /// What a job may ask for (sizes, spp, tasks).
     pub limits: JobLimits,
 }
 
@@ -70,6 +71,7 @@ pub enum ExtendTo {
 
 /// A result as received, before validation.
 pub struct ResultSubmission {
+    /// Who sends it and under which lease.
     pub worker_id: String,
     pub lease_id: String,
     /// The tile the worker says it rendered.
@@ -78,6 +80,7 @@ pub struct ResultSubmission {
     pub samples: Option<v1::SampleRange>,
     /// Encoded `TileSums`.
     pub sums: Vec<u8>,
+    /// Rays traced, for the metrics.
     pub rays: u64,
 }
 
@@ -144,25 +147,31 @@ fn digest(bytes: &[u8]) -> u64 {
 }
 
 struct State {
+    /// Every job of the store, in id order.
     jobs: BTreeMap<JobId, JobRun>,
     /// Every lease of this run, by id, until its job is done or deleted.
     leases: HashMap<String, Lease>,
     /// Ids of the leases in [`LeaseStatus::Active`], scanned for expiry.
     active: HashSet<String>,
+    /// Workers registered with this run (they register again after a restart).
     workers: HashMap<String, WorkerRun>,
+    /// Counters for lease and worker ids.
     next_lease: u64,
     next_worker: u64,
 }
 
 /// A job's live state.
 struct JobRun {
+    /// The job as stored; updated together with the store.
     record: JobRecord,
     /// The job's sample ranges in merge order.
     passes: Vec<SampleRange>,
     /// Per tile, the passes it must merge (all of `passes` unless a noise
     /// target spared it some).
     targets: Vec<u32>,
+    /// The job's tiles.
     grid: TileGrid,
+    /// Merge state per tile.
     tiles: Vec<TileRun>,
     /// Tasks ready to lease, `(pass, tile)`: the lowest pass first, which is
     /// the progressive order.
@@ -202,11 +211,15 @@ struct TileRun {
 }
 
 struct Lease {
+    /// The task it covers: job, tile index, pass index.
     job: JobId,
     tile: u32,
     pass: u32,
+    /// Only this worker may submit or heartbeat it.
     worker: String,
+    /// Requeued when passed without a heartbeat.
     deadline: Instant,
+    /// Decides what a result or heartbeat for it is answered.
     status: LeaseStatus,
     /// An audit of a merged task, not a task of the job's queue.
     audit: bool,
@@ -229,18 +242,24 @@ enum LeaseStatus {
 }
 
 struct WorkerRun {
+    /// As the worker introduced itself, for `GET /workers`.
     name: String,
     threads: u32,
     registered_at_ms: u64,
+    /// Any call refreshes it; a long silence shows the worker as lost.
     last_seen: Instant,
-    /// Active leases held.
+    /// Active leases held (its current tasks).
     leases: HashSet<String>,
+    /// Malformed results sent; quarantine at the strike limit.
     strikes: u32,
     /// Audits in which this worker's bits disagreed with another's.
     mismatches: u32,
+    /// No more leases or results accepted.
     quarantined: bool,
+    /// Statistics for `GET /workers`.
     tasks_done: u64,
     samples: u64,
+    /// Pixel samples merged recently, for samples/s.
     rate: RateWindow,
 }
 
@@ -1479,8 +1498,11 @@ enum Outcome {
 
 /// A tile touched by a batch: its state as the batch leaves it.
 struct TileWork {
+    /// The tile's pixels (to decode its stored passes).
     rect: TileRect,
+    /// Passes merged in order after the batch.
     merged: u32,
+    /// Early passes stored after the batch.
     pending: BTreeSet<u32>,
     /// The tile's accumulated sums after the batch's merges.
     acc: TileSums,
@@ -1490,6 +1512,7 @@ struct TileWork {
     samples: u64,
     /// Passes done by the batch (merged or stored), to clear from the queue.
     done: Vec<u32>,
+    /// Whether the tile had all its passes before the batch.
     was_complete: bool,
 }
 

@@ -40,8 +40,9 @@ pub struct WorkerConfig {
     pub lease_wait: Duration,
     /// Built scenes kept in memory.
     pub scene_cache: usize,
-    /// First and largest delay between retries when the coordinator is unreachable.
+    /// First delay between retries when the coordinator is unreachable.
     pub backoff_base: Duration,
+    /// Largest delay between retries.
     pub backoff_cap: Duration,
 }
 
@@ -198,9 +199,13 @@ async fn deliver(
 
 /// One leased task, parsed.
 struct Job {
+    /// Named in heartbeats, the result and failure reports.
     lease: String,
+    /// Which scene to fetch (or take from the cache).
     scene_hash: String,
+    /// Everything a sample depends on besides the scene.
     settings: RenderSettings,
+    /// The tile and sample range to render.
     rect: TileRect,
     range: SampleRange,
 }
