@@ -239,7 +239,10 @@ pub struct JobView {
     pub eta_seconds: Option<f64>,
     /// Mean relative standard error of the pixels' luminance.
     pub noise: f64,
+    /// Milliseconds since the Unix epoch: submitted, first pass merged,
+    /// target reached.
     pub created_at_ms: u64,
+    pub started_at_ms: Option<u64>,
     pub finished_at_ms: Option<u64>,
     pub failure: Option<String>,
     /// The noise level of the last extend, when it asked for one.

@@ -69,6 +69,9 @@ pub struct JobRecord {
     pub failure: Option<String>,
     /// Milliseconds since the Unix epoch.
     pub created_at_ms: u64,
+    /// When the first pass of the job was merged.
+    #[serde(default)]
+    pub started_at_ms: Option<u64>,
     /// When the job last reached its target (cleared by an extend).
     pub finished_at_ms: Option<u64>,
 }

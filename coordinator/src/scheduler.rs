@@ -468,6 +468,7 @@ impl JobRun {
             eta_seconds,
             noise: self.noise(),
             created_at_ms: r.created_at_ms,
+            started_at_ms: r.started_at_ms,
             finished_at_ms: r.finished_at_ms,
             failure: r.failure.clone(),
             noise_target: r.noise_target,
@@ -1211,6 +1212,7 @@ impl Scheduler {
                     spp_history: vec![spec.spp],
                     tile_passes: None,
                     noise_target: None,
+                    started_at_ms: None,
                     lifecycle: Lifecycle::Active,
                     failure: None,
                     created_at_ms: now_ms(),
@@ -1648,12 +1650,16 @@ impl Inner {
                 }
                 for (job, delta) in newly {
                     let j = &st.jobs[&job];
-                    if j.record.lifecycle == Lifecycle::Active
-                        && j.tiles_complete as i64 + delta == j.grid.len() as i64
-                    {
+                    let finishing = j.record.lifecycle == Lifecycle::Active
+                        && j.tiles_complete as i64 + delta == j.grid.len() as i64;
+                    let starting = j.record.started_at_ms.is_none();
+                    if finishing || starting {
                         let mut record = j.record.clone();
-                        record.lifecycle = Lifecycle::Done;
-                        record.finished_at_ms = Some(now_ms());
+                        record.started_at_ms.get_or_insert_with(now_ms);
+                        if finishing {
+                            record.lifecycle = Lifecycle::Done;
+                            record.finished_at_ms = Some(now_ms());
+                        }
                         finished.push(record);
                     }
                 }
@@ -1717,15 +1723,18 @@ impl Inner {
             }
             for record in finished {
                 let id = record.id;
-                tracing::info!(job = %id, "job done");
-                // Spent leases of a finished job are only memory now; a late
-                // result for one is answered "unknown lease" and dropped.
-                st.leases
-                    .retain(|_, l| l.job != id || l.status == LeaseStatus::Active);
+                let done = record.lifecycle == Lifecycle::Done;
                 if let Some(j) = st.jobs.get_mut(&id) {
                     j.record = record;
                 }
-                metrics::counter!("farm_jobs_done_total").increment(1);
+                if done {
+                    tracing::info!(job = %id, "job done");
+                    // Spent leases of a finished job are only memory now; a
+                    // late result for one is answered "unknown lease".
+                    st.leases
+                        .retain(|_, l| l.job != id || l.status == LeaseStatus::Active);
+                    metrics::counter!("farm_jobs_done_total").increment(1);
+                }
             }
             for (m, outcome) in batch.iter().zip(&outcomes) {
                 if matches!(outcome, Outcome::Merged | Outcome::Stored) {

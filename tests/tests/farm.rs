@@ -24,6 +24,12 @@ async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Resul
     let done = api.wait_done(&id).await?;
     assert_eq!(done["spp_reached"], render.spp);
     assert_eq!(done["tasks_done"], done["tasks_total"]);
+    let (created, started, finished) = (
+        done["created_at_ms"].as_u64().unwrap(),
+        done["started_at_ms"].as_u64().unwrap(),
+        done["finished_at_ms"].as_u64().unwrap(),
+    );
+    assert!(created <= started && started <= finished, "{done}");
     // Both workers took part.
     let workers = api.workers().await?;
     let busy = workers

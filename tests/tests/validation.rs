@@ -201,6 +201,47 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
     farm.stop().await
 }
 
+/// POSTs a `declared`-byte JSON body while reading the answer: the
+/// coordinator answers 413 as soon as the body passes its limit and stops
+/// reading, so the rest of the write may fail (ignored) but the answer
+/// arrives. Returns its status and body.
+async fn oversized_post(base: &str, path: &str, declared: usize) -> Result<(u16, String)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let addr = base.trim_start_matches("http://");
+    let socket = tokio::net::TcpStream::connect(addr).await?;
+    let (mut rx, mut tx) = socket.into_split();
+    let head = format!(
+        "POST {path} HTTP/1.1\r\nHost: {addr}\r\nContent-Type: application/json\r\nContent-Length: {declared}\r\nConnection: close\r\n\r\n"
+    );
+    let writer = tokio::spawn(async move {
+        let _ = tx.write_all(head.as_bytes()).await;
+        let _ = tx.write_all(&vec![b' '; declared]).await;
+        let _ = tx.shutdown().await;
+    });
+    let mut answer = Vec::new();
+    let mut buf = [0u8; 4096];
+    let read = async {
+        loop {
+            let n = rx.read(&mut buf).await?;
+            answer.extend_from_slice(&buf[..n]);
+            let text = String::from_utf8_lossy(&answer);
+            if n == 0 || (text.contains("\r\n\r\n") && text.trim_end().ends_with('}')) {
+                return anyhow::Ok(());
+            }
+        }
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(30), read).await??;
+    writer.abort();
+    let text = String::from_utf8_lossy(&answer).to_string();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(0);
+    let body = text.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
+    Ok((status, body))
+}
+
 /// Sends a request and checks the status and that the body is a JSON error
 /// with a message.
 async fn expect_error(req: reqwest::RequestBuilder, status: u16) -> Result<String> {
@@ -303,15 +344,18 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     )
     .await?;
     assert!(m.contains("JSON"), "{m}");
-    // Oversized body: 413.
-    let huge = json!({ "scene": "x".repeat(2 << 20), "width": 8, "height": 8, "spp": 1 });
-    expect_error(http.post(&job_url).json(&huge), 413).await?;
-    expect_error(
-        http.post(api.url("/api/v1/scenes"))
-            .body(vec![b' '; 128 * 1024]),
-        413,
-    )
-    .await?;
+    // Oversized body: 413. Over a raw socket: the coordinator answers from
+    // the declared length without reading the body, and an HTTP client still
+    // writing the body would see a broken pipe instead of the answer.
+    for (path, declared) in [
+        ("/api/v1/jobs", 2usize << 20),
+        ("/api/v1/scenes", 128 << 10),
+    ] {
+        let (status, body) = oversized_post(&api.base, path, declared).await?;
+        assert_eq!(status, 413, "{path}: {body}");
+        let v: Value = serde_json::from_str(&body)?;
+        assert!(v["error"].as_str().unwrap().contains("too large"), "{body}");
+    }
     // A scene that does not parse: 422 naming the problem.
     expect_error(
         http.post(api.url("/api/v1/scenes"))
