@@ -411,31 +411,18 @@ impl JobRun {
     fn view(&self, now: Instant) -> JobView {
         let r = &self.record;
         let total = self.tasks_total();
-        let spp_reached = self
-            .tiles
-            .iter()
-            .map(|t| {
-                t.merged
-                    .checked_sub(1)
-                    .and_then(|k| self.passes.get(k as usize))
-                    .map_or(0, |p| p.end())
-            })
+        let spp_reached = (0..self.tiles.len())
+            .map(|t| self.tile_spp(t))
             .min()
             .unwrap_or(0);
         let rate = self.rate.per_second(now);
-        let pixels = self.grid.image().pixel_count() as u64;
-        let remaining: u64 = self
-            .tiles
-            .iter()
-            .enumerate()
-            .map(|(t, tile)| {
+        let remaining: u64 = (0..self.tiles.len())
+            .map(|t| {
                 let rect = self.grid.tile(t).expect("tile in grid");
-                let _ = tile;
                 let (done, target) = (self.tile_spp(t), self.tile_target_spp(t));
                 (target - done.min(target)) as u64 * rect.pixel_count() as u64
             })
             .sum();
-        let _ = pixels;
         let eta_seconds = match self.state_view() {
             JobStateView::Rendering if rate > 0.0 => Some(remaining as f64 / rate),
             JobStateView::Done => Some(0.0),
