@@ -13,8 +13,8 @@
 
 use glam::{Mat4, Vec3, Vec4};
 
-use super::{ImportError, artist_friendly_conductor, check_relative_reference, framing_camera};
-use crate::scene::{CameraDesc, FORMAT, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
+use super::{ImportError, check_relative_reference, conductor_with_reflectance, finish};
+use crate::scene::{CameraDesc, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
 
 /// Deepest node hierarchy accepted (glTF forbids cycles; this bounds the walk anyway).
 const MAX_DEPTH: usize = 64;
@@ -64,11 +64,7 @@ fn material_of(m: &gltf::Material) -> (MaterialDesc, Option<[f32; 3]>) {
             .unwrap_or(1.5);
         MaterialDesc::Dielectric { ior, roughness }
     } else if metallic >= 0.5 {
-        let (mut eta, mut k) = ([0.0; 3], [0.0; 3]);
-        for c in 0..3 {
-            (eta[c], k[c]) = artist_friendly_conductor(rgb[c], rgb[c]);
-        }
-        MaterialDesc::Conductor { eta, k, roughness }
+        conductor_with_reflectance(rgb, roughness)
     } else {
         MaterialDesc::Diffuse { albedo: rgb }
     };
@@ -247,22 +243,7 @@ pub fn import(
             });
         }
     }
-    if shapes.is_empty() {
-        return Err(malformed(file_name, "the scene has no triangles"));
-    }
-    if lights.is_empty() && !shapes.iter().any(|s| s.emission().is_some()) {
-        lights.push(LightDesc::Environment { radiance: [1.0; 3] });
-    }
-    let desc = SceneDesc {
-        format: FORMAT,
-        camera: camera.unwrap_or_else(|| framing_camera(min, max)),
-        materials,
-        shapes,
-        lights,
-    };
-    desc.validate()
-        .map_err(|e| ImportError::Scene(e, file_name.to_string()))?;
-    Ok(desc)
+    finish(file_name, camera, (min, max), materials, shapes, lights)
 }
 
 /// Percent-decoding of a URI path (glTF URIs are RFC 3986 references).

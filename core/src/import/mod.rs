@@ -76,3 +76,48 @@ pub(crate) fn artist_friendly_conductor(r: f32, g: f32) -> (f32, f32) {
     let k2 = ((n + 1.0) * (n + 1.0) * r - (n - 1.0) * (n - 1.0)) / (1.0 - r);
     (n, k2.max(0.0).sqrt())
 }
+
+/// A conductor whose complex index reproduces reflectance `rgb` at normal
+/// incidence, with edge tint = `rgb` (for formats that give metals a colour).
+pub(crate) fn conductor_with_reflectance(
+    rgb: [f32; 3],
+    roughness: f32,
+) -> crate::scene::MaterialDesc {
+    let (mut eta, mut k) = ([0.0; 3], [0.0; 3]);
+    for c in 0..3 {
+        (eta[c], k[c]) = artist_friendly_conductor(rgb[c], rgb[c]);
+    }
+    crate::scene::MaterialDesc::Conductor { eta, k, roughness }
+}
+
+/// Assembles and validates an imported scene: the camera defaults to one
+/// framing the geometry's bounds, and a scene without any light or emitter
+/// gets a white environment of radiance 1 so that it is not black.
+pub(crate) fn finish(
+    file_name: &str,
+    camera: Option<crate::scene::CameraDesc>,
+    bounds: (glam::Vec3, glam::Vec3),
+    materials: std::collections::BTreeMap<String, crate::scene::MaterialDesc>,
+    shapes: Vec<crate::scene::ShapeDesc>,
+    mut lights: Vec<crate::scene::LightDesc>,
+) -> Result<crate::scene::SceneDesc, ImportError> {
+    if shapes.is_empty() {
+        return Err(ImportError::Malformed {
+            file: file_name.to_string(),
+            message: "no faces".into(),
+        });
+    }
+    if lights.is_empty() && !shapes.iter().any(|s| s.emission().is_some()) {
+        lights.push(crate::scene::LightDesc::Environment { radiance: [1.0; 3] });
+    }
+    let desc = crate::scene::SceneDesc {
+        format: crate::scene::FORMAT,
+        camera: camera.unwrap_or_else(|| framing_camera(bounds.0, bounds.1)),
+        materials,
+        shapes,
+        lights,
+    };
+    desc.validate()
+        .map_err(|e| ImportError::Scene(e, file_name.to_string()))?;
+    Ok(desc)
+}

@@ -17,10 +17,10 @@ use std::path::Path;
 use glam::Vec3;
 
 use super::{
-    ImportError, artist_friendly_conductor, check_relative_reference, framing_camera,
+    ImportError, check_relative_reference, conductor_with_reflectance, finish,
     roughness_from_shininess,
 };
-use crate::scene::{FORMAT, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
+use crate::scene::{MaterialDesc, SceneDesc, ShapeDesc};
 
 fn finite3(v: Option<[f32; 3]>) -> Option<[f32; 3]> {
     v.filter(|c| c.iter().all(|x| x.is_finite()))
@@ -63,11 +63,7 @@ fn material_of(m: &tobj::Material) -> (MaterialDesc, Option<[f32; 3]>) {
             },
         }
     } else if illum == 3 || max(ks) > max(kd) {
-        let (mut eta, mut k) = ([0.0; 3], [0.0; 3]);
-        for c in 0..3 {
-            (eta[c], k[c]) = artist_friendly_conductor(ks[c], ks[c]);
-        }
-        MaterialDesc::Conductor { eta, k, roughness }
+        conductor_with_reflectance(ks, roughness)
     } else {
         MaterialDesc::Diffuse { albedo: kd }
     };
@@ -179,27 +175,7 @@ pub fn import(
             transform: None,
         });
     }
-    if shapes.is_empty() {
-        return Err(ImportError::Malformed {
-            file: file_name.to_string(),
-            message: "no faces".into(),
-        });
-    }
-    let lights = if shapes.iter().any(|s| s.emission().is_some()) {
-        vec![]
-    } else {
-        vec![LightDesc::Environment { radiance: [1.0; 3] }]
-    };
-    let desc = SceneDesc {
-        format: FORMAT,
-        camera: framing_camera(min, max),
-        materials: descs,
-        shapes,
-        lights,
-    };
-    desc.validate()
-        .map_err(|e| ImportError::Scene(e, file_name.to_string()))?;
-    Ok(desc)
+    finish(file_name, None, (min, max), descs, shapes, Vec::new())
 }
 
 #[cfg(test)]
@@ -273,7 +249,7 @@ newmtl lamp\nKd 0.5 0.5 0.5\nKe 4 4 4\n";
 
     #[test]
     fn metal_fit_reproduces_its_reflectance_at_normal_incidence() {
-        use super::super::artist_friendly_conductor;
+        use crate::import::artist_friendly_conductor;
         for r in [0.04f32, 0.5, 0.95] {
             let (n, k) = artist_friendly_conductor(r, r);
             let f = ((n - 1.0).powi(2) + k * k) / ((n + 1.0).powi(2) + k * k);
