@@ -349,9 +349,26 @@ impl TileSums {
         }
     }
 
-    pub(crate) fn from_pixels(rect: TileRect, pixels: Vec<PixelSums>) -> Self {
-        debug_assert_eq!(pixels.len(), rect.pixel_count());
-        Self { rect, pixels }
+    /// Sums from row-major pixels (e.g. a store's own encoding); the count
+    /// must match the rectangle, and sums must be non-negative.
+    pub fn from_pixels(rect: TileRect, pixels: Vec<PixelSums>) -> Result<Self, AccumError> {
+        if pixels.len() != rect.pixel_count() {
+            return Err(AccumError::BufferSize {
+                expected: rect.pixel_count() * ENCODED_PIXEL_BYTES,
+                got: pixels.len() * ENCODED_PIXEL_BYTES,
+                rect,
+            });
+        }
+        if let Some(i) = pixels
+            .iter()
+            .position(|p| p.rgb.iter().any(|&v| v < 0) || p.lum2 < 0)
+        {
+            return Err(AccumError::NegativeSum {
+                x: rect.x + i as u32 % rect.width,
+                y: rect.y + i as u32 / rect.width,
+            });
+        }
+        Ok(Self { rect, pixels })
     }
 
     pub fn rect(&self) -> TileRect {
@@ -385,17 +402,35 @@ impl TileSums {
                 image: self.rect,
             });
         }
-        let mut merged = Vec::with_capacity(other.pixels.len());
-        for (i, p) in other.pixels.iter().enumerate() {
-            let x = other.rect.x + (i as u32 % other.rect.width);
-            let y = other.rect.y + (i as u32 / other.rect.width);
-            let j = self.index(x, y);
-            let mut m = self.pixels[j];
-            m.merge(p).ok_or(AccumError::Overflow { x, y })?;
-            merged.push((j, m));
+        // Two passes, no allocation: check that nothing overflows, then add.
+        let rows = |this: &Self| {
+            let (ox, oy, w) = (other.rect.x, other.rect.y, other.rect.width as usize);
+            let start = this.index(ox, oy);
+            let stride = this.rect.width as usize;
+            (0..other.rect.height as usize).map(move |r| (start + r * stride, r * w, w))
+        };
+        for (dst, src, w) in rows(self) {
+            for (i, (a, b)) in self.pixels[dst..dst + w]
+                .iter()
+                .zip(&other.pixels[src..src + w])
+                .enumerate()
+            {
+                let mut sum = *a;
+                if sum.merge(b).is_none() {
+                    return Err(AccumError::Overflow {
+                        x: other.rect.x + i as u32,
+                        y: other.rect.y + (src / w) as u32,
+                    });
+                }
+            }
         }
-        for (j, m) in merged {
-            self.pixels[j] = m;
+        for (dst, src, w) in rows(self) {
+            for (a, b) in self.pixels[dst..dst + w]
+                .iter_mut()
+                .zip(&other.pixels[src..src + w])
+            {
+                a.merge(b).expect("checked above");
+            }
         }
         Ok(())
     }
@@ -583,6 +618,27 @@ mod tests {
         let outside = TileSums::new(TileRect::new(2, 2, 4, 4).unwrap());
         assert!(sums.add(&outside).is_err());
         assert_eq!(sums, TileSums::new(image));
+    }
+
+    #[test]
+    fn an_overflowing_add_changes_nothing() {
+        let image = TileRect::full(4, 4).unwrap();
+        let tile = TileRect::new(1, 2, 2, 2).unwrap();
+        let mut sums = sums_of(image, SampleRange::new(0, 2).unwrap(), value);
+        let before = sums.clone();
+        let mut big = TileSums::new(tile);
+        big.pixels[3].rgb[1] = i128::MAX;
+        assert_eq!(sums.add(&big), Err(AccumError::Overflow { x: 2, y: 3 }));
+        assert_eq!(sums, before);
+        // An offset tile lands on exactly its pixels.
+        let one = sums_of(tile, SampleRange::new(2, 1).unwrap(), value);
+        sums.add(&one).unwrap();
+        for y in 0..4 {
+            for x in 0..4 {
+                let inside = (1..3).contains(&x) && (2..4).contains(&y);
+                assert_eq!(sums.pixel(x, y).unwrap().count, if inside { 3 } else { 2 });
+            }
+        }
     }
 
     #[test]

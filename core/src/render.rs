@@ -86,7 +86,10 @@ pub fn render_tile_cancellable(
         rays: rays.into_inner(),
         samples: tile.pixel_count() as u64 * samples.count() as u64,
     };
-    Some((TileSums::from_pixels(tile, pixels), stats))
+    Some((
+        TileSums::from_pixels(tile, pixels).expect("one sum per pixel, non-negative"),
+        stats,
+    ))
 }
 
 /// How a local render splits its work: the same tile × pass grid a farm job uses.
