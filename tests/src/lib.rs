@@ -230,6 +230,15 @@ impl Api {
     }
 
     /// `POST /api/v1/jobs`, expecting 201.
+    /// Submits `render` and returns the new job's id.
+    pub async fn submit_render(&self, render: &Render) -> Result<String> {
+        let job = self.submit(&render.job_body()).await?;
+        job["id"]
+            .as_str()
+            .map(str::to_string)
+            .ok_or_else(|| anyhow::anyhow!("job without an id: {job}"))
+    }
+
     pub async fn submit(&self, body: &Value) -> Result<Value> {
         let r = self
             .client

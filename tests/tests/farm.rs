@@ -68,10 +68,7 @@ async fn extending_64_by_64_equals_128_bit_for_bit() -> Result<()> {
 
     let mut r64 = base.clone();
     r64.spp = 64;
-    let extended = api.submit(&r64.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let extended = api.submit_render(&r64).await?;
     api.wait_done(&extended).await?;
     let after = api.extend(&extended, &json!({ "add_spp": 64 })).await?;
     assert_eq!(after["spp"], 128);
@@ -80,10 +77,7 @@ async fn extending_64_by_64_equals_128_bit_for_bit() -> Result<()> {
 
     let mut r128 = base.clone();
     r128.spp = 128;
-    let direct = api.submit(&r128.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let direct = api.submit_render(&r128).await?;
     api.wait_done(&direct).await?;
     assert_same_image(&api.exr(&extended).await?, &api.exr(&direct).await?)?;
 
@@ -91,17 +85,11 @@ async fn extending_64_by_64_equals_128_bit_for_bit() -> Result<()> {
     // 64 by total equals 64 from the start, because sums are exact integers.
     let mut r40 = base.clone();
     r40.spp = 40;
-    let off_grid = api.submit(&r40.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let off_grid = api.submit_render(&r40).await?;
     api.wait_done(&off_grid).await?;
     api.extend(&off_grid, &json!({ "spp": 64 })).await?;
     api.wait_done(&off_grid).await?;
-    let direct64 = api.submit(&r64.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let direct64 = api.submit_render(&r64).await?;
     api.wait_done(&direct64).await?;
     assert_same_image(&api.exr(&off_grid).await?, &api.exr(&direct64).await?)?;
     assert_same_image(&api.exr(&direct64).await?, &r64.local_exr().await?)?;
@@ -146,14 +134,8 @@ async fn higher_priority_finishes_first_and_equal_priorities_share_workers() -> 
     // Equal priorities: neither waits for the other. When the first is done
     // the second has most of its tasks done too (strict FIFO would leave it
     // at zero).
-    let a = api.submit(&r.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let b = api.submit(&r.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let a = api.submit_render(&r).await?;
+    let b = api.submit_render(&r).await?;
     let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
     let (first, other) = loop {
         let (ja, jb) = (api.job(&a).await?, api.job(&b).await?);
@@ -225,10 +207,7 @@ async fn event_stream_reports_progress_until_done() -> Result<()> {
     let api = farm.api();
     let mut render = Render::small();
     render.spp = 16;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let response = api
         .client()
         .get(api.url(&format!("/api/v1/jobs/{id}/events")))
@@ -270,10 +249,7 @@ async fn extending_to_a_noise_target_adds_passes_only_to_noisy_tiles() -> Result
     let mut render = Render::small();
     render.spp = 16;
     render.pass_spp = 8;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let before = api.wait_done(&id).await?;
     let noise = before["noise"].as_f64().unwrap();
     assert!(noise > 0.0);

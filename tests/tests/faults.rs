@@ -25,10 +25,7 @@ async fn killed_worker_holding_a_lease_only_delays_the_job() -> Result<()> {
     render.tile_size = 48;
     render.spp = 64;
     render.pass_spp = 32;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
 
     let doomed = ChildProcess::worker(WORKER, &farm.grpc, 1, "doomed")?;
     let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
@@ -91,10 +88,7 @@ async fn killed_coordinator_resumes_from_its_store_with_the_same_bits() -> Resul
     let mut render = Render::small();
     render.spp = 256;
     render.pass_spp = 8;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let total = 4 * 32;
 
     // A worker that lives through the crash: it retries with backoff and
@@ -147,10 +141,7 @@ async fn sigterm_worker_hands_its_task_back_at_once() -> Result<()> {
     render.tile_size = 48;
     render.spp = 64;
     render.pass_spp = 32;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let mut leaving = ChildProcess::worker(WORKER, &farm.grpc, 1, "leaving")?;
     let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
     loop {
@@ -212,10 +203,7 @@ async fn early_pass_waits_for_its_predecessor_across_a_restart() -> Result<()> {
 
     let farm = InProcessCoordinator::start_in(dir.path(), |_| {}).await?;
     let api = farm.api();
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
     let register = v1::RegisterRequest {
         name: "by-hand".into(),

@@ -87,10 +87,7 @@ async fn farm_overhead_against_local_render() -> Result<()> {
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
     let (t, cpu) = (Instant::now(), cpu_seconds());
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     api.wait_done(&id).await?;
     let farm_s = t.elapsed().as_secs_f64();
     let farm_cpu = cpu_seconds() - cpu;

@@ -62,10 +62,7 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
     render.height = 16;
     render.tile_size = 8;
     render.spp = 8;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
 
     // A hand-driven worker: the real protocol over a real socket.
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
@@ -409,10 +406,7 @@ async fn every_bad_rest_input_gets_its_status_and_a_json_error() -> Result<()> {
     small.spp = 4;
     small.pass_spp = 4;
     small.tile_size = 8;
-    let ok = api.submit(&small.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let ok = api.submit_render(&small).await?;
     let worker = InProcessWorker::start(&farm.grpc, 1, "w");
     api.wait_done(&ok).await?;
     let png = http
@@ -443,10 +437,7 @@ async fn a_task_failing_three_times_fails_its_job_with_the_reason() -> Result<()
     render.height = 8;
     render.tile_size = 8;
     render.spp = 8;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
     let me = client
         .register(v1::RegisterRequest {
@@ -508,10 +499,7 @@ async fn an_audit_that_reproduces_different_bits_is_flagged_on_both_workers() ->
     render.height = 8;
     render.tile_size = 8;
     render.spp = 8;
-    let id = api.submit(&render.job_body()).await?["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let id = api.submit_render(&render).await?;
     let honest = InProcessWorker::start(&farm.grpc, 1, "honest");
     api.wait_done(&id).await?;
     honest.stop().await?;
