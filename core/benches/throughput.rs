@@ -58,14 +58,7 @@ fn height_field(n: usize) -> SceneDesc {
         }
     }
     let mut desc = SceneDesc::builtin("furnace").unwrap();
-    desc.camera = CameraDesc {
-        position: [0.0, 2.0, 2.0],
-        look_at: [0.0, 0.0, 0.0],
-        up: [0.0, 1.0, 0.0],
-        fov_y_degrees: 50.0,
-        aperture_radius: 0.0,
-        focus_distance: None,
-    };
+    desc.camera = CameraDesc::pinhole([0.0, 2.0, 2.0], [0.0, 0.0, 0.0], 50.0);
     desc.materials
         .insert("white".into(), MaterialDesc::Diffuse { albedo: [0.5; 3] });
     desc.shapes = vec![ShapeDesc::Mesh {

@@ -82,14 +82,7 @@ fn half_albedo_furnace_sphere_reflects_half_the_environment() {
 /// above) by a 1-pixel camera with a 0.5° field of view aimed at the origin.
 fn plane_scene(albedo: f32) -> SceneDesc {
     let mut desc = SceneDesc::builtin("furnace").unwrap();
-    desc.camera = CameraDesc {
-        position: [1.5, 0.3, 0.2],
-        look_at: [0.0, 0.0, 0.0],
-        up: [0.0, 1.0, 0.0],
-        fov_y_degrees: 0.5,
-        aperture_radius: 0.0,
-        focus_distance: None,
-    };
+    desc.camera = CameraDesc::pinhole([1.5, 0.3, 0.2], [0.0, 0.0, 0.0], 0.5);
     desc.materials.insert(
         "white".into(),
         MaterialDesc::Diffuse {
@@ -409,14 +402,7 @@ fn light_sampling_is_exact_at_grazing_angles_below_the_light() {
     // once lost light (found against Mitsuba 3).
     let y = 0.987f32;
     let mut desc = SceneDesc::builtin("cornell-box").unwrap();
-    desc.camera = CameraDesc {
-        position: [0.0, y, 0.5],
-        look_at: [-1.0, y, 0.0],
-        up: [0.0, 1.0, 0.0],
-        fov_y_degrees: 0.2,
-        aperture_radius: 0.0,
-        focus_distance: None,
-    };
+    desc.camera = CameraDesc::pinhole([0.0, y, 0.5], [-1.0, y, 0.0], 0.2);
     let red = 0.570068 / std::f64::consts::PI;
     let expected = red * 18.387 * cornell_light_irradiance_on_left_wall(y as f64);
     for mode in [RectLightSampling::SolidAngle, RectLightSampling::Area] {

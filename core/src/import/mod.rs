@@ -49,14 +49,11 @@ pub(crate) fn framing_camera(min: glam::Vec3, max: glam::Vec3) -> crate::scene::
     let radius = ((max - min).length() * 0.5).max(1e-3);
     let fov = 40.0f32;
     let distance = radius / (fov.to_radians() * 0.5).sin();
-    crate::scene::CameraDesc {
-        position: (center + glam::Vec3::new(0.0, 0.0, distance)).to_array(),
-        look_at: center.to_array(),
-        up: [0.0, 1.0, 0.0],
-        fov_y_degrees: fov,
-        aperture_radius: 0.0,
-        focus_distance: None,
-    }
+    crate::scene::CameraDesc::pinhole(
+        (center + glam::Vec3::new(0.0, 0.0, distance)).to_array(),
+        center.to_array(),
+        fov,
+    )
 }
 
 /// GGX roughness for a Blinn–Phong exponent: α = √(2/(n+2)), roughness = √α.

@@ -98,14 +98,7 @@ fn cornell_box() -> SceneDesc {
     ];
     SceneDesc {
         format: FORMAT,
-        camera: CameraDesc {
-            position: [0.0, 0.0, 3.9],
-            look_at: [0.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov_y_degrees: 39.3077,
-            aperture_radius: 0.0,
-            focus_distance: None,
-        },
+        camera: CameraDesc::pinhole([0.0, 0.0, 3.9], [0.0, 0.0, 0.0], 39.3077),
         materials,
         shapes,
         lights: vec![],
@@ -133,14 +126,7 @@ fn cornell_seed() -> SceneDesc {
 fn furnace() -> SceneDesc {
     SceneDesc {
         format: FORMAT,
-        camera: CameraDesc {
-            position: [0.0, 0.0, 4.0],
-            look_at: [0.0, 0.0, 0.0],
-            up: [0.0, 1.0, 0.0],
-            fov_y_degrees: 30.0,
-            aperture_radius: 0.0,
-            focus_distance: None,
-        },
+        camera: CameraDesc::pinhole([0.0, 0.0, 4.0], [0.0, 0.0, 0.0], 30.0),
         materials: BTreeMap::from([("white".to_string(), diffuse([1.0, 1.0, 1.0]))]),
         shapes: vec![ShapeDesc::Sphere {
             center: [0.0, 0.0, 0.0],

@@ -229,6 +229,18 @@ fn check_color(field: &str, v: &Vec3Desc, max: Option<f32>) -> Result<(), (Strin
 }
 
 impl CameraDesc {
+    /// A pinhole at `position` looking at `look_at`, +y up.
+    pub fn pinhole(position: Vec3Desc, look_at: Vec3Desc, fov_y_degrees: f32) -> CameraDesc {
+        CameraDesc {
+            position,
+            look_at,
+            up: up_y(),
+            fov_y_degrees,
+            aperture_radius: 0.0,
+            focus_distance: None,
+        }
+    }
+
     pub fn validate(&self) -> Result<(), String> {
         for (name, v) in [
             ("position", &self.position),
