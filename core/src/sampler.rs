@@ -64,17 +64,44 @@ const REVERSED: [[u32; 32]; 4] = {
     r
 };
 
-/// The four dimensions of Sobol point `reverse(rev_index)`, each bit-reversed:
-/// one pass over the set bits.
-#[inline]
-fn sobol4_reversed(mut rev_index: u32) -> [u32; 4] {
-    let mut x = [0u32; 4];
-    while rev_index != 0 {
-        let bit = rev_index.trailing_zeros() as usize;
-        for (d, v) in x.iter_mut().enumerate() {
-            *v ^= REVERSED[d][bit];
+/// [`REVERSED`] folded into byte tables: `BYTE_TABLES[j][b]` is the XOR of
+/// the four dimensions' reversed direction numbers for the set bits of byte
+/// value `b` at byte `j` of a reversed index. Four lookups replace a loop
+/// over up to 32 set bits (the shuffled index is a full 32-bit number), for
+/// the same values: XOR is associative. 16 KiB, built at compile time.
+const BYTE_TABLES: [[[u32; 4]; 256]; 4] = {
+    let mut t = [[[0u32; 4]; 256]; 4];
+    let mut j = 0;
+    while j < 4 {
+        let mut b = 0;
+        while b < 256 {
+            let mut bit = 0;
+            while bit < 8 {
+                if (b >> bit) & 1 == 1 {
+                    let mut d = 0;
+                    while d < 4 {
+                        t[j][b][d] ^= REVERSED[d][8 * j + bit];
+                        d += 1;
+                    }
+                }
+                bit += 1;
+            }
+            b += 1;
         }
-        rev_index &= rev_index - 1;
+        j += 1;
+    }
+    t
+};
+
+/// The four dimensions of Sobol point `reverse(rev_index)`, each bit-reversed.
+#[inline]
+fn sobol4_reversed(rev_index: u32) -> [u32; 4] {
+    let mut x = [0u32; 4];
+    for (j, table) in BYTE_TABLES.iter().enumerate() {
+        let row = &table[((rev_index >> (8 * j)) & 0xff) as usize];
+        for d in 0..4 {
+            x[d] ^= row[d];
+        }
     }
     x
 }
@@ -119,8 +146,9 @@ fn to_unit(x: u32) -> f32 {
 pub(crate) struct Sampler {
     /// Hash of (seed, pixel): what makes pixels decorrelated.
     pixel_key: u64,
-    /// The sample index within the pixel.
-    index: u32,
+    /// The sample index within the pixel, bit-reversed: the domain in
+    /// which the index is shuffled (reversed once here, not once per group).
+    rev_index: u32,
 }
 
 impl Sampler {
@@ -129,7 +157,7 @@ impl Sampler {
         let pixel = ((x as u64) << 32) | y as u64;
         Sampler {
             pixel_key: mix64(mix64(seed ^ 0x9e3779b97f4a7c15).wrapping_add(pixel)),
-            index,
+            rev_index: index.reverse_bits(),
         }
     }
 
@@ -138,13 +166,20 @@ impl Sampler {
     pub(crate) fn group(&self, group: u32) -> [f32; 4] {
         let key = mix64(self.pixel_key ^ (group as u64).wrapping_mul(0xd1b54a32d192ed03));
         // Nested uniform scramble of the index (the shuffle), kept reversed…
-        let rev_shuffled = lk_permutation(self.index.reverse_bits(), key as u32);
+        let rev_shuffled = lk_permutation(self.rev_index, key as u32);
         // …so the Sobol values come out reversed, ready for their own scramble.
         let x = sobol4_reversed(rev_shuffled);
-        std::array::from_fn(|d| {
-            let dim_seed = mix64(key ^ (d as u64 + 1)) as u32;
-            to_unit(lk_permutation(x[d], dim_seed).reverse_bits())
-        })
+        // Each dimension's scramble seed: two 64-bit avalanches give four
+        // independent 32-bit seeds (one avalanche per dimension bought nothing
+        // but instructions).
+        let h = [mix64(key ^ 1), mix64(key ^ 2)];
+        let seeds = [
+            h[0] as u32,
+            (h[0] >> 32) as u32,
+            h[1] as u32,
+            (h[1] >> 32) as u32,
+        ];
+        std::array::from_fn(|d| to_unit(lk_permutation(x[d], seeds[d]).reverse_bits()))
     }
 
     /// Dimension `dim` of this sample, in [0, 1) (prefer [`group`](Self::group) on hot paths).

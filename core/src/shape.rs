@@ -1,6 +1,6 @@
 //! Primitives the rays hit: triangles (watertight test) and analytic spheres.
 
-use glam::{Vec3, Vec3A};
+use glam::{Mat3A, Vec3, Vec3A};
 
 /// No light on this primitive.
 pub(crate) const NO_LIGHT: u32 = u32::MAX;
@@ -54,11 +54,17 @@ impl Primitive {
 /// sheared so that it points down +z, then the triangle's 2-D edge functions
 /// decide the hit. Edges shared by two triangles are evaluated identically
 /// from both sides, so no ray slips through a seam.
+///
+/// The paper's axis permutation and shear are folded into one matrix whose
+/// rows each hold one or two non-zero entries (1 and −S), so a vertex is
+/// transformed with three SIMD multiply-adds instead of nine data-dependent
+/// component lookups. The zero entries add exact zeros, so every value is
+/// rounded exactly as in the paper's scalar form.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct RayShear {
-    org: Vec3,
-    k: [usize; 3],
-    s: Vec3,
+    org: Vec3A,
+    /// Rows: (x − Sx·z), (y − Sy·z), Sz·z in the permuted frame.
+    shear: Mat3A,
 }
 
 impl RayShear {
@@ -77,10 +83,12 @@ impl RayShear {
         if dir[kz] < 0.0 {
             std::mem::swap(&mut kx, &mut ky);
         }
+        let (sx, sy, sz) = (dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]);
+        let e = |k: usize| Vec3A::AXES[k];
+        let rows = Mat3A::from_cols(e(kx) - sx * e(kz), e(ky) - sy * e(kz), sz * e(kz));
         RayShear {
-            org,
-            k: [kx, ky, kz],
-            s: Vec3::new(dir[kx] / dir[kz], dir[ky] / dir[kz], 1.0 / dir[kz]),
+            org: org.into(),
+            shear: rows.transpose(),
         }
     }
 }
@@ -94,16 +102,12 @@ pub(crate) fn intersect_triangle(
     tmin: f32,
     tmax: f32,
 ) -> Option<(f32, f32, f32)> {
-    let [kx, ky, kz] = ray.k;
-    let a = t.p[0] - ray.org;
-    let b = t.p[1] - ray.org;
-    let c = t.p[2] - ray.org;
-    let ax = a[kx] - ray.s.x * a[kz];
-    let ay = a[ky] - ray.s.y * a[kz];
-    let bx = b[kx] - ray.s.x * b[kz];
-    let by = b[ky] - ray.s.y * b[kz];
-    let cx = c[kx] - ray.s.x * c[kz];
-    let cy = c[ky] - ray.s.y * c[kz];
+    let a = ray.shear * (Vec3A::from(t.p[0]) - ray.org);
+    let b = ray.shear * (Vec3A::from(t.p[1]) - ray.org);
+    let c = ray.shear * (Vec3A::from(t.p[2]) - ray.org);
+    let (ax, ay, az) = (a.x, a.y, a.z);
+    let (bx, by, bz) = (b.x, b.y, b.z);
+    let (cx, cy, cz) = (c.x, c.y, c.z);
     let mut u = cx * by - cy * bx;
     let mut v = ax * cy - ay * cx;
     let mut w = bx * ay - by * ax;
@@ -120,9 +124,6 @@ pub(crate) fn intersect_triangle(
     if det == 0.0 {
         return None;
     }
-    let az = ray.s.z * a[kz];
-    let bz = ray.s.z * b[kz];
-    let cz = ray.s.z * c[kz];
     let tt = (u * az + v * bz + w * cz) / det;
     if !(tt > tmin && tt < tmax) {
         return None;
