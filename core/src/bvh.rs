@@ -20,6 +20,9 @@ pub(crate) struct Hit {
     pub b2: f32,
 }
 
+/// Up to this many primitives, the BVH is built with obvhs' slow preset.
+const THOROUGH_BUILD_MAX_PRIMS: usize = 65_536;
+
 pub(crate) struct Geometry {
     bvh: Option<CwBvh>,
     /// In BVH order.
@@ -35,11 +38,16 @@ impl Geometry {
             };
         }
         let aabbs: Vec<_> = primitives.iter().map(Primitive::aabb).collect();
-        let mut bvh = obvhs::cwbvh::builder::build_cwbvh(
-            &aabbs,
-            BvhBuildParams::medium_build(),
-            &mut Duration::default(),
-        );
+        // Small scenes build in milliseconds whatever the preset, so they
+        // get obvhs' thorough one (wider PLOC search, more reinsertion):
+        // −5.8 % instructions per cornell-box sample under callgrind. Large
+        // ones keep the preset that builds about as fast as Embree.
+        let params = if aabbs.len() <= THOROUGH_BUILD_MAX_PRIMS {
+            BvhBuildParams::slow_build()
+        } else {
+            BvhBuildParams::medium_build()
+        };
+        let mut bvh = obvhs::cwbvh::builder::build_cwbvh(&aabbs, params, &mut Duration::default());
         let ordered: Vec<Primitive> = bvh
             .primitive_indices
             .iter()

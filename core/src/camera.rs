@@ -35,7 +35,7 @@ impl Camera {
             right,
             up,
             back,
-            tan_half_fov: (desc.fov_y_degrees.to_radians() * 0.5).tan(),
+            tan_half_fov: libm::tanf(desc.fov_y_degrees.to_radians() * 0.5),
             aspect: width as f32 / height as f32,
             width: width as f32,
             height: height as f32,

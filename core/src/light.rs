@@ -123,10 +123,10 @@ impl SphericalRect {
         let n1 = DVec3::new(-z0, 0.0, x1).normalize();
         let n2 = DVec3::new(0.0, -z0, y1).normalize();
         let n3 = DVec3::new(z0, 0.0, -x0).normalize();
-        let g0 = (-n0.dot(n1)).clamp(-1.0, 1.0).acos();
-        let g1 = (-n1.dot(n2)).clamp(-1.0, 1.0).acos();
-        let g2 = (-n2.dot(n3)).clamp(-1.0, 1.0).acos();
-        let g3 = (-n3.dot(n0)).clamp(-1.0, 1.0).acos();
+        let g0 = libm::acos((-n0.dot(n1)).clamp(-1.0, 1.0));
+        let g1 = libm::acos((-n1.dot(n2)).clamp(-1.0, 1.0));
+        let g2 = libm::acos((-n2.dot(n3)).clamp(-1.0, 1.0));
+        let g3 = libm::acos((-n3.dot(n0)).clamp(-1.0, 1.0));
         let k = 2.0 * std::f64::consts::PI - g2 - g3;
         SphericalRect {
             o,
@@ -148,7 +148,8 @@ impl SphericalRect {
     fn sample(&self, u: Vec2) -> Vec3 {
         let (u, v) = (u.x as f64, u.y as f64);
         let au = u * self.s + self.k;
-        let fu = (au.cos() * self.b0 - self.b1) / au.sin();
+        let (sin_au, cos_au) = libm::sincos(au);
+        let fu = (cos_au * self.b0 - self.b1) / sin_au;
         let cu = ((1.0 / (fu * fu + self.b0 * self.b0).sqrt()).copysign(fu)).clamp(-1.0, 1.0);
         let xu = (-(cu * self.z0) / (1.0 - cu * cu).max(1e-300).sqrt()).clamp(self.x0, self.x1);
         let d = (xu * xu + self.z0 * self.z0).sqrt();

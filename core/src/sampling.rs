@@ -16,7 +16,8 @@ pub(crate) fn concentric_disk(u: Vec2) -> Vec2 {
     } else {
         (o.y, FRAC_PI_2 - FRAC_PI_4 * (o.x / o.y))
     };
-    r * Vec2::new(theta.cos(), theta.sin())
+    let (sin, cos) = libm::sincosf(theta);
+    r * Vec2::new(cos, sin)
 }
 
 /// Cosine-weighted hemisphere about +z (Malley's method); pdf = cosθ/π.
@@ -33,7 +34,8 @@ pub(crate) fn uniform_sphere(u: Vec2) -> Vec3 {
     let z = 1.0 - 2.0 * u.x;
     let r = (1.0 - z * z).max(0.0).sqrt();
     let phi = 2.0 * PI * u.y;
-    Vec3::new(r * phi.cos(), r * phi.sin(), z)
+    let (sin, cos) = libm::sincosf(phi);
+    Vec3::new(r * cos, r * sin, z)
 }
 
 /// Uniform direction in the cone of half-angle acos(cos_max) about +z;
@@ -43,7 +45,8 @@ pub(crate) fn uniform_cone(u: Vec2, cos_max: f32) -> Vec3 {
     let cos = (1.0 - u.x) + u.x * cos_max;
     let sin = (1.0 - cos * cos).max(0.0).sqrt();
     let phi = 2.0 * PI * u.y;
-    Vec3::new(sin * phi.cos(), sin * phi.sin(), cos)
+    let (sin_phi, cos_phi) = libm::sincosf(phi);
+    Vec3::new(sin * cos_phi, sin * sin_phi, cos)
 }
 
 /// Uniform barycentrics on a triangle (Heitz's low-distortion map, 2019).
