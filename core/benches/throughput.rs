@@ -2,9 +2,12 @@
 //!
 //! 1. cornell-box, 512×512, 64 spp, max_depth 8 (the Mitsuba comparison
 //!    settings of `shared/bench/`): samples/s and rays/s on all threads.
-//! 2. A procedural height field of ~1M triangles: BVH build time, and
-//!    closest-hit rays/s for coherent (camera-like) and incoherent
-//!    (random-direction) rays, on one thread and on all.
+//! 2. Procedural height fields of ~1k, 100k, 1M and 5M triangles: scene +
+//!    BVH build time, resident memory per million triangles, closest-hit and
+//!    shadow rays/s for coherent (camera-like) and incoherent
+//!    (random-direction) rays in batches of 1M, on one thread and on all, and
+//!    path-tracing samples/s. `bench/embree-rays.py` runs the same rays
+//!    through Embree.
 //!
 //! Figures are printed, not asserted: timing goals live here, not in tests.
 //! Set `BENCH_QUICK=1` for a smaller run.
@@ -78,72 +81,112 @@ fn hash(i: u64) -> f32 {
     ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
 }
 
-fn mesh(quick: bool) {
-    let n = if quick { 224 } else { 708 };
+/// Resident set size of this process in bytes (Linux), for memory per triangle.
+fn rss_bytes() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    Some(pages * 4096)
+}
+
+type RayGen<'a> = &'a (dyn Fn(u64, u64) -> ([f32; 3], [f32; 3]) + Sync);
+
+/// Coherent rays: a pinhole grid looking down at the field (`bench/embree-rays.py` makes the same).
+fn coherent(i: u64, rays: u64) -> ([f32; 3], [f32; 3]) {
+    let side = (rays as f64).sqrt() as u64;
+    let (u, v) = (
+        (i % side) as f32 / side as f32,
+        (i / side) as f32 / side as f32,
+    );
+    ([0.0f32, 2.0, 2.0], [u * 1.6 - 0.8, -1.0, v * 1.6 - 1.8])
+}
+
+/// Incoherent rays: origins on the surface's bounding slab, directions uniform on the sphere.
+fn incoherent(i: u64, _rays: u64) -> ([f32; 3], [f32; 3]) {
+    let (z, phi) = (
+        1.0 - 2.0 * hash(4 * i),
+        2.0 * std::f32::consts::PI * hash(4 * i + 1),
+    );
+    let r = (1.0 - z * z).max(0.0).sqrt();
+    (
+        [
+            hash(4 * i + 2) * 2.0 - 1.0,
+            0.15,
+            hash(4 * i + 3) * 2.0 - 1.0,
+        ],
+        [r * phi.cos(), z, r * phi.sin()],
+    )
+}
+
+/// Rays/s of closest-hit and shadow (any-hit, unbounded) queries on one
+/// height field, coherent and incoherent, on each thread count.
+fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
     let desc = height_field(n);
+    let before = rss_bytes();
     let start = Instant::now();
     let scene = Scene::build(&desc).unwrap();
+    let build = start.elapsed().as_secs_f64();
+    let tris = scene.triangle_count();
+    let mem = match (before, rss_bytes()) {
+        (Some(b), Some(a)) if tris >= 100_000 => format!(
+            ", {:.0} MB resident per million triangles",
+            a.saturating_sub(b) as f64 / 1e6 / (tris as f64 / 1e6)
+        ),
+        _ => String::new(),
+    };
     println!(
-        "height field: {} triangles, scene + BVH build {:.3} s ({} threads)",
-        scene.triangle_count(),
-        start.elapsed().as_secs_f64(),
+        "height field: {tris} triangles, scene + BVH build {build:.3} s ({} threads){mem}",
         rayon::current_num_threads()
     );
-    let rays = if quick { 200_000 } else { 2_000_000 };
-    // Coherent: a pinhole grid looking down at the field.
-    let coherent = |i: u64| -> ([f32; 3], [f32; 3]) {
-        let side = (rays as f64).sqrt() as u64;
-        let (u, v) = (
-            (i % side) as f32 / side as f32,
-            (i / side) as f32 / side as f32,
-        );
-        ([0.0f32, 2.0, 2.0], [u * 1.6 - 0.8, -1.0, v * 1.6 - 1.8])
-    };
-    // Incoherent: origins on the surface's bounding slab, directions uniform on the sphere.
-    let incoherent = |i: u64| -> ([f32; 3], [f32; 3]) {
-        let (z, phi) = (
-            1.0 - 2.0 * hash(4 * i),
-            2.0 * std::f32::consts::PI * hash(4 * i + 1),
-        );
-        let r = (1.0 - z * z).max(0.0).sqrt();
-        (
-            [
-                hash(4 * i + 2) * 2.0 - 1.0,
-                0.15,
-                hash(4 * i + 3) * 2.0 - 1.0,
-            ],
-            [r * phi.cos(), z, r * phi.sin()],
-        )
-    };
     for (name, make_ray) in [
-        (
-            "coherent",
-            &coherent as &(dyn Fn(u64) -> ([f32; 3], [f32; 3]) + Sync),
-        ),
-        ("incoherent", &incoherent),
+        ("coherent", &coherent as RayGen),
+        ("incoherent", &incoherent as RayGen),
     ] {
-        for threads in [1, rayon::current_num_threads()] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
-            let start = Instant::now();
-            let hits: usize = pool.install(|| {
-                (0..rays as u64)
-                    .into_par_iter()
-                    .filter(|&i| {
-                        let (o, d) = make_ray(i);
-                        scene.intersect(o, d).is_some()
-                    })
-                    .count()
-            });
-            let secs = start.elapsed().as_secs_f64();
-            println!(
-                "  closest hit, {name}, {threads} thread(s): {:.2} M rays/s ({:.0} % hit)",
-                rays as f64 / secs / 1e6,
-                100.0 * hits as f64 / rays as f64
-            );
+        for query in ["closest hit", "shadow"] {
+            let mut line = format!("  {query:11}, {name:10}:");
+            for &t in threads {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .unwrap();
+                let start = Instant::now();
+                let hits: usize = pool.install(|| {
+                    (0..rays)
+                        .into_par_iter()
+                        .filter(|&i| {
+                            let (o, d) = make_ray(i, rays);
+                            if query == "shadow" {
+                                scene.occluded(o, d, f32::INFINITY)
+                            } else {
+                                scene.intersect(o, d).is_some()
+                            }
+                        })
+                        .count()
+                });
+                let rate = rays as f64 / start.elapsed().as_secs_f64() / 1e6;
+                line += &format!(
+                    " {rate:.2} M rays/s on {t} thread(s) ({:.2} per thread, {:.0} % hit);",
+                    rate / t as f64,
+                    100.0 * hits as f64 / rays as f64
+                );
+            }
+            println!("{}", line.trim_end_matches(';'));
         }
+    }
+    if render {
+        let settings = RenderSettings::new(128, 128);
+        let job = ImageJob {
+            spp: 4,
+            pass_spp: 4,
+            tile_size: 64,
+        };
+        let start = Instant::now();
+        let (_, stats) = farm_core::render_image(&scene, &settings, &job, &|_, _| {});
+        let secs = start.elapsed().as_secs_f64();
+        println!(
+            "  path tracing 128x128 4 spp (diffuse field under a constant sky): {:.3} M samples/s, {:.2} M rays/s",
+            stats.samples as f64 / secs / 1e6,
+            stats.rays as f64 / secs / 1e6
+        );
     }
 }
 
@@ -151,5 +194,16 @@ fn main() {
     // `cargo bench` passes `--bench`; nothing else to parse.
     let quick = std::env::var_os("BENCH_QUICK").is_some();
     cornell(quick);
-    mesh(quick);
+    let all = rayon::current_num_threads();
+    let threads: Vec<usize> = if all > 1 { vec![1, all] } else { vec![1] };
+    // Grid sizes n give 2n² triangles: ~1k, 100k, 1M, 5M.
+    let sizes: &[usize] = if quick {
+        &[22, 224]
+    } else {
+        &[22, 224, 708, 1581]
+    };
+    for &n in sizes {
+        let rays = if quick { 200_000 } else { 1_000_000 };
+        mesh(n, rays, &threads, true);
+    }
 }

@@ -356,6 +356,17 @@ impl Scene {
             .intersect(org.into(), d / len, f32::INFINITY)
             .map(|h| h.t)
     }
+
+    /// Whether anything lies along `org + t·dir` for t in (0, tmax): the
+    /// shadow-ray query, public for benchmarks.
+    pub fn occluded(&self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+        let d = Vec3::from(dir);
+        let len = d.length();
+        if !(len > 0.0 && len.is_finite()) {
+            return false;
+        }
+        self.geometry.occluded(org.into(), d / len, tmax)
+    }
 }
 
 /// Radius of a sphere around the origin-centred bounds of the primitives.
