@@ -4,15 +4,33 @@
 //! resolver, so a caller decides where references may point (a bundle, a
 //! directory) and paths cannot escape it.
 
+mod bundle;
 pub mod gltf;
+mod limits;
+mod load;
 pub mod obj;
+mod texture;
+pub mod usd;
 
 use thiserror::Error;
 
+pub use bundle::Bundle;
+pub use limits::{ImportLimits, Limit};
+pub use load::{LoadedFile, SceneFormat, load, load_file};
+
+/// Why a scene file could not be imported. Every variant names the file
+/// (inside a bundle: its path there) and the element at fault.
 #[derive(Debug, Error, PartialEq, Eq)]
 pub enum ImportError {
     #[error("{file}: {message}")]
     Malformed { file: String, message: String },
+    /// The scene exceeds one of the [`ImportLimits`].
+    #[error("{file}: {message} (limit `{limit}`)")]
+    Limit {
+        file: String,
+        limit: Limit,
+        message: String,
+    },
     #[error("{file} refers to `{reference}`, which {reason}")]
     Reference {
         file: String,

@@ -1,0 +1,397 @@
+//! The one way every part of the farm turns scene bytes into a
+//! [`SceneDesc`]: `render` for local files, the coordinator when validating
+//! an upload, a worker when loading a stored blob. The bytes are
+//! self-describing: the format is detected from their content (a name only
+//! labels errors), and a bundle names its own root, so a worker needs
+//! nothing but the blob whose hash it was given.
+
+use std::cell::RefCell;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+
+use super::bundle::{Bundle, ZIP_MAGIC, join, normalise, parent};
+use super::limits::{ImportLimits, Limit};
+use super::{ImportError, gltf, obj, usd};
+use crate::scene::{SceneDesc, ShapeDesc};
+
+/// What a scene file is, told from its bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SceneFormat {
+    /// Our JSON format (`docs/scene-format.md`).
+    Json,
+    /// glTF 2.0 JSON (a top-level `asset` object).
+    Gltf,
+    /// Binary glTF.
+    Glb,
+    /// Wavefront OBJ: text that is none of the others.
+    Obj,
+    Usda,
+    Usdc,
+    /// A zip archive (a bundle or a usdz package).
+    Zip,
+}
+
+impl SceneFormat {
+    /// Detects the format from content alone; `None` for binary data that
+    /// is no scene format.
+    pub fn detect(bytes: &[u8]) -> Option<SceneFormat> {
+        if bytes.starts_with(ZIP_MAGIC) {
+            return Some(SceneFormat::Zip);
+        }
+        if bytes.starts_with(b"glTF") {
+            return Some(SceneFormat::Glb);
+        }
+        if bytes.starts_with(b"PXR-USDC") {
+            return Some(SceneFormat::Usdc);
+        }
+        let text = std::str::from_utf8(bytes).ok()?;
+        let text = text.trim_start_matches('\u{feff}').trim_start();
+        if text.starts_with("#usda") {
+            return Some(SceneFormat::Usda);
+        }
+        if text.starts_with('{') {
+            // glTF is JSON with an `asset` object; ours never has one.
+            let is_gltf = serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text)
+                .is_ok_and(|m| m.contains_key("asset"));
+            return Some(if is_gltf {
+                SceneFormat::Gltf
+            } else {
+                SceneFormat::Json
+            });
+        }
+        Some(SceneFormat::Obj)
+    }
+
+    /// Whether a bundle entry with this name is a scene (not a texture,
+    /// buffer or material library).
+    fn is_scene_name(name: &str) -> bool {
+        let ext = name.rsplit_once('.').map(|(_, e)| e.to_ascii_lowercase());
+        matches!(
+            ext.as_deref(),
+            Some("json" | "gltf" | "glb" | "obj" | "usda" | "usdc" | "usd")
+        )
+    }
+}
+
+/// Files besides the root scene file, by `/`-separated path relative to
+/// the upload's root. Implementations own their data so a USD stage can
+/// hold one.
+pub(crate) trait SceneFiles {
+    fn read(&self, path: &str) -> Option<Vec<u8>>;
+}
+
+/// A single-file upload references nothing.
+struct NoFiles;
+
+impl SceneFiles for NoFiles {
+    fn read(&self, _path: &str) -> Option<Vec<u8>> {
+        None
+    }
+}
+
+impl SceneFiles for Bundle {
+    fn read(&self, path: &str) -> Option<Vec<u8>> {
+        self.get(path).map(<[u8]>::to_vec)
+    }
+}
+
+/// Files next to a scene on disk: regular files below `root` only (no
+/// symlinks out, no `..`), each remembered so that an upload can bundle them.
+struct Directory {
+    root: PathBuf,
+    read: RefCell<BTreeMap<String, Vec<u8>>>,
+}
+
+impl SceneFiles for Directory {
+    fn read(&self, path: &str) -> Option<Vec<u8>> {
+        if super::check_relative_reference(path).is_err() {
+            return None;
+        }
+        let path = normalise(path);
+        if let Some(b) = self.read.borrow().get(&path) {
+            return Some(b.clone());
+        }
+        let full = self.root.join(&path);
+        let meta = std::fs::symlink_metadata(&full).ok()?;
+        let canonical = full.canonicalize().ok()?;
+        let root = self.root.canonicalize().ok()?;
+        if !meta.is_file() || !canonical.starts_with(&root) {
+            return None;
+        }
+        let bytes = std::fs::read(&canonical).ok()?;
+        self.read.borrow_mut().insert(path, bytes.clone());
+        Some(bytes)
+    }
+}
+
+/// Loads an upload or stored blob: one scene file, or a zip/usdz bundle
+/// holding the scene and the files it references. `name` (a file name)
+/// only labels errors.
+pub fn load(
+    name: Option<&str>,
+    bytes: &[u8],
+    limits: &ImportLimits,
+) -> Result<SceneDesc, ImportError> {
+    let name = name
+        .and_then(|n| n.rsplit(['/', '\\']).next())
+        .filter(|n| !n.is_empty())
+        .unwrap_or("scene");
+    if bytes.len() as u64 > limits.max_upload_bytes {
+        return Err(ImportError::Limit {
+            file: name.to_string(),
+            limit: Limit::UploadBytes,
+            message: format!(
+                "{} bytes, at most {} allowed",
+                bytes.len(),
+                limits.max_upload_bytes
+            ),
+        });
+    }
+    if SceneFormat::detect(bytes) == Some(SceneFormat::Zip) {
+        let bundle = Bundle::read(name, bytes, limits)?;
+        let root = bundle_root(name, &bundle)?;
+        let root_bytes = bundle.get(&root).unwrap_or_default().to_vec();
+        return import_root(&root, &root_bytes, Rc::new(bundle), limits);
+    }
+    import_root(name, bytes, Rc::new(NoFiles), limits)
+}
+
+/// The root scene of a bundle: the first entry when it is a scene (the usdz
+/// rule, and how `render` writes bundles), else the one scene file nearest
+/// the top.
+fn bundle_root(archive: &str, bundle: &Bundle) -> Result<String, ImportError> {
+    let malformed = |message: String| ImportError::Malformed {
+        file: archive.to_string(),
+        message,
+    };
+    if let Some(first) = bundle.paths().next()
+        && SceneFormat::is_scene_name(first)
+    {
+        return Ok(first.to_string());
+    }
+    let scenes: Vec<&str> = bundle
+        .paths()
+        .filter(|p| SceneFormat::is_scene_name(p))
+        .collect();
+    let depth = |p: &str| p.matches('/').count();
+    let Some(top) = scenes.iter().map(|p| depth(p)).min() else {
+        return Err(malformed(format!(
+            "the bundle holds no scene file (.json, .gltf, .glb, .obj, .usda, .usdc, .usd) among its {} files",
+            bundle.len()
+        )));
+    };
+    let candidates: Vec<&str> = scenes.into_iter().filter(|p| depth(p) == top).collect();
+    match candidates.as_slice() {
+        [one] => Ok(one.to_string()),
+        many => Err(malformed(format!(
+            "the bundle holds several scene files at its top level ({}); put the root scene first in the archive or keep one",
+            many.join(", ")
+        ))),
+    }
+}
+
+/// Imports the root scene `name` (a path inside the upload) with the other
+/// files of the upload in `files`.
+fn import_root(
+    name: &str,
+    bytes: &[u8],
+    files: Rc<dyn SceneFiles>,
+    limits: &ImportLimits,
+) -> Result<SceneDesc, ImportError> {
+    let dir = parent(name).to_string();
+    let resolve = |reference: &str| join(&dir, reference).and_then(|p| files.read(&p));
+    let format = SceneFormat::detect(bytes).ok_or_else(|| ImportError::Malformed {
+        file: name.to_string(),
+        message: "not a scene: expected our JSON, glTF (.gltf/.glb), OBJ, USD (.usda/.usdc/.usdz) or a zip bundle".into(),
+    })?;
+    let desc = match format {
+        SceneFormat::Json => {
+            SceneDesc::from_json(bytes).map_err(|e| ImportError::Scene(e, name.to_string()))?
+        }
+        SceneFormat::Gltf | SceneFormat::Glb => gltf::import(name, bytes, &resolve)?,
+        SceneFormat::Obj => obj::import(name, bytes, &resolve)?,
+        SceneFormat::Usda | SceneFormat::Usdc => {
+            // The USD reader picks its parser by extension.
+            let ext = if format == SceneFormat::Usda {
+                "usda"
+            } else {
+                "usdc"
+            };
+            let id = if name.ends_with(&format!(".{ext}")) || name.ends_with(".usd") {
+                name.to_string()
+            } else {
+                format!("{name}.{ext}")
+            };
+            usd::import(&id, bytes, files.clone(), limits)?
+        }
+        SceneFormat::Zip => {
+            return Err(ImportError::Malformed {
+                file: name.to_string(),
+                message: "a zip inside a bundle is not supported; unpack it into the bundle".into(),
+            });
+        }
+    };
+    let triangles = triangle_count(&desc);
+    if triangles > limits.max_triangles {
+        return Err(ImportError::Limit {
+            file: name.to_string(),
+            limit: Limit::Triangles,
+            message: format!(
+                "{triangles} triangles, at most {} allowed",
+                limits.max_triangles
+            ),
+        });
+    }
+    Ok(desc)
+}
+
+/// Triangles the scene flattens to (what BVH memory and build time scale with).
+pub fn triangle_count(desc: &SceneDesc) -> u64 {
+    desc.shapes
+        .iter()
+        .map(|s| match s {
+            ShapeDesc::Quad { .. } => 2,
+            ShapeDesc::Cube { .. } => 12,
+            ShapeDesc::Mesh { triangles, .. } => triangles.len() as u64,
+            ShapeDesc::Sphere { .. } => 0,
+        })
+        .sum()
+}
+
+/// A scene file on disk, loaded, and what to upload for it.
+#[derive(Debug)]
+pub struct LoadedFile {
+    pub desc: SceneDesc,
+    /// The file itself, or — when it references other files — a zip
+    /// bundle of it (first) and them, which [`load`] reads back identically.
+    pub upload: Vec<u8>,
+}
+
+/// Loads `path`, resolving references next to it on disk (regular files
+/// below its directory only).
+pub fn load_file(path: &Path, limits: &ImportLimits) -> Result<LoadedFile, ImportError> {
+    let label = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| ImportError::Malformed {
+        file: label.clone(),
+        message: format!("cannot read: {e}"),
+    })?;
+    if SceneFormat::detect(&bytes) == Some(SceneFormat::Zip) {
+        let name = path.file_name().map(|n| n.to_string_lossy().to_string());
+        let desc = load(name.as_deref(), &bytes, limits)?;
+        return Ok(LoadedFile {
+            desc,
+            upload: bytes,
+        });
+    }
+    let file_name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_string())
+        .unwrap_or_else(|| "scene".into());
+    let dir = Rc::new(Directory {
+        root: path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .to_path_buf(),
+        read: RefCell::new(BTreeMap::new()),
+    });
+    let desc = import_root(&file_name, &bytes, dir.clone(), limits)?;
+    let referenced = dir.read.take();
+    if referenced.is_empty() {
+        return Ok(LoadedFile {
+            desc,
+            upload: bytes,
+        });
+    }
+    let upload =
+        write_bundle(&file_name, &bytes, &referenced).map_err(|e| ImportError::Malformed {
+            file: label,
+            message: format!("cannot bundle it with its references: {e}"),
+        })?;
+    Ok(LoadedFile { desc, upload })
+}
+
+/// A zip of the root scene (first, so it is the bundle's root) and the files it references.
+fn write_bundle(
+    root: &str,
+    bytes: &[u8],
+    files: &BTreeMap<String, Vec<u8>>,
+) -> zip::result::ZipResult<Vec<u8>> {
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let options = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated)
+        // Fixed timestamps: the same files give the same bundle, hence the same hash.
+        .last_modified_time(zip::DateTime::default());
+    w.start_file(root, options)?;
+    w.write_all(bytes)?;
+    for (path, data) in files {
+        w.start_file(path.as_str(), options)?;
+        w.write_all(data)?;
+    }
+    Ok(w.finish()?.into_inner())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn formats_are_told_from_content_alone() {
+        let cases: [(&[u8], SceneFormat); 7] = [
+            (b"PK\x03\x04rest", SceneFormat::Zip),
+            (b"glTF\x02\x00\x00\x00", SceneFormat::Glb),
+            (b"PXR-USDC", SceneFormat::Usdc),
+            (b"#usda 1.0\n", SceneFormat::Usda),
+            (br#"{"asset":{"version":"2.0"}}"#, SceneFormat::Gltf),
+            (br#" {"format":1}"#, SceneFormat::Json),
+            (b"v 0 0 0\n", SceneFormat::Obj),
+        ];
+        for (bytes, want) in cases {
+            assert_eq!(SceneFormat::detect(bytes), Some(want), "{bytes:?}");
+        }
+        assert_eq!(SceneFormat::detect(&[0xff, 0xfe, 0x00, 0x80]), None);
+    }
+
+    #[test]
+    fn an_upload_over_the_size_limit_is_refused_naming_the_limit() {
+        let limits = ImportLimits {
+            max_upload_bytes: 4,
+            ..ImportLimits::default()
+        };
+        let err = load(Some("a.obj"), b"v 0 0 0\n", &limits).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ImportError::Limit {
+                    limit: Limit::UploadBytes,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(err.to_string().contains("max_upload_bytes"), "{err}");
+    }
+
+    #[test]
+    fn a_triangle_limit_counts_flattened_triangles() {
+        let obj = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
+        let limits = ImportLimits {
+            max_triangles: 1,
+            ..ImportLimits::default()
+        };
+        let err = load(Some("q.obj"), obj.as_bytes(), &limits).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ImportError::Limit {
+                    limit: Limit::Triangles,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(load(Some("q.obj"), obj.as_bytes(), &ImportLimits::default()).is_ok());
+    }
+}

@@ -1,0 +1,467 @@
+//! USD stages import onto the core's scene model: the CC0 Cornell box from
+//! the course framework renders as a Cornell box, and the same box built by
+//! hand in our JSON format renders to the same image within noise.
+
+use farm_core::import::{ImportError, ImportLimits, load};
+use farm_core::scene::{CameraDesc, LightDesc, MaterialDesc, ShapeDesc};
+use farm_core::{RenderSettings, SampleRange, Scene, SceneDesc, TileRect, TileSums, render_tile};
+
+const CORNELL: &[u8] = include_bytes!("fixtures/usd/cornell-box.usda");
+const SIZE: u32 = 48;
+
+fn cornell() -> SceneDesc {
+    load(Some("cornell-box.usda"), CORNELL, &ImportLimits::default()).unwrap()
+}
+
+fn render(desc: &SceneDesc, spp: u32) -> TileSums {
+    let scene = Scene::build(desc).unwrap();
+    let s = RenderSettings {
+        seed: 3,
+        ..RenderSettings::new(SIZE, SIZE)
+    };
+    render_tile(
+        &scene,
+        &s,
+        TileRect::full(SIZE, SIZE).unwrap(),
+        SampleRange::new(0, spp).unwrap(),
+    )
+}
+
+/// Mean RGB over the pixel columns `[x0, x1)` and rows `[y0, y1)`.
+fn region(img: &TileSums, x0: u32, x1: u32, y0: u32, y1: u32) -> [f64; 3] {
+    let mut sum = [0f64; 3];
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let p = img.pixel(x, y).unwrap().mean();
+            for c in 0..3 {
+                sum[c] += p[c] as f64;
+            }
+        }
+    }
+    sum.map(|s| s / ((x1 - x0) * (y1 - y0)) as f64)
+}
+
+#[test]
+fn the_usd_cornell_box_imports_its_walls_materials_light_and_camera() {
+    let desc = cornell();
+    assert_eq!(desc.shapes.len(), 16, "16 quad meshes");
+    let scene = Scene::build(&desc).unwrap();
+    assert_eq!(scene.triangle_count(), 32, "each quad fan-triangulated");
+    assert_eq!(
+        desc.shapes
+            .iter()
+            .filter(|s| s.emission().is_some())
+            .count(),
+        1,
+        "the emissive quad is the only light"
+    );
+    assert!(
+        desc.shapes
+            .iter()
+            .any(|s| s.emission() == Some([17.0, 12.0, 4.0]))
+    );
+    assert!(
+        desc.lights.is_empty(),
+        "no environment added: the box has a light"
+    );
+    let albedo = |name: &str| match &desc.materials[&format!("usd:/cornell_box/materials/{name}")] {
+        MaterialDesc::Diffuse { albedo } => *albedo,
+        other => panic!("{name}: {other:?}"),
+    };
+    assert_eq!(albedo("red"), [0.63, 0.065, 0.05]);
+    assert_eq!(albedo("green"), [0.14, 0.45, 0.091]);
+    // focalLength 35, verticalAperture 25: fov = 2·atan(12.5 / 35).
+    let want_fov = (2.0 * (12.5f32 / 35.0).atan()).to_degrees();
+    assert!((desc.camera.fov_y_degrees - want_fov).abs() < 1e-4);
+    // Z-up stage with a root transform back to Y-up: the camera ends up upright.
+    assert!(
+        (desc.camera.up[1] - 1.0).abs() < 1e-6,
+        "{:?}",
+        desc.camera.up
+    );
+}
+
+#[test]
+fn the_usd_cornell_box_renders_as_a_cornell_box() {
+    let img = render(&cornell(), 32);
+    assert!(
+        img.mean_rgb().iter().all(|v| v.is_finite()),
+        "no NaN or infinity"
+    );
+    let third = SIZE / 3;
+    let left = region(&img, 2, 6, third, 2 * third);
+    let right = region(&img, SIZE - 6, SIZE - 2, third, 2 * third);
+    assert!(left[0] > 2.0 * left[1], "left wall red-dominant: {left:?}");
+    assert!(
+        right[1] > 1.5 * right[0],
+        "right wall green-dominant: {right:?}"
+    );
+    let brightest = img
+        .pixels()
+        .iter()
+        .map(|p| p.mean()[0])
+        .fold(0f32, f32::max);
+    assert!(
+        brightest > 10.0,
+        "the light (radiance 17 in red) is visible: {brightest}"
+    );
+}
+
+/// The file's points under its transforms, written out by hand: the root
+/// turns Y-up into Z-up, the stage's Z-up is turned back, together
+/// (x, y, z) ↦ (−x, y, −z); each quad keeps its face-vertex order.
+#[allow(clippy::approx_constant)] // 3.14 is a coordinate from the file, not π
+fn hand_built() -> SceneDesc {
+    let t = |p: [f32; 3]| [-p[0], p[1], -p[2]];
+    let q = |p: [[f32; 3]; 4], order: [usize; 4], material: &str, emission: Option<[f32; 3]>| {
+        ShapeDesc::Quad {
+            corners: order.map(|i| t(p[i])),
+            material: format!("usd:/cornell_box/materials/{material}"),
+            emission,
+        }
+    };
+    let a = [0, 2, 3, 1];
+    let b = [0, 1, 3, 2];
+    let shapes = vec![
+        q(
+            [
+                [2.65, 0., 2.96],
+                [4.23, 0., 2.47],
+                [2.65, 3.3, 2.96],
+                [4.23, 3.3, 2.47],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [3.14, 0., 4.56],
+                [2.65, 0., 2.96],
+                [3.14, 3.3, 4.56],
+                [2.65, 3.3, 2.96],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [4.72, 0., 4.06],
+                [3.14, 0., 4.56],
+                [4.72, 3.3, 4.06],
+                [3.14, 3.3, 4.56],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [4.23, 0., 2.47],
+                [4.72, 0., 4.06],
+                [4.23, 3.3, 2.47],
+                [4.72, 3.3, 4.06],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [4.23, 3.3, 2.47],
+                [4.72, 3.3, 4.06],
+                [2.65, 3.3, 2.96],
+                [3.14, 3.3, 4.56],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [2.4, 0., 2.72],
+                [0.82, 0., 2.25],
+                [2.4, 1.65, 2.72],
+                [0.82, 1.65, 2.25],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [0.82, 0., 2.25],
+                [1.3, 0., 0.65],
+                [0.82, 1.65, 2.25],
+                [1.3, 1.65, 0.65],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [1.3, 0., 0.65],
+                [2.9, 0., 1.14],
+                [1.3, 1.65, 0.65],
+                [2.9, 1.65, 1.14],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [2.9, 0., 1.14],
+                [2.4, 0., 2.72],
+                [2.9, 1.65, 1.14],
+                [2.4, 1.65, 2.72],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [1.3, 1.65, 0.65],
+                [2.9, 1.65, 1.14],
+                [0.82, 1.65, 2.25],
+                [2.4, 1.65, 2.72],
+            ],
+            a,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [5.528, 0., 0.],
+                [5.56, 5.488, 0.],
+                [5.496, 0., 5.592],
+                [5.56, 5.488, 5.592],
+            ],
+            a,
+            "red",
+            None,
+        ),
+        q(
+            [
+                [0., 0., 5.592],
+                [0., 5.488, 5.592],
+                [0., 0., 0.],
+                [0., 5.488, 0.],
+            ],
+            a,
+            "green",
+            None,
+        ),
+        q(
+            [
+                [0., 0., 5.592],
+                [0., 5.488, 5.592],
+                [5.496, 0., 5.592],
+                [5.56, 5.488, 5.592],
+            ],
+            b,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [3.43, 5.487, 3.32],
+                [2.13, 5.487, 3.32],
+                [3.43, 5.487, 2.27],
+                [2.13, 5.487, 2.27],
+            ],
+            b,
+            "light",
+            Some([17.0, 12.0, 4.0]),
+        ),
+        q(
+            [
+                [5.56, 5.488, 5.592],
+                [0., 5.488, 5.592],
+                [5.56, 5.488, 0.],
+                [0., 5.488, 0.],
+            ],
+            b,
+            "white",
+            None,
+        ),
+        q(
+            [
+                [5.528, 0., 0.],
+                [0., 0., 0.],
+                [5.496, 0., 5.592],
+                [0., 0., 5.592],
+            ],
+            b,
+            "white",
+            None,
+        ),
+    ];
+    let mut desc = cornell();
+    desc.shapes = shapes;
+    desc.camera = CameraDesc::pinhole(
+        [-2.78, 2.73, 8.0],
+        [-2.78, 2.73, 7.0],
+        desc.camera.fov_y_degrees,
+    );
+    desc
+}
+
+#[test]
+fn the_usd_cornell_box_matches_the_same_box_built_by_hand_within_noise() {
+    let from_usd = render(&cornell(), 64);
+    let by_hand = render(&hand_built(), 64);
+    let mean = |img: &TileSums| region(img, 0, SIZE, 0, SIZE);
+    let (a, b) = (mean(&from_usd), mean(&by_hand));
+    // 2304 pixels × 64 spp; the light is sampled as two triangles from USD
+    // and as one rectangle by hand, so only the noise differs: 3 % allows it.
+    for c in 0..3 {
+        assert!(
+            (a[c] - b[c]).abs() <= 0.03 * b[c],
+            "channel {c}: USD {} vs by hand {}",
+            a[c],
+            b[c]
+        );
+    }
+}
+
+#[test]
+fn usd_lights_map_onto_the_cores_lights_with_usd_units() {
+    let usda = r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Sphere "ball" { double radius = 2 }
+def DistantLight "sun" (
+) {
+    float inputs:intensity = 3
+    float inputs:exposure = 1
+    color3f inputs:color = (1, 0.5, 0.25)
+    bool inputs:normalize = 1
+    float3 xformOp:rotateXYZ = (-90, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:rotateXYZ"]
+}
+def SphereLight "bulb" {
+    float inputs:intensity = 8
+    float inputs:radius = 0
+    double3 xformOp:translate = (0, 5, 0)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def DomeLight "sky" { float inputs:intensity = 0.5 }
+def RectLight "panel" {
+    float inputs:intensity = 2
+    float inputs:width = 2
+    float inputs:height = 0.5
+    bool inputs:normalize = 1
+    double3 xformOp:translate = (0, 4, 0)
+    float xformOp:rotateX = -90
+    uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateX"]
+}
+"#;
+    let desc = load(
+        Some("lights.usda"),
+        usda.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap();
+    let close = |a: [f32; 3], b: [f32; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    let LightDesc::Distant {
+        direction,
+        irradiance,
+    } = &desc.lights[0]
+    else {
+        panic!("{:?}", desc.lights)
+    };
+    // intensity × color × 2^exposure; the light shines down its −Z, turned to −Y.
+    assert!(close(*irradiance, [6.0, 3.0, 1.5]), "{irradiance:?}");
+    assert!(close(*direction, [0.0, -1.0, 0.0]), "{direction:?}");
+    assert_eq!(
+        desc.lights[1],
+        LightDesc::Point {
+            position: [0.0, 5.0, 0.0],
+            intensity: [2.0; 3]
+        },
+        "radius 0: a point light, intensity L/4"
+    );
+    assert_eq!(
+        desc.lights[2],
+        LightDesc::Environment { radiance: [0.5; 3] }
+    );
+    let ShapeDesc::Sphere { radius, .. } = desc.shapes[0] else {
+        panic!("{:?}", desc.shapes[0])
+    };
+    assert_eq!(radius, 2.0);
+    let ShapeDesc::Quad {
+        corners, emission, ..
+    } = &desc.shapes[1]
+    else {
+        panic!("{:?}", desc.shapes[1])
+    };
+    // normalize: radiance ÷ area (2 × 0.5).
+    assert_eq!(*emission, Some([2.0; 3]));
+    // Rotated −90° about X, the panel's −Z faces −Y: it lights the ball below.
+    let c = corners.map(glam::Vec3::from);
+    let n = (c[1] - c[0]).cross(c[3] - c[0]).normalize();
+    assert!((n - glam::Vec3::NEG_Y).length() < 1e-5, "{n}");
+    let img = render(&desc, 4);
+    assert!(img.mean_rgb().iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn malformed_usd_gives_an_error_naming_the_prim_not_a_panic() {
+    let mesh = |counts: &str, indices: &str, points: &str| {
+        format!(
+            "#usda 1.0\ndef Mesh \"m\" {{\n int[] faceVertexCounts = [{counts}]\n int[] faceVertexIndices = [{indices}]\n point3f[] points = [{points}]\n}}\n"
+        )
+    };
+    let tri = "(0,0,0), (1,0,0), (0,1,0)";
+    let cases = [
+        (mesh("3", "0, 1, 7", tri), "out of range"),
+        (mesh("4", "0, 1, 2", tri), "sum to 4"),
+        (mesh("2", "0, 1", tri), "at least 3"),
+        (
+            "#usda 1.0\ndef Xform \"x\" {\n double3 xformOp:translate = (nan, 0, 0)\n uniform token[] xformOpOrder = [\"xformOp:translate\"]\n}\n".to_string(),
+            "not finite",
+        ),
+    ];
+    for (usda, want) in cases {
+        let err = load(Some("bad.usda"), usda.as_bytes(), &ImportLimits::default()).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("bad.usda") && msg.contains(want),
+            "{want}: {msg}"
+        );
+        assert!(
+            msg.contains("/m") || msg.contains("/x"),
+            "names the prim: {msg}"
+        );
+    }
+    let truncated = &CORNELL[..CORNELL.len() / 2];
+    let err = load(
+        Some("cornell-box.usda"),
+        truncated,
+        &ImportLimits::default(),
+    )
+    .unwrap_err();
+    assert!(matches!(err, ImportError::Malformed { .. }), "{err}");
+}
+
+#[test]
+fn usd_references_outside_the_upload_are_refused() {
+    for target in [
+        "/etc/passwd.usda",
+        "../up.usda",
+        "http://example.invalid/a.usda",
+    ] {
+        let usda = format!("#usda 1.0\ndef \"a\" (references = @{target}@) {{}}\n");
+        let err = load(Some("r.usda"), usda.as_bytes(), &ImportLimits::default()).unwrap_err();
+        assert!(
+            matches!(&err, ImportError::Reference { reference, .. } if reference.contains(target.trim_start_matches("../"))),
+            "{target}: {err}"
+        );
+    }
+}
