@@ -5,6 +5,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
+use farm_core::import::ImportLimits;
 
 use crate::{Config, Listeners};
 
@@ -50,6 +51,21 @@ pub struct Args {
     /// Largest scene upload in bytes.
     #[arg(long, env = "FARM_MAX_SCENE_BYTES", default_value_t = 256 << 20)]
     pub max_scene_bytes: usize,
+    /// Largest total a scene bundle may decompress to, in bytes (bounds memory against zip bombs).
+    #[arg(long, env = "FARM_MAX_SCENE_UNCOMPRESSED_BYTES", default_value_t = ImportLimits::default().max_uncompressed_bytes)]
+    pub max_scene_uncompressed_bytes: u64,
+    /// Most files in a scene bundle (bounds per-file bookkeeping).
+    #[arg(long, env = "FARM_MAX_SCENE_ENTRIES", default_value_t = ImportLimits::default().max_entries)]
+    pub max_scene_entries: usize,
+    /// Largest compression ratio of a bundle entry: higher is taken for a zip bomb.
+    #[arg(long, env = "FARM_MAX_SCENE_COMPRESSION_RATIO", default_value_t = ImportLimits::default().max_compression_ratio)]
+    pub max_scene_compression_ratio: u64,
+    /// Most triangles in a scene (bounds BVH memory and build time on every worker).
+    #[arg(long, env = "FARM_MAX_SCENE_TRIANGLES", default_value_t = ImportLimits::default().max_triangles)]
+    pub max_scene_triangles: u64,
+    /// Largest texture width or height in pixels (bounds decoded image memory).
+    #[arg(long, env = "FARM_MAX_TEXTURE_DIMENSION", default_value_t = ImportLimits::default().max_texture_dimension)]
+    pub max_texture_dimension: u32,
 }
 
 impl Args {
@@ -58,6 +74,14 @@ impl Args {
         c.local_workers = self.local_workers;
         c.local_worker_threads = self.local_worker_threads;
         c.max_scene_bytes = self.max_scene_bytes;
+        c.scene_limits = ImportLimits {
+            max_upload_bytes: self.max_scene_bytes as u64,
+            max_uncompressed_bytes: self.max_scene_uncompressed_bytes,
+            max_entries: self.max_scene_entries.max(1),
+            max_compression_ratio: self.max_scene_compression_ratio.max(1),
+            max_triangles: self.max_scene_triangles,
+            max_texture_dimension: self.max_texture_dimension.max(1),
+        };
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
         c.scheduler.strike_limit = self.strike_limit.max(1);
         c.scheduler.retry_budget = self.retry_budget.max(1);

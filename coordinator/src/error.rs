@@ -37,6 +37,9 @@ pub enum FarmError {
     MalformedResult(String),
     #[error("worker {worker} is quarantined after {strikes} malformed results")]
     Quarantined { worker: String, strikes: u32 },
+    /// An upload over a size limit (the message names it): HTTP 413.
+    #[error("{0}")]
+    TooLarge(String),
     #[error("store: {0}")]
     Store(#[from] StoreError),
     #[error("the coordinator is shutting down; retry shortly")]
@@ -58,6 +61,7 @@ impl From<FarmError> for tonic::Status {
                 tonic::Status::failed_precondition(msg)
             }
             FarmError::Quarantined { .. } => tonic::Status::permission_denied(msg),
+            FarmError::TooLarge(_) => tonic::Status::resource_exhausted(msg),
             FarmError::Store(_) => tonic::Status::internal(msg),
             FarmError::ShuttingDown => tonic::Status::unavailable(msg),
         }
@@ -90,6 +94,7 @@ impl IntoResponse for ApiError {
             ApiError::Farm(e) => match e {
                 FarmError::UnknownJob(_) | FarmError::UnknownScene(_) => StatusCode::NOT_FOUND,
                 FarmError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
+                FarmError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
                 FarmError::Conflict(_) => StatusCode::CONFLICT,
                 FarmError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
                 FarmError::UnknownWorker(_)

@@ -41,6 +41,8 @@ pub struct AppState {
     pub shutdown: watch::Receiver<bool>,
     /// Limits the job-submission API enforces.
     pub max_scene_bytes: usize,
+    /// What an uploaded scene may ask of the farm.
+    pub scene_limits: farm_core::import::ImportLimits,
 }
 
 /// The process-wide Prometheus recorder. Installed once: several
@@ -190,13 +192,30 @@ async fn method_not_allowed() -> ApiError {
     )
 }
 
-#[utoipa::path(post, path = "/api/v1/scenes", request_body(content = String, description = "scene description (JSON)", content_type = "application/json"),
+#[derive(Deserialize)]
+struct UploadQuery {
+    /// The uploaded file's name, used only to label errors (the format is
+    /// told from the content).
+    name: Option<String>,
+}
+
+#[utoipa::path(post, path = "/api/v1/scenes",
+    params(("name" = Option<String>, Query, description = "file name, for error messages")),
+    request_body(content = Vec<u8>, description = "one scene file (our JSON, glTF, GLB, OBJ, USDA, USDC) or a zip/usdz bundle holding the scene first and the files it references", content_type = "application/octet-stream"),
     responses((status = 201, body = SceneCreated), (status = 422, body = ErrorBody), (status = 413, body = ErrorBody)))]
 async fn upload_scene(
     State(app): State<AppState>,
+    query: Result<Query<UploadQuery>, axum::extract::rejection::QueryRejection>,
     ApiBytes(body): ApiBytes,
 ) -> Result<(StatusCode, Json<SceneCreated>), ApiError> {
-    let hash = app.scheduler.put_scene(body.to_vec()).await?;
+    let name = match query {
+        Ok(Query(q)) => q.name,
+        Err(e) => return Err(ApiError::request(StatusCode::BAD_REQUEST, e.body_text())),
+    };
+    let hash = app
+        .scheduler
+        .put_scene(body.to_vec(), name, app.scene_limits)
+        .await?;
     Ok((StatusCode::CREATED, Json(SceneCreated { hash })))
 }
 
@@ -210,7 +229,14 @@ async fn get_scene(
     let bytes = tokio::task::spawn_blocking(move || s.scene(&hash))
         .await
         .map_err(|e| ApiError::request(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
-    Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
+    let content_type = match farm_core::import::SceneFormat::detect(&bytes) {
+        Some(farm_core::import::SceneFormat::Json | farm_core::import::SceneFormat::Gltf) => {
+            "application/json"
+        }
+        Some(farm_core::import::SceneFormat::Zip) => "application/zip",
+        _ => "application/octet-stream",
+    };
+    Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs", request_body = CreateJobRequest,

@@ -37,6 +37,10 @@ pub struct Config {
     pub scheduler: SchedulerConfig,
     /// Largest scene upload.
     pub max_scene_bytes: usize,
+    /// Bounds on what an uploaded scene may ask of the farm (bundle sizes,
+    /// triangles, textures), checked at upload so no worker is handed a
+    /// scene it cannot load; `max_upload_bytes` is `max_scene_bytes`.
+    pub scene_limits: farm_core::import::ImportLimits,
     /// Workers to run inside this process, over gRPC on loopback.
     pub local_workers: usize,
     /// Render threads of each local worker; 0 shares the cores among them.
@@ -49,6 +53,7 @@ impl Config {
             data_dir: data_dir.into(),
             scheduler: SchedulerConfig::default(),
             max_scene_bytes: 256 << 20,
+            scene_limits: farm_core::import::ImportLimits::default(),
             local_workers: 0,
             local_worker_threads: 0,
         }
@@ -141,6 +146,10 @@ pub async fn run(
         metrics: http::metrics_handle(),
         shutdown: servers_rx.clone(),
         max_scene_bytes: config.max_scene_bytes,
+        scene_limits: farm_core::import::ImportLimits {
+            max_upload_bytes: config.max_scene_bytes as u64,
+            ..config.scene_limits
+        },
     };
     let http_server = tokio::spawn(
         axum::serve(listeners.http, http::router(state))

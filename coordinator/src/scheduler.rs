@@ -11,6 +11,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet, VecDeque};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use farm_core::import::{self, ImportLimits};
 use farm_core::scene::{Scene, SceneDesc, content_hash};
 use farm_core::{SampleRange, TileGrid, TileRect, TileSums};
 use farm_proto::v1;
@@ -20,6 +21,11 @@ use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView
 use crate::error::FarmError;
 use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
 use crate::store::{Store, StoreError};
+
+/// Longest an upload's import and BVH build may take before the request is
+/// refused: a scene within the default limits builds in seconds, and a
+/// hostile file must not hold a request open (its thread finishes alone).
+const SCENE_CHECK_TIMEOUT: Duration = Duration::from_secs(120);
 
 /// Built-in scene names a job may use instead of a hash.
 pub const BUILTIN_SCENES: [&str; 3] = ["cornell-box", "cornell-seed", "furnace"];
@@ -1142,10 +1148,40 @@ impl Scheduler {
         rx.await.map_err(|_| FarmError::ShuttingDown)?
     }
 
-    /// Stores an uploaded scene after checking that it parses and builds.
-    pub async fn put_scene(&self, bytes: Vec<u8>) -> Result<String, FarmError> {
-        let desc = SceneDesc::from_json(&bytes).map_err(|e| FarmError::Invalid(e.to_string()))?;
-        Scene::build(&desc).map_err(|e| FarmError::Invalid(e.to_string()))?;
+    /// Stores an uploaded scene (one file or a bundle) after checking that
+    /// it imports under `limits` and builds, exactly as a worker will load
+    /// it, so that no worker is handed a scene that fails to load. `name`
+    /// only labels errors.
+    pub async fn put_scene(
+        &self,
+        bytes: Vec<u8>,
+        name: Option<String>,
+        limits: ImportLimits,
+    ) -> Result<String, FarmError> {
+        let check = tokio::task::spawn_blocking(move || {
+            let desc = import::load(name.as_deref(), &bytes, &limits).map_err(|e| match &e {
+                import::ImportError::Limit { limit, .. } if limit.is_size() => {
+                    FarmError::TooLarge(e.to_string())
+                }
+                _ => FarmError::Invalid(e.to_string()),
+            })?;
+            Scene::build(&desc).map_err(|e| FarmError::Invalid(e.to_string()))?;
+            Ok::<_, FarmError>(bytes)
+        });
+        let bytes = match tokio::time::timeout(SCENE_CHECK_TIMEOUT, check).await {
+            Ok(Ok(checked)) => checked?,
+            Ok(Err(e)) => {
+                return Err(FarmError::Invalid(format!(
+                    "the scene could not be imported (the importer failed: {e})"
+                )));
+            }
+            Err(_) => {
+                return Err(FarmError::Invalid(format!(
+                    "the scene took longer than {} s to import and build; simplify it or split it",
+                    SCENE_CHECK_TIMEOUT.as_secs()
+                )));
+            }
+        };
         let hash = content_hash(&bytes);
         let h = hash.clone();
         self.control(move |inner| {

@@ -13,6 +13,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use clap::Parser;
+use farm_core::import::ImportLimits;
 use farm_core::output::{exr, png};
 use farm_core::scene::{BUILTIN_NAMES, content_hash};
 use farm_core::{
@@ -27,7 +28,7 @@ use indicatif::{ProgressBar, ProgressStyle};
     about = "Render a scene with the farm's path tracer"
 )]
 struct Args {
-    /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json, .obj, .gltf, .glb).
+    /// A built-in scene (cornell-box, cornell-seed, furnace) or a scene file (.json, .obj, .gltf, .glb, .usda, .usdc, .usdz) or a .zip bundle holding one.
     #[arg(long, default_value = "cornell-box")]
     scene: String,
     #[arg(long, default_value_t = 256)]
@@ -98,45 +99,25 @@ enum Failure {
     Farm(String),
 }
 
-type Importer = fn(
-    &str,
-    &[u8],
-    &dyn Fn(&str) -> Option<Vec<u8>>,
-) -> Result<SceneDesc, farm_core::import::ImportError>;
-
+/// The scene and the bytes that stand for it: what the EXR's scene hash
+/// covers and what `--farm` uploads (the file itself, or a zip bundle of it
+/// and the files it references, which the farm loads identically).
 fn load_scene(name: &str) -> Result<(SceneDesc, Vec<u8>), Failure> {
     if let Some(desc) = SceneDesc::builtin(name) {
         let bytes = desc.to_json();
         return Ok((desc, bytes));
     }
     let path = Path::new(name);
-    let bytes = std::fs::read(path).map_err(|e| {
-        Failure::Scene(format!(
+    if let Err(e) = std::fs::metadata(path) {
+        return Err(Failure::Scene(format!(
             "cannot read scene file `{name}`: {e} (built-in scenes: {})",
             BUILTIN_NAMES.join(", ")
-        ))
-    })?;
-    let extension = path
-        .extension()
-        .map(|e| e.to_string_lossy().to_ascii_lowercase());
-    let importer: Option<Importer> = match extension.as_deref() {
-        Some("obj") => Some(farm_core::import::obj::import),
-        Some("gltf" | "glb") => Some(farm_core::import::gltf::import),
-        _ => None,
-    };
-    if let Some(importer) = importer {
-        // References resolve next to the scene file only (checked by the importer).
-        let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-        let desc = importer(name, &bytes, &|reference| {
-            std::fs::read(dir.join(reference)).ok()
-        })
-        .map_err(|e| Failure::Scene(e.to_string()))?;
-        // The farm (and the EXR's scene hash) see the scene in our JSON format.
-        let json = desc.to_json();
-        return Ok((desc, json));
+        )));
     }
-    let desc = SceneDesc::from_json(&bytes).map_err(|e| Failure::Scene(format!("{name}: {e}")))?;
-    Ok((desc, bytes))
+    // References resolve next to the scene file only (checked by the loader).
+    let loaded = farm_core::import::load_file(path, &ImportLimits::default())
+        .map_err(|e| Failure::Scene(e.to_string()))?;
+    Ok((loaded.desc, loaded.upload))
 }
 
 fn run(args: Args) -> Result<(), Failure> {

@@ -15,8 +15,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use farm_core::import::ImportLimits;
 use farm_core::render::render_tile_cancellable;
-use farm_core::scene::{Scene, SceneDesc, content_hash};
+use farm_core::scene::{Scene, content_hash};
 use farm_core::{RenderSettings, SampleRange, TileRect};
 use farm_proto::FarmClient;
 use farm_proto::v1::{self, FailureKind};
@@ -505,7 +506,9 @@ impl Worker {
         }
         let t = Instant::now();
         let scene = tokio::task::spawn_blocking(move || {
-            let desc = SceneDesc::from_json(&bytes).map_err(|e| e.to_string())?;
+            // The coordinator checked the upload against its limits; any format it took loads here.
+            let desc = farm_core::import::load(None, &bytes, &ImportLimits::already_checked())
+                .map_err(|e| e.to_string())?;
             Scene::build(&desc).map_err(|e| e.to_string())
         })
         .await
