@@ -1,9 +1,9 @@
-//! The same geometry written as JSON, OBJ and glTF renders to the same bits:
+//! The same geometry written as JSON, OBJ, glTF and USD renders to the same bits:
 //! importers map onto the one scene model, nothing renders differently
 //! because of the format it came from.
 
 use base64::Engine;
-use farm_core::import::{gltf, obj};
+use farm_core::import::{ImportLimits, gltf, load, obj};
 use farm_core::scene::{LightDesc, MaterialDesc, ShapeDesc};
 use farm_core::{RenderSettings, SampleRange, Scene, SceneDesc, TileRect, TileSums, render_tile};
 
@@ -91,17 +91,63 @@ fn as_gltf() -> String {
     )
 }
 
+fn as_usda() -> String {
+    let list = |items: Vec<String>| items.join(", ");
+    let points = list(
+        POSITIONS
+            .iter()
+            .map(|p| format!("({}, {}, {})", p[0], p[1], p[2]))
+            .collect(),
+    );
+    let indices = list(TRIANGLES.iter().flatten().map(|i| i.to_string()).collect());
+    let counts = list(TRIANGLES.iter().map(|_| "3".to_string()).collect());
+    format!(
+        r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Mesh "spike" (prepend apiSchemas = ["MaterialBindingAPI"])
+{{
+    int[] faceVertexCounts = [{counts}]
+    int[] faceVertexIndices = [{indices}]
+    point3f[] points = [{points}]
+    rel material:binding = </m>
+}}
+def Material "m"
+{{
+    token outputs:surface.connect = </m/s.outputs:surface>
+    def Shader "s"
+    {{
+        uniform token info:id = "UsdPreviewSurface"
+        color3f inputs:diffuseColor = (0.7, 0.6, 0.3)
+        token outputs:surface
+    }}
+}}
+def DomeLight "sky" {{ float inputs:intensity = 1 }}
+"#
+    )
+}
+
 #[test]
-fn the_same_mesh_as_json_obj_and_gltf_renders_the_same_bits() {
+fn the_same_mesh_as_json_obj_gltf_and_usd_renders_the_same_bits() {
     let want = render(&reference());
     let mut from_obj = obj::import("s.obj", as_obj().as_bytes(), &|name| {
         (name == "m.mtl").then(|| b"newmtl m\nKd 0.7 0.6 0.3\n".to_vec())
     })
     .unwrap();
     let mut from_gltf = gltf::import("s.gltf", as_gltf().as_bytes(), &|_| None).unwrap();
-    // Neither format carried a camera: use the reference's.
+    let mut from_usd = load(
+        Some("s.usda"),
+        as_usda().as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap();
+    // None of the files carried a camera: use the reference's.
     from_obj.camera = reference().camera;
     from_gltf.camera = reference().camera;
+    from_usd.camera = reference().camera;
     assert_eq!(render(&from_obj), want, "OBJ");
     assert_eq!(render(&from_gltf), want, "glTF");
+    assert_eq!(render(&from_usd), want, "USD");
 }

@@ -465,3 +465,29 @@ fn usd_references_outside_the_upload_are_refused() {
         );
     }
 }
+
+/// The Cornell box's text layer rewritten as a binary crate layer (by
+/// `openusd`'s own writer), and that packed as a usdz.
+fn cornell_usdc_and_usdz() -> (Vec<u8>, Vec<u8>) {
+    let data = openusd::usda::parse(std::str::from_utf8(CORNELL).unwrap()).unwrap();
+    let mut usdc = std::io::Cursor::new(Vec::new());
+    openusd::usdc::CrateWriter::write(&data, &mut usdc).unwrap();
+    let usdc = usdc.into_inner();
+    let mut usdz = openusd::usdz::ArchiveWriter::new(std::io::Cursor::new(Vec::new()));
+    usdz.add_layer("cornell-box.usdc", &usdc).unwrap();
+    (usdc, usdz.finish().unwrap().into_inner())
+}
+
+#[test]
+fn binary_and_packaged_usd_import_to_the_same_scene_as_text() {
+    let want = cornell();
+    let (usdc, usdz) = cornell_usdc_and_usdz();
+    assert!(usdc.starts_with(b"PXR-USDC"));
+    for (name, bytes) in [("cornell-box.usdc", usdc), ("cornell-box.usdz", usdz)] {
+        // No name at all: a worker loads a stored blob from its bytes alone.
+        let got = load(None, &bytes, &ImportLimits::default()).unwrap();
+        assert_eq!(got.shapes, want.shapes, "{name}");
+        assert_eq!(got.materials, want.materials, "{name}");
+        assert_eq!(got.camera, want.camera, "{name}");
+    }
+}

@@ -9,11 +9,15 @@
 //! emitter. `KHR_lights_punctual`: point → point light, directional →
 //! distant light, spot → point light (cone falloff not supported). The
 //! first camera in the scene is used; otherwise one frames the geometry.
-//! Textures are not read (base-colour textures come with issue 4's rest).
+//! A base-colour texture (PNG, embedded, in a buffer view or a file next to
+//! the scene) is decoded and multiplies the base colour factor as its mean
+//! linear colour: the core has no UVs yet.
 
 use glam::{Mat4, Vec3, Vec4};
 
-use super::{ImportError, check_relative_reference, conductor_with_reflectance, finish};
+use super::{
+    ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
+};
 use crate::scene::{CameraDesc, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
 
 /// Deepest node hierarchy accepted (glTF forbids cycles; this bounds the walk anyway).
@@ -39,12 +43,15 @@ fn decode_data_uri(file: &str, uri: &str) -> Result<Vec<u8>, ImportError> {
         .map_err(|e| malformed(file, format!("data URI: {e}")))
 }
 
-fn material_of(m: &gltf::Material) -> (MaterialDesc, Option<[f32; 3]>) {
+/// `texture` is the mean linear colour of the base-colour texture, if any.
+fn material_of(m: &gltf::Material, texture: Option<[f32; 3]>) -> (MaterialDesc, Option<[f32; 3]>) {
     let pbr = m.pbr_metallic_roughness();
     let base = pbr.base_color_factor();
-    let rgb = [base[0], base[1], base[2]].map(|c| {
-        if c.is_finite() {
-            c.clamp(0.0, 1.0)
+    let texture = texture.unwrap_or([1.0; 3]);
+    let rgb = [0, 1, 2].map(|c| {
+        let v = base[c] * texture[c];
+        if v.is_finite() {
+            v.clamp(0.0, 1.0)
         } else {
             0.8
         }
@@ -77,11 +84,83 @@ fn material_of(m: &gltf::Material) -> (MaterialDesc, Option<[f32; 3]>) {
 }
 
 /// Imports glTF JSON or GLB bytes; `resolve` returns the bytes of a
-/// referenced buffer file (a plain relative path, already checked).
+/// referenced buffer or image file (a plain relative path, already checked).
 pub fn import(
     file_name: &str,
     bytes: &[u8],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+) -> Result<SceneDesc, ImportError> {
+    import_with_limits(file_name, bytes, resolve, &ImportLimits::default())
+}
+
+/// The bytes a URI names: a base64 data URI, or a file next to the scene.
+fn uri_bytes(
+    file_name: &str,
+    uri: &str,
+    resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+) -> Result<Vec<u8>, ImportError> {
+    if uri.starts_with("data:") {
+        return decode_data_uri(file_name, uri);
+    }
+    let reference = urlencoding_decode(uri);
+    check_relative_reference(&reference).map_err(|reason| ImportError::Reference {
+        file: file_name.to_string(),
+        reference: reference.clone(),
+        reason,
+    })?;
+    resolve(&reference).ok_or_else(|| ImportError::Reference {
+        file: file_name.to_string(),
+        reference: reference.clone(),
+        reason: "was not found next to it".into(),
+    })
+}
+
+/// Mean linear colour of a material's base-colour texture.
+fn base_color_texture(
+    file_name: &str,
+    m: &gltf::Material,
+    buffers: &[Vec<u8>],
+    resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+    limits: &ImportLimits,
+) -> Result<Option<[f32; 3]>, ImportError> {
+    let Some(info) = m.pbr_metallic_roughness().base_color_texture() else {
+        return Ok(None);
+    };
+    let image = info.texture().source();
+    let label = format!("{file_name} image {}", image.index());
+    let bytes = match image.source() {
+        gltf::image::Source::View { view, .. } => {
+            let buffer = buffers.get(view.buffer().index()).ok_or_else(|| {
+                malformed(
+                    file_name,
+                    format!("image {} names a missing buffer", image.index()),
+                )
+            })?;
+            buffer
+                .get(view.offset()..view.offset().saturating_add(view.length()))
+                .ok_or_else(|| {
+                    malformed(
+                        file_name,
+                        format!(
+                            "image {}: buffer view {} is out of range",
+                            image.index(),
+                            view.index()
+                        ),
+                    )
+                })?
+                .to_vec()
+        }
+        gltf::image::Source::Uri { uri, .. } => uri_bytes(file_name, uri, resolve)?,
+    };
+    super::texture::mean_linear_rgb(&label, &bytes, limits).map(Some)
+}
+
+/// [`import`] under `limits` (texture dimensions).
+pub(crate) fn import_with_limits(
+    file_name: &str,
+    bytes: &[u8],
+    resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+    limits: &ImportLimits,
 ) -> Result<SceneDesc, ImportError> {
     let document =
         gltf::Gltf::from_slice(bytes).map_err(|e| malformed(file_name, e.to_string()))?;
@@ -94,22 +173,7 @@ pub fn import(
                     "buffer refers to a GLB binary chunk that is missing",
                 )
             })?,
-            gltf::buffer::Source::Uri(uri) if uri.starts_with("data:") => {
-                decode_data_uri(file_name, uri)?
-            }
-            gltf::buffer::Source::Uri(uri) => {
-                let reference = urlencoding_decode(uri);
-                check_relative_reference(&reference).map_err(|reason| ImportError::Reference {
-                    file: file_name.to_string(),
-                    reference: reference.clone(),
-                    reason,
-                })?;
-                resolve(&reference).ok_or_else(|| ImportError::Reference {
-                    file: file_name.to_string(),
-                    reference: reference.clone(),
-                    reason: "was not found next to it".into(),
-                })?
-            }
+            gltf::buffer::Source::Uri(uri) => uri_bytes(file_name, uri, resolve)?,
         };
         if data.len() < buffer.length() {
             return Err(malformed(
@@ -131,7 +195,8 @@ pub fn import(
     )]);
     let mut emission_of = std::collections::HashMap::new();
     for m in document.materials() {
-        let (desc, emission) = material_of(&m);
+        let texture = base_color_texture(file_name, &m, &buffers, resolve, limits)?;
+        let (desc, emission) = material_of(&m, texture);
         let name = format!(
             "{}:{}",
             m.index().unwrap_or(0),

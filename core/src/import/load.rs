@@ -210,8 +210,10 @@ fn import_root(
         SceneFormat::Json => {
             SceneDesc::from_json(bytes).map_err(|e| ImportError::Scene(e, name.to_string()))?
         }
-        SceneFormat::Gltf | SceneFormat::Glb => gltf::import(name, bytes, &resolve)?,
-        SceneFormat::Obj => obj::import(name, bytes, &resolve)?,
+        SceneFormat::Gltf | SceneFormat::Glb => {
+            gltf::import_with_limits(name, bytes, &resolve, limits)?
+        }
+        SceneFormat::Obj => obj::import_with_limits(name, bytes, &resolve, limits)?,
         SceneFormat::Usda | SceneFormat::Usdc => {
             // The USD reader picks its parser by extension.
             let ext = if format == SceneFormat::Usda {
@@ -372,6 +374,88 @@ mod tests {
             "{err}"
         );
         assert!(err.to_string().contains("max_upload_bytes"), "{err}");
+    }
+
+    fn png(rgb: [u8; 3]) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        image::RgbImage::from_pixel(2, 2, image::Rgb(rgb))
+            .write_to(&mut out, image::ImageFormat::Png)
+            .unwrap();
+        out.into_inner()
+    }
+
+    fn zip_of(entries: &[(&str, &[u8])]) -> Vec<u8> {
+        let files: BTreeMap<String, Vec<u8>> = entries[1..]
+            .iter()
+            .map(|(n, b)| (n.to_string(), b.to_vec()))
+            .collect();
+        write_bundle(entries[0].0, entries[0].1, &files).unwrap()
+    }
+
+    fn albedo(desc: &SceneDesc) -> [f32; 3] {
+        let ShapeDesc::Mesh { material, .. } = &desc.shapes[0] else {
+            panic!("{:?}", desc.shapes[0])
+        };
+        match desc.materials[material] {
+            crate::scene::MaterialDesc::Diffuse { albedo } => albedo,
+            ref m => panic!("{m:?}"),
+        }
+    }
+
+    #[test]
+    fn base_colour_textures_multiply_the_colour_by_their_mean_linear_colour() {
+        // sRGB 188 is linear 0.5029; 255 is 1.
+        let tex = png([255, 188, 255]);
+        let obj = "mtllib m.mtl\nusemtl m\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
+        let mtl = "newmtl m\nKd 0.5 0.8 1\nmap_Kd tex/a.png\n";
+        let bundle = zip_of(&[
+            ("s.obj", obj.as_bytes()),
+            ("m.mtl", mtl.as_bytes()),
+            ("tex/a.png", &tex),
+        ]);
+        let got = albedo(&load(None, &bundle, &ImportLimits::default()).unwrap());
+        let want = [0.5, 0.8 * 0.5029, 1.0];
+        assert!(
+            got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-3),
+            "OBJ map_Kd: {got:?}"
+        );
+
+        let gltf = r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],
+            "meshes":[{"primitives":[{"attributes":{"POSITION":0},"material":0}]}],
+            "materials":[{"pbrMetallicRoughness":{"baseColorFactor":[0.5,0.8,1,1],"metallicFactor":0,"baseColorTexture":{"index":0}}}],
+            "textures":[{"source":0}],"images":[{"uri":"tex/a.png"}],
+            "buffers":[{"uri":"tri.bin","byteLength":36}],"bufferViews":[{"buffer":0,"byteLength":36}],
+            "accessors":[{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3","min":[0,0,0],"max":[1,1,0]}]}"#;
+        let tri: Vec<u8> = [0f32, 0., 0., 1., 0., 0., 0., 1., 0.]
+            .iter()
+            .flat_map(|f| f.to_le_bytes())
+            .collect();
+        let bundle = zip_of(&[
+            ("s.gltf", gltf.as_bytes()),
+            ("tri.bin", &tri),
+            ("tex/a.png", &tex),
+        ]);
+        let got = albedo(&load(None, &bundle, &ImportLimits::default()).unwrap());
+        assert!(
+            got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-3),
+            "glTF: {got:?}"
+        );
+
+        let small = ImportLimits {
+            max_texture_dimension: 1,
+            ..ImportLimits::default()
+        };
+        let err = load(None, &bundle, &small).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ImportError::Limit {
+                    limit: Limit::TextureDimension,
+                    ..
+                }
+            ),
+            "{err}"
+        );
     }
 
     #[test]

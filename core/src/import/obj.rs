@@ -6,7 +6,8 @@
 //! - otherwise diffuse `Kd`.
 //!
 //! Glossiness: Blinn–Phong `Ns` → GGX α = √(2/(Ns+2)), roughness = √α.
-//! `Ke` makes a material emissive. OBJ has no cameras or lights: the camera
+//! `Ke` makes a material emissive. `map_Kd` (resolved next to the OBJ) is
+//! decoded and multiplies `Kd` as its mean linear colour (no UVs yet). OBJ has no cameras or lights: the camera
 //! frames the geometry from +z, and a scene without emitters gets a white
 //! environment of radiance 1 so it is not black.
 
@@ -17,7 +18,7 @@ use std::path::Path;
 use glam::Vec3;
 
 use super::{
-    ImportError, check_relative_reference, conductor_with_reflectance, finish,
+    ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
     roughness_from_shininess,
 };
 use crate::scene::{MaterialDesc, SceneDesc, ShapeDesc};
@@ -26,10 +27,11 @@ fn finite3(v: Option<[f32; 3]>) -> Option<[f32; 3]> {
     v.filter(|c| c.iter().all(|x| x.is_finite()))
 }
 
-fn material_of(m: &tobj::Material) -> (MaterialDesc, Option<[f32; 3]>) {
-    let kd = finite3(m.diffuse)
-        .unwrap_or([0.8; 3])
-        .map(|c| c.clamp(0.0, 1.0));
+/// `texture` is the mean linear colour of `map_Kd`, if any.
+fn material_of(m: &tobj::Material, texture: Option<[f32; 3]>) -> (MaterialDesc, Option<[f32; 3]>) {
+    let texture = texture.unwrap_or([1.0; 3]);
+    let kd = finite3(m.diffuse).unwrap_or([0.8; 3]);
+    let kd = [0, 1, 2].map(|c| (kd[c] * texture[c]).clamp(0.0, 1.0));
     let ks = finite3(m.specular)
         .unwrap_or([0.0; 3])
         .map(|c| c.clamp(0.0, 1.0));
@@ -77,6 +79,37 @@ pub fn import(
     file_name: &str,
     obj: &[u8],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+) -> Result<SceneDesc, ImportError> {
+    import_with_limits(file_name, obj, resolve, &ImportLimits::default())
+}
+
+/// The mean linear colour of a material's `map_Kd`, resolved next to the OBJ.
+fn diffuse_texture(
+    file_name: &str,
+    m: &tobj::Material,
+    resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+    limits: &ImportLimits,
+) -> Result<Option<[f32; 3]>, ImportError> {
+    let Some(reference) = m.diffuse_texture.as_deref() else {
+        return Ok(None);
+    };
+    let reference_error = |reason: String| ImportError::Reference {
+        file: file_name.to_string(),
+        reference: reference.to_string(),
+        reason,
+    };
+    check_relative_reference(reference).map_err(reference_error)?;
+    let bytes =
+        resolve(reference).ok_or_else(|| reference_error("was not found next to it".into()))?;
+    super::texture::mean_linear_rgb(reference, &bytes, limits).map(Some)
+}
+
+/// [`import`] under `limits` (texture dimensions).
+pub(crate) fn import_with_limits(
+    file_name: &str,
+    obj: &[u8],
+    resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
+    limits: &ImportLimits,
 ) -> Result<SceneDesc, ImportError> {
     let options = tobj::LoadOptions {
         triangulate: true,
@@ -128,7 +161,8 @@ pub fn import(
     )]);
     let mut emissions = BTreeMap::new();
     for (i, m) in materials.iter().enumerate() {
-        let (desc, emission) = material_of(m);
+        let texture = diffuse_texture(file_name, m, resolve, limits)?;
+        let (desc, emission) = material_of(m, texture);
         let name = format!("{i}:{}", m.name);
         descs.insert(name.clone(), desc);
         emissions.insert(i, (name, emission));
