@@ -111,7 +111,7 @@ fn uri_bytes(
     resolve(&reference).ok_or_else(|| ImportError::Reference {
         file: file_name.to_string(),
         reference: reference.clone(),
-        reason: "was not found next to it".into(),
+        reason: super::NOT_FOUND.into(),
     })
 }
 

@@ -459,6 +459,58 @@ mod tests {
     }
 
     #[test]
+    fn a_file_on_disk_uploads_as_a_bundle_of_it_and_its_references_that_loads_the_same() {
+        let dir = tempfile::tempdir().unwrap();
+        let obj = "mtllib sub/m.mtl\nusemtl red\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
+        std::fs::create_dir(dir.path().join("sub")).unwrap();
+        std::fs::write(dir.path().join("q.obj"), obj).unwrap();
+        std::fs::write(dir.path().join("sub/m.mtl"), "newmtl red\nKd 0.8 0.1 0.1\n").unwrap();
+        let loaded = load_file(&dir.path().join("q.obj"), &ImportLimits::default()).unwrap();
+        assert!(
+            loaded.upload.starts_with(ZIP_MAGIC),
+            "references make it a bundle"
+        );
+        let again = load(None, &loaded.upload, &ImportLimits::default()).unwrap();
+        assert_eq!(again, loaded.desc);
+        assert_eq!(albedo(&again), [0.8, 0.1, 0.1]);
+        // The same files give the same bundle, hence the same scene hash.
+        let twice = load_file(&dir.path().join("q.obj"), &ImportLimits::default()).unwrap();
+        assert_eq!(twice.upload, loaded.upload);
+
+        let plain = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
+        std::fs::write(dir.path().join("plain.obj"), plain).unwrap();
+        let loaded = load_file(&dir.path().join("plain.obj"), &ImportLimits::default()).unwrap();
+        assert_eq!(
+            loaded.upload,
+            plain.as_bytes(),
+            "no references: the file itself"
+        );
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn symlinks_out_of_the_scene_directory_are_not_followed() {
+        let outside = tempfile::tempdir().unwrap();
+        std::fs::write(outside.path().join("m.mtl"), "newmtl red\nKd 1 0 0\n").unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        std::os::unix::fs::symlink(outside.path().join("m.mtl"), dir.path().join("m.mtl")).unwrap();
+        std::fs::write(
+            dir.path().join("s.obj"),
+            "mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n",
+        )
+        .unwrap();
+        let err = load_file(&dir.path().join("s.obj"), &ImportLimits::default()).unwrap_err();
+        assert!(
+            matches!(&err, ImportError::Reference { reference, .. } if reference == "m.mtl"),
+            "{err}"
+        );
+        assert!(
+            err.to_string().contains("symlinks are not followed"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn a_triangle_limit_counts_flattened_triangles() {
         let obj = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
         let limits = ImportLimits {

@@ -41,6 +41,9 @@ pub enum ImportError {
     Scene(crate::scene::SceneError, String),
 }
 
+/// Why a reference did not resolve: said the same way by every importer.
+pub(crate) const NOT_FOUND: &str = "was not found next to it (only regular files inside the upload's bundle, or below the scene's directory, count; symlinks are not followed)";
+
 /// A reference inside a scene file is allowed only as a plain relative path
 /// below the scene's own directory: no absolute paths, no `..`, no URLs.
 pub fn check_relative_reference(reference: &str) -> Result<(), String> {

@@ -99,8 +99,7 @@ fn diffuse_texture(
         reason,
     };
     check_relative_reference(reference).map_err(reference_error)?;
-    let bytes =
-        resolve(reference).ok_or_else(|| reference_error("was not found next to it".into()))?;
+    let bytes = resolve(reference).ok_or_else(|| reference_error(super::NOT_FOUND.into()))?;
     super::texture::mean_linear_rgb(reference, &bytes, limits).map(Some)
 }
 
@@ -136,7 +135,7 @@ pub(crate) fn import_with_limits(
                     *reference_error.borrow_mut() = Some(ImportError::Reference {
                         file: file_name.to_string(),
                         reference,
-                        reason: "was not found next to it".into(),
+                        reason: super::NOT_FOUND.into(),
                     });
                     Err(tobj::LoadError::OpenFileFailed)
                 }

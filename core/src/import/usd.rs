@@ -419,7 +419,7 @@ impl Reader<'_> {
                                 .ok_or_else(|| ImportError::Reference {
                                     file: self.file.to_string(),
                                     reference: file.clone(),
-                                    reason: "was not found in the upload".into(),
+                                    reason: super::NOT_FOUND.into(),
                                 })?;
                         super::texture::mean_linear_rgb(&resolved, &bytes, self.limits)?
                     }
