@@ -491,3 +491,56 @@ fn binary_and_packaged_usd_import_to_the_same_scene_as_text() {
         assert_eq!(got.camera, want.camera, "{name}");
     }
 }
+
+#[test]
+fn references_and_instances_compose_and_classes_are_not_geometry() {
+    let usda = r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+class Xform "proto"
+{
+    def Mesh "tri" {
+        int[] faceVertexCounts = [3]
+        int[] faceVertexIndices = [0, 1, 2]
+        point3f[] points = [(0,0,0), (1,0,0), (0,1,0)]
+        color3f[] primvars:displayColor = [(1, 0, 0)]
+    }
+}
+def Xform "a" (instanceable = true references = </proto>) {}
+def Xform "b" (instanceable = true references = </proto>) {
+    double3 xformOp:translate = (2, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def Xform "c" (references = </proto>) {
+    double3 xformOp:translate = (4, 0, 0)
+    uniform token[] xformOpOrder = ["xformOp:translate"]
+}
+def Xform "hidden" (references = </proto>) { token visibility = "invisible" }
+"#;
+    let desc = load(Some("inst.usda"), usda.as_bytes(), &ImportLimits::default()).unwrap();
+    let xs: Vec<f32> = desc
+        .shapes
+        .iter()
+        .map(|s| match s {
+            ShapeDesc::Mesh { positions, .. } => positions[0][0],
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    assert_eq!(
+        xs,
+        [0.0, 2.0, 4.0],
+        "two instances and a reference; no class, nothing hidden"
+    );
+    let ShapeDesc::Mesh { material, .. } = &desc.shapes[0] else {
+        unreachable!()
+    };
+    assert_eq!(
+        desc.materials[material],
+        MaterialDesc::Diffuse {
+            albedo: [1.0, 0.0, 0.0]
+        },
+        "an unbound mesh shows its displayColor"
+    );
+}

@@ -10,12 +10,15 @@
 //! - `Sphere` (uniformly scaled) and `Cube` (`size`) as analytic shapes.
 //! - `xformOp:*` stacks (through `openusd`'s `Xformable`), inherited down the
 //!   namespace, `!resetXformStack!`, the stage's `upAxis` (Z-up is turned to
-//!   our Y-up) and `metersPerUnit` (scenes are in metres).
+//!   our Y-up) and `metersPerUnit` (scenes are in metres). References,
+//!   payloads and instances compose through `openusd`; inactive, abstract
+//!   (`class`), invisible, guide and proxy prims are skipped.
 //! - `UsdPreviewSurface` via `material:binding` (inherited): `opacity` < 1 →
 //!   dielectric of `ior`; `metallic` ≥ 0.5 → conductor reproducing
 //!   `diffuseColor`; else diffuse. `emissiveColor` makes the mesh an area
 //!   light. A `UsdUVTexture` on `diffuseColor` is decoded and contributes its
-//!   mean linear colour (the core has no UVs yet).
+//!   mean linear colour (the core has no UVs yet). An unbound gprim takes
+//!   its `primvars:displayColor` (mean) as a diffuse colour.
 //! - `UsdLux` with radiance `intensity × color × 2^exposure` (÷ area when
 //!   `normalize`): `RectLight` and `DiskLight` → emissive quad / disk facing
 //!   −Z; `SphereLight` → emissive sphere, or for radius 0 / `treatAsPoint` a
@@ -324,7 +327,9 @@ impl Reader<'_> {
         }
         let active = prim.is_active().map_err(|e| self.err(prim, e))?;
         let defined = prim.is_defined().map_err(|e| self.err(prim, e))?;
-        if !active || !defined {
+        // `class` prims are templates for others to inherit or reference, not geometry.
+        let abstract_ = prim.is_abstract().map_err(|e| self.err(prim, e))?;
+        if !active || !defined || abstract_ {
             return Ok(());
         }
         if self.token(prim, "visibility")?.as_deref() == Some("invisible")
@@ -377,6 +382,21 @@ impl Reader<'_> {
         path: Option<&str>,
     ) -> Result<(String, Option<[f32; 3]>), ImportError> {
         let Some(path) = path else {
+            // Unbound: the prim's displayColor (its mean), as USD viewers show it.
+            if let Some(colors) = self
+                .value(prim, "primvars:displayColor")?
+                .as_ref()
+                .and_then(vec3_array_of)
+                .filter(|c| !c.is_empty() && c.iter().all(|v| v.is_finite()))
+            {
+                let mean = colors.iter().sum::<DVec3>() / colors.len() as f64;
+                let albedo = mean.clamp(DVec3::ZERO, DVec3::ONE).as_vec3().to_array();
+                let name = format!("usd:displayColor{albedo:?}");
+                self.materials
+                    .entry(name.clone())
+                    .or_insert(MaterialDesc::Diffuse { albedo });
+                return Ok((name, None));
+            }
             self.materials
                 .entry(DEFAULT_MATERIAL.into())
                 .or_insert(MaterialDesc::Diffuse {
