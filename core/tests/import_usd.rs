@@ -544,3 +544,62 @@ def Xform "hidden" (references = </proto>) { token visibility = "invisible" }
         "an unbound mesh shows its displayColor"
     );
 }
+
+#[test]
+fn geom_subsets_bind_their_own_materials_to_their_faces() {
+    let usda = r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Material "red" {
+    token outputs:surface.connect = </red/s.outputs:surface>
+    def Shader "s" {
+        uniform token info:id = "UsdPreviewSurface"
+        color3f inputs:diffuseColor = (0.8, 0, 0)
+        token outputs:surface
+    }
+}
+def Mesh "two" {
+    int[] faceVertexCounts = [3, 3]
+    int[] faceVertexIndices = [0, 1, 2, 0, 2, 3]
+    point3f[] points = [(0,0,0), (1,0,0), (1,1,0), (0,1,0)]
+    def GeomSubset "second" (prepend apiSchemas = ["MaterialBindingAPI"]) {
+        uniform token elementType = "face"
+        uniform token familyName = "materialBind"
+        int[] indices = [1]
+        rel material:binding = </red>
+    }
+}
+"#;
+    let desc = load(
+        Some("subsets.usda"),
+        usda.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap();
+    let meshes: Vec<(&str, usize)> = desc
+        .shapes
+        .iter()
+        .map(|s| match s {
+            ShapeDesc::Mesh {
+                material,
+                triangles,
+                ..
+            } => (material.as_str(), triangles.len()),
+            other => panic!("{other:?}"),
+        })
+        .collect();
+    assert_eq!(meshes, [("usd:default", 1), ("usd:/red", 1)]);
+    let bad = usda.replace("int[] indices = [1]", "int[] indices = [5]");
+    let err = load(
+        Some("subsets.usda"),
+        bad.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap_err();
+    assert!(
+        err.to_string().contains("/two/second") && err.to_string().contains("indices[0] = 5"),
+        "{err}"
+    );
+}

@@ -113,6 +113,14 @@ async fn scenes_in_every_format_render_on_the_farm_to_the_local_bits() -> Result
     let uploads = [
         ("cornell-box.usda", CORNELL_USDA.to_vec()),
         (
+            // A usdz is a zip whose first entry is the root layer.
+            "cornell-box.usdz",
+            zip_of(
+                &[("cornell-box.usda", CORNELL_USDA)],
+                zip::CompressionMethod::Stored,
+            ),
+        ),
+        (
             "cube.zip",
             zip_of(
                 &[
@@ -244,13 +252,16 @@ async fn malformed_and_oversized_uploads_get_a_specific_4xx_and_the_farm_keeps_s
             "{name}: `{message}` should name `{names_it}`"
         );
     }
-    // Over the upload size itself: refused before it is read.
-    let (got, body) = upload(&api, "huge.obj", vec![b'#'; 9 << 20]).await?;
-    assert_eq!(got, 413, "{body}");
-
     // Still serving, and still storing good scenes.
     let health = api.client().get(api.url("/healthz")).send().await?;
     assert!(health.status().is_success());
     upload_ok(&api, "cornell-box.usda", CORNELL_USDA.to_vec()).await?;
-    farm.stop().await
+    farm.stop().await?;
+
+    // Over the upload size itself: refused before it is read. (Small, so
+    // the whole body fits in the socket buffers before the 413 comes back.)
+    let small = InProcessCoordinator::start(|c| c.max_scene_bytes = 16 << 10).await?;
+    let (got, body) = upload(&small.api(), "huge.obj", vec![b'#'; 20 << 10]).await?;
+    assert_eq!(got, 413, "{body}");
+    small.stop().await
 }

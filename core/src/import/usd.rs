@@ -7,6 +7,8 @@
 //!   `orientation`; authored `normals` (vertex, faceVarying, uniform,
 //!   constant) decide which side of each triangle faces out, because the
 //!   core's materials are one-sided and has no shading normals yet.
+//!   `GeomSubset`s of faces with their own `material:binding` split the mesh
+//!   by material.
 //! - `Sphere` (uniformly scaled) and `Cube` (`size`) as analytic shapes.
 //! - `xformOp:*` stacks (through `openusd`'s `Xformable`), inherited down the
 //!   namespace, `!resetXformStack!`, the stage's `upAxis` (Z-up is turned to
@@ -551,7 +553,9 @@ impl Reader<'_> {
         for p in &positions {
             self.grow(Vec3::from(*p));
         }
-        let mut triangles = Vec::new();
+        let (subset_bindings, face_group) = self.subsets(prim, counts.len())?;
+        // Triangles per material: the mesh's own binding, then each subset's.
+        let mut groups: Vec<Vec<[u32; 3]>> = vec![Vec::new(); subset_bindings.len() + 1];
         let mut start = 0usize;
         for (face, &count) in counts.iter().enumerate() {
             let count = count as usize;
@@ -577,22 +581,80 @@ impl Reader<'_> {
                         t.swap(1, 2);
                     }
                 }
-                triangles.push(t);
+                groups[face_group[face]].push(t);
             }
             start += count;
         }
-        if triangles.is_empty() {
-            return Ok(());
+        let bindings = std::iter::once(binding.map(str::to_string))
+            .chain(subset_bindings.into_iter().map(Some));
+        for (triangles, binding) in groups.into_iter().zip(bindings) {
+            if triangles.is_empty() {
+                continue;
+            }
+            let (material, emission) = self.material(prim, binding.as_deref())?;
+            self.shapes.push(ShapeDesc::Mesh {
+                positions: positions.clone(),
+                triangles,
+                material,
+                emission,
+                transform: None,
+            });
         }
-        let (material, emission) = self.material(prim, binding)?;
-        self.shapes.push(ShapeDesc::Mesh {
-            positions,
-            triangles,
-            material,
-            emission,
-            transform: None,
-        });
         Ok(())
+    }
+
+    /// The mesh's `GeomSubset` children that bind a material to some of its
+    /// faces: their material paths, and for each face the group it renders
+    /// with (0 = the mesh's own binding, i + 1 = subset i).
+    fn subsets(&self, prim: &Prim, faces: usize) -> Result<(Vec<String>, Vec<usize>), ImportError> {
+        let mut bindings = Vec::new();
+        let mut face_group = vec![0usize; faces];
+        for child in prim.children().map_err(|e| self.err(prim, e))? {
+            let is_subset = child
+                .type_name()
+                .map_err(|e| self.err(&child, e))?
+                .is_some_and(|t| t.as_str() == "GeomSubset");
+            if !is_subset
+                || self
+                    .token(&child, "elementType")?
+                    .is_some_and(|t| t != "face")
+            {
+                continue;
+            }
+            let Some(target) = child
+                .relationship("material:binding")
+                .targets()
+                .map_err(|e| self.err(&child, format!("material:binding: {e}")))?
+                .first()
+                .map(|t| t.as_str().to_string())
+            else {
+                continue;
+            };
+            let indices = self
+                .value(&child, "indices")?
+                .map(|v| {
+                    int_array_of(&v)
+                        .ok_or_else(|| self.err(&child, "`indices` is not an int array"))
+                })
+                .transpose()?
+                .unwrap_or_default();
+            bindings.push(target);
+            for (i, &f) in indices.iter().enumerate() {
+                let slot = usize::try_from(f)
+                    .ok()
+                    .and_then(|f| face_group.get_mut(f))
+                    .ok_or_else(|| {
+                        self.err(
+                            &child,
+                            format!(
+                                "indices[{i}] = {f} is out of range: the mesh has {faces} faces"
+                            ),
+                        )
+                    })?;
+                *slot = bindings.len();
+            }
+        }
+        Ok((bindings, face_group))
     }
 
     fn normals(
