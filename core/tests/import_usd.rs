@@ -603,3 +603,67 @@ def Mesh "two" {
         "{err}"
     );
 }
+
+#[test]
+fn a_usd_diffuse_texture_in_the_bundle_gives_its_mean_linear_colour() {
+    let usda = r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Material "wood" {
+    token outputs:surface.connect = </wood/s.outputs:surface>
+    def Shader "s" {
+        uniform token info:id = "UsdPreviewSurface"
+        color3f inputs:diffuseColor.connect = </wood/tex.outputs:rgb>
+        token outputs:surface
+    }
+    def Shader "tex" {
+        uniform token info:id = "UsdUVTexture"
+        asset inputs:file = @textures/wood.png@
+        float3 outputs:rgb
+    }
+}
+def Mesh "board" (prepend apiSchemas = ["MaterialBindingAPI"]) {
+    int[] faceVertexCounts = [3]
+    int[] faceVertexIndices = [0, 1, 2]
+    point3f[] points = [(0,0,0), (1,0,0), (0,1,0)]
+    rel material:binding = </wood>
+}
+"#;
+    let mut png = std::io::Cursor::new(Vec::new());
+    image::RgbImage::from_fn(2, 1, |x, _| {
+        image::Rgb(if x == 0 { [255, 0, 0] } else { [0, 0, 255] })
+    })
+    .write_to(&mut png, image::ImageFormat::Png)
+    .unwrap();
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for (name, data) in [
+        ("board.usda", usda.as_bytes()),
+        ("textures/wood.png", png.get_ref()),
+    ] {
+        w.start_file(name, zip::write::SimpleFileOptions::default())
+            .unwrap();
+        std::io::Write::write_all(&mut w, data).unwrap();
+    }
+    let bundle = w.finish().unwrap().into_inner();
+    let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
+    assert_eq!(
+        desc.materials["usd:/wood"],
+        MaterialDesc::Diffuse {
+            albedo: [0.5, 0.0, 0.5]
+        },
+        "half red, half blue"
+    );
+    // The same stage uploaded alone cannot resolve its texture, and says so.
+    let err = load(
+        Some("board.usda"),
+        usda.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap_err();
+    assert!(
+        matches!(&err, ImportError::Reference { reference, .. } if reference == "textures/wood.png"),
+        "{err}"
+    );
+}

@@ -123,12 +123,9 @@ impl Bundle {
         self.order.iter().map(String::as_str)
     }
 
-    pub fn len(&self) -> usize {
+    /// Files in the bundle (directories not counted).
+    pub fn file_count(&self) -> usize {
         self.order.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.order.is_empty()
     }
 }
 

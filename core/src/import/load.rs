@@ -179,7 +179,7 @@ fn bundle_root(archive: &str, bundle: &Bundle) -> Result<String, ImportError> {
     let Some(top) = scenes.iter().map(|p| depth(p)).min() else {
         return Err(malformed(format!(
             "the bundle holds no scene file (.json, .gltf, .glb, .obj, .usda, .usdc, .usd) among its {} files",
-            bundle.len()
+            bundle.file_count()
         )));
     };
     let candidates: Vec<&str> = scenes.into_iter().filter(|p| depth(p) == top).collect();

@@ -10,11 +10,10 @@ mod limits;
 mod load;
 pub mod obj;
 mod texture;
-pub mod usd;
+mod usd;
 
 use thiserror::Error;
 
-pub use bundle::Bundle;
 pub use limits::{ImportLimits, Limit};
 pub use load::{LoadedFile, SceneFormat, load, load_file};
 
