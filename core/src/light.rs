@@ -16,6 +16,16 @@ pub(crate) enum Light {
     Point { position: Vec3, intensity: Vec3 },
     /// Irradiance `irradiance` arriving along `direction` (unit, direction of travel).
     Distant { direction: Vec3, irradiance: Vec3 },
+    /// A point light shining along `direction` (unit): radiant intensity
+    /// `intensity` inside the cone of cosine `cos_inner`, falling to 0 at
+    /// `cos_outer` ([`spot_falloff`]).
+    Spot {
+        position: Vec3,
+        direction: Vec3,
+        intensity: Vec3,
+        cos_inner: f32,
+        cos_outer: f32,
+    },
     /// Uniform radiance from all directions.
     Environment { radiance: Vec3 },
     /// One-sided rectangle `corner + s·ex + t·ey`, s,t ∈ [0,1], ex ⟂ ey, emitting along `normal`.
@@ -54,6 +64,13 @@ pub(crate) struct LightSample {
     /// Surface normal at the sampled point (zero for points and lights at
     /// infinity): shadow rays stop short of the surface along it.
     pub n: Vec3,
+}
+
+/// glTF's spot falloff (KHR_lights_punctual): the square of a linear ramp
+/// in cos θ from the outer cone (0) to the inner cone (1).
+pub(crate) fn spot_falloff(cos_theta: f32, cos_inner: f32, cos_outer: f32) -> f32 {
+    let t = ((cos_theta - cos_outer) / (cos_inner - cos_outer).max(1e-4)).clamp(0.0, 1.0);
+    t * t
 }
 
 fn luminance(v: Vec3) -> f32 {
@@ -167,7 +184,10 @@ impl SphericalRect {
 
 impl Light {
     pub(crate) fn is_delta(&self) -> bool {
-        matches!(self, Light::Point { .. } | Light::Distant { .. })
+        matches!(
+            self,
+            Light::Point { .. } | Light::Distant { .. } | Light::Spot { .. }
+        )
     }
 
     /// Radiance emitted towards a point that sees the emitting side.
@@ -177,7 +197,7 @@ impl Light {
             | Light::Rect { radiance, .. }
             | Light::Triangle { radiance, .. }
             | Light::Sphere { radiance, .. } => radiance,
-            Light::Point { .. } | Light::Distant { .. } => Vec3::ZERO,
+            Light::Point { .. } | Light::Distant { .. } | Light::Spot { .. } => Vec3::ZERO,
         }
     }
 
@@ -187,6 +207,13 @@ impl Light {
         let r2 = scene_radius * scene_radius;
         match *self {
             Light::Point { intensity, .. } => 4.0 * PI * luminance(intensity),
+            // pbrt-v4's estimate: the cone's solid angle with the ramp halved.
+            Light::Spot {
+                intensity,
+                cos_inner,
+                cos_outer,
+                ..
+            } => 2.0 * PI * (1.0 - 0.5 * (cos_inner + cos_outer)) * luminance(intensity),
             Light::Distant { irradiance, .. } => PI * r2 * luminance(irradiance),
             Light::Environment { radiance } => 4.0 * PI * PI * r2 * luminance(radiance),
             Light::Rect {
@@ -218,6 +245,30 @@ impl Light {
                     wi: d / dist,
                     dist,
                     li: intensity / dist2,
+                    pdf: 1.0,
+                    delta: true,
+                    n: Vec3::ZERO,
+                })
+            }
+            Light::Spot {
+                position,
+                direction,
+                intensity,
+                cos_inner,
+                cos_outer,
+            } => {
+                let d = position - p;
+                let dist2 = d.length_squared();
+                if dist2 == 0.0 {
+                    return None;
+                }
+                let dist = dist2.sqrt();
+                let wi = d / dist;
+                let falloff = spot_falloff(-wi.dot(direction), cos_inner, cos_outer);
+                (falloff > 0.0).then_some(LightSample {
+                    wi,
+                    dist,
+                    li: intensity * (falloff / dist2),
                     pdf: 1.0,
                     delta: true,
                     n: Vec3::ZERO,
@@ -323,7 +374,7 @@ impl Light {
         rect: RectLightSampling,
     ) -> f32 {
         match *self {
-            Light::Point { .. } | Light::Distant { .. } => 0.0,
+            Light::Point { .. } | Light::Distant { .. } | Light::Spot { .. } => 0.0,
             Light::Environment { .. } => 1.0 / (4.0 * PI),
             Light::Rect {
                 corner,

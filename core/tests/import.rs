@@ -151,3 +151,76 @@ fn the_same_mesh_as_json_obj_gltf_and_usd_renders_the_same_bits() {
     assert_eq!(render(&from_gltf), want, "glTF");
     assert_eq!(render(&from_usd), want, "USD");
 }
+
+/// A 4 × 4 floor at y = 0 facing up, lit by a glTF spot 2 above it pointing
+/// down (intensity 4, cone 10°–20°), seen from 3 above.
+fn spot_over_floor() -> String {
+    let mut buffer = Vec::new();
+    for p in [[-2f32, 0., 2.], [2., 0., 2.], [2., 0., -2.], [-2., 0., -2.]] {
+        for c in p {
+            buffer.extend_from_slice(&c.to_le_bytes());
+        }
+    }
+    for i in [0u16, 1, 2, 0, 2, 3] {
+        buffer.extend_from_slice(&i.to_le_bytes());
+    }
+    let data = base64::engine::general_purpose::STANDARD.encode(&buffer);
+    format!(
+        r#"{{"asset":{{"version":"2.0"}},"scenes":[{{"nodes":[0,1]}}],
+        "nodes":[{{"mesh":0}},
+                 {{"translation":[0,2,0],"rotation":[-0.70710678,0,0,0.70710678],"extensions":{{"KHR_lights_punctual":{{"light":0}}}}}}],
+        "extensionsUsed":["KHR_lights_punctual"],
+        "extensions":{{"KHR_lights_punctual":{{"lights":[{{"type":"spot","intensity":4,"spot":{{"innerConeAngle":0.17453293,"outerConeAngle":0.34906585}}}}]}}}},
+        "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}},"indices":1}}]}}],
+        "buffers":[{{"uri":"data:application/octet-stream;base64,{data}","byteLength":60}}],
+        "bufferViews":[{{"buffer":0,"byteOffset":0,"byteLength":48}},{{"buffer":0,"byteOffset":48,"byteLength":12}}],
+        "accessors":[{{"bufferView":0,"componentType":5126,"count":4,"type":"VEC3","min":[-2,0,-2],"max":[2,0,2]}},
+                     {{"bufferView":1,"componentType":5123,"count":6,"type":"SCALAR"}}]}}"#
+    )
+}
+
+#[test]
+fn a_gltf_spot_light_lights_its_cone_and_nothing_outside() {
+    let mut desc = gltf::import("spot.gltf", spot_over_floor().as_bytes(), &|_| None).unwrap();
+    let [
+        LightDesc::Spot {
+            position,
+            direction,
+            intensity,
+            inner_angle_degrees,
+            outer_angle_degrees,
+        },
+    ] = desc.lights.as_slice()
+    else {
+        panic!("{:?}", desc.lights)
+    };
+    assert!((glam::Vec3::from(*position) - glam::Vec3::new(0.0, 2.0, 0.0)).length() < 1e-6);
+    assert!((glam::Vec3::from(*direction) - glam::Vec3::NEG_Y).length() < 1e-6);
+    assert_eq!(*intensity, [4.0; 3]);
+    assert!((inner_angle_degrees - 10.0).abs() < 1e-4 && (outer_angle_degrees - 20.0).abs() < 1e-4);
+
+    desc.camera = farm_core::scene::CameraDesc {
+        up: [0.0, 0.0, -1.0],
+        ..farm_core::scene::CameraDesc::pinhole([0.0, 3.0, 0.0], [0.0, 0.0, 0.0], 60.0)
+    };
+    let scene = Scene::build(&desc).unwrap();
+    let s = RenderSettings {
+        integrator: farm_core::IntegratorKind::Direct,
+        ..RenderSettings::new(33, 33)
+    };
+    let img = render_tile(
+        &scene,
+        &s,
+        TileRect::full(33, 33).unwrap(),
+        SampleRange::new(0, 4).unwrap(),
+    );
+    // Under the axis: albedo/π · I/d² = 0.8/π · 4/4.
+    let center = img.pixel(16, 16).unwrap().mean();
+    let want = 0.8 / std::f32::consts::PI;
+    assert!(
+        (center[0] - want).abs() < 0.01 * want,
+        "{center:?} vs {want}"
+    );
+    // The floor 1.7 from the axis is 40° off it: outside the 20° cone, black.
+    assert_eq!(img.pixel(0, 16).unwrap().mean(), [0.0; 3]);
+}

@@ -667,3 +667,42 @@ def Mesh "board" (prepend apiSchemas = ["MaterialBindingAPI"]) {
         "{err}"
     );
 }
+
+#[test]
+fn a_shaped_point_sphere_light_is_a_spot_along_its_minus_z() {
+    let usda = r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Cube "floor" { double size = 1 }
+def SphereLight "lamp" (prepend apiSchemas = ["ShapingAPI"]) {
+    float inputs:intensity = 8
+    float inputs:radius = 0
+    float inputs:shaping:cone:angle = 30
+    float inputs:shaping:cone:softness = 0.5
+    double3 xformOp:translate = (0, 3, 0)
+    float xformOp:rotateX = -90
+    uniform token[] xformOpOrder = ["xformOp:translate", "xformOp:rotateX"]
+}
+"#;
+    let desc = load(Some("spot.usda"), usda.as_bytes(), &ImportLimits::default()).unwrap();
+    let [
+        LightDesc::Spot {
+            position,
+            direction,
+            intensity,
+            inner_angle_degrees,
+            outer_angle_degrees,
+        },
+    ] = desc.lights.as_slice()
+    else {
+        panic!("{:?}", desc.lights)
+    };
+    assert_eq!(*position, [0.0, 3.0, 0.0]);
+    assert!((glam::Vec3::from(*direction) - glam::Vec3::NEG_Y).length() < 1e-6);
+    assert_eq!(*intensity, [2.0; 3], "L/4, as for a point");
+    assert_eq!((*inner_angle_degrees, *outer_angle_degrees), (15.0, 30.0));
+    let img = render(&desc, 2);
+    assert!(img.mean_rgb().iter().all(|v| v.is_finite()));
+}

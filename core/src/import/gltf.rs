@@ -7,7 +7,7 @@
 //! 2014); otherwise diffuse base colour. Roughness is glTF's perceptual
 //! roughness, as in our format. `emissiveFactor × emissive_strength` makes an
 //! emitter. `KHR_lights_punctual`: point → point light, directional →
-//! distant light, spot → point light (cone falloff not supported). The
+//! distant light, spot → spot light (glTF's cone falloff). The
 //! first camera in the scene is used; otherwise one frames the geometry.
 //! A base-colour texture (PNG, embedded, in a buffer view or a file next to
 //! the scene) is decoded and multiplies the base colour factor as its mean
@@ -301,7 +301,20 @@ pub(crate) fn import_with_limits(
                         .to_array(),
                     irradiance: color.to_array(),
                 },
-                _ => LightDesc::Point {
+                gltf::khr_lights_punctual::Kind::Spot {
+                    inner_cone_angle,
+                    outer_cone_angle,
+                } => LightDesc::Spot {
+                    position: position.to_array(),
+                    direction: (world * Vec4::new(0.0, 0.0, -1.0, 0.0))
+                        .truncate()
+                        .normalize_or_zero()
+                        .to_array(),
+                    intensity: color.to_array(),
+                    inner_angle_degrees: inner_cone_angle.to_degrees().clamp(0.0, 90.0),
+                    outer_angle_degrees: outer_cone_angle.to_degrees().clamp(1e-3, 90.0),
+                },
+                gltf::khr_lights_punctual::Kind::Point => LightDesc::Point {
                     position: position.to_array(),
                     intensity: color.to_array(),
                 },

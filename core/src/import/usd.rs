@@ -24,7 +24,9 @@
 //! - `UsdLux` with radiance `intensity × color × 2^exposure` (÷ area when
 //!   `normalize`): `RectLight` and `DiskLight` → emissive quad / disk facing
 //!   −Z; `SphereLight` → emissive sphere, or for radius 0 / `treatAsPoint` a
-//!   point light of intensity L/4 (the limit of a normalised sphere light);
+//!   point light of intensity L/4 (the limit of a normalised sphere light),
+//!   a spot along −Z when `shaping:cone:angle` < 90° (inner angle
+//!   angle × (1 − softness));
 //!   `DistantLight` → distant light of irradiance L (× the cone's solid
 //!   angle unless `normalize`); `DomeLight` → constant environment (the core
 //!   has no environment maps, so `texture:file` is not used).
@@ -873,7 +875,22 @@ impl Reader<'_> {
                 let point = matches!(self.value(prim, "treatAsPoint")?, Some(Value::Bool(true)));
                 let center = world.transform_point3(DVec3::ZERO);
                 let radius = r * uniform_scale(world).unwrap_or(1.0);
-                if point || radius <= 0.0 {
+                // ShapingAPI: a cone narrower than the hemisphere makes a spot.
+                let cone = self.scalar(prim, &["inputs:shaping:cone:angle"], 90.0)?;
+                let softness = self.scalar(prim, &["inputs:shaping:cone:softness"], 0.0)?;
+                if (point || radius <= 0.0) && cone > 0.0 && cone < 90.0 {
+                    self.lights.push(LightDesc::Spot {
+                        position: center.as_vec3().to_array(),
+                        direction: world
+                            .transform_vector3(DVec3::NEG_Z)
+                            .normalize_or_zero()
+                            .as_vec3()
+                            .to_array(),
+                        intensity: (radiance / 4.0).as_vec3().to_array(),
+                        inner_angle_degrees: (cone * (1.0 - softness.clamp(0.0, 1.0))) as f32,
+                        outer_angle_degrees: cone as f32,
+                    });
+                } else if point || radius <= 0.0 {
                     self.lights.push(LightDesc::Point {
                         position: center.as_vec3().to_array(),
                         intensity: (radiance / 4.0).as_vec3().to_array(),

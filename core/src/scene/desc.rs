@@ -47,6 +47,11 @@ pub struct CameraDesc {
     pub focus_distance: Option<f32>,
 }
 
+/// glTF's default outer cone angle, π/4.
+fn default_outer_angle() -> f32 {
+    45.0
+}
+
 fn up_y() -> Vec3Desc {
     [0.0, 1.0, 0.0]
 }
@@ -141,6 +146,18 @@ pub enum LightDesc {
     Point {
         position: Vec3Desc,
         intensity: Vec3Desc,
+    },
+    /// A point light shining along `direction`: radiant intensity
+    /// `intensity` within `inner_angle_degrees` of the axis, falling to 0 at
+    /// `outer_angle_degrees` (glTF's falloff).
+    Spot {
+        position: Vec3Desc,
+        direction: Vec3Desc,
+        intensity: Vec3Desc,
+        #[serde(default)]
+        inner_angle_degrees: f32,
+        #[serde(default = "default_outer_angle")]
+        outer_angle_degrees: f32,
     },
     /// Light from infinitely far away travelling along `direction`, irradiance `irradiance`.
     Distant {
@@ -455,6 +472,32 @@ impl LightDesc {
                     return Err((".direction".into(), "must be non-zero".into()));
                 }
                 check_color("irradiance", irradiance, None)
+            }
+            LightDesc::Spot {
+                position,
+                direction,
+                intensity,
+                inner_angle_degrees: inner,
+                outer_angle_degrees: outer,
+            } => {
+                check_vec("position", position)?;
+                check_vec("direction", direction)?;
+                if glam::Vec3::from(*direction).length_squared() <= 1e-12 {
+                    return Err((".direction".into(), "must be non-zero".into()));
+                }
+                if !(*outer > 0.0 && *outer <= 90.0) {
+                    return Err((
+                        ".outer_angle_degrees".into(),
+                        format!("must be in (0, 90], got {outer}"),
+                    ));
+                }
+                if !(*inner >= 0.0 && *inner <= *outer) {
+                    return Err((
+                        ".inner_angle_degrees".into(),
+                        format!("must be in [0, outer_angle_degrees = {outer}], got {inner}"),
+                    ));
+                }
+                check_color("intensity", intensity, None)
             }
             LightDesc::Environment { radiance } => check_color("radiance", radiance, None),
         }

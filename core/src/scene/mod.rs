@@ -297,6 +297,19 @@ impl Scene {
                     position: position.into(),
                     intensity: intensity.into(),
                 },
+                LightDesc::Spot {
+                    position,
+                    direction,
+                    intensity,
+                    inner_angle_degrees,
+                    outer_angle_degrees,
+                } => Light::Spot {
+                    position: position.into(),
+                    direction: Vec3::from(direction).normalize(),
+                    intensity: intensity.into(),
+                    cos_inner: inner_angle_degrees.to_radians().cos(),
+                    cos_outer: outer_angle_degrees.to_radians().cos(),
+                },
                 LightDesc::Distant {
                     direction,
                     irradiance,
