@@ -307,8 +307,9 @@ impl Scene {
                     position: position.into(),
                     direction: Vec3::from(direction).normalize(),
                     intensity: intensity.into(),
-                    cos_inner: inner_angle_degrees.to_radians().cos(),
-                    cos_outer: outer_angle_degrees.to_radians().cos(),
+                    // In f64, rounded once: the same f32 whichever libm variant runs.
+                    cos_inner: (inner_angle_degrees as f64).to_radians().cos() as f32,
+                    cos_outer: (outer_angle_degrees as f64).to_radians().cos() as f32,
                 },
                 LightDesc::Distant {
                     direction,
