@@ -52,9 +52,17 @@ impl SceneFormat {
             return Some(SceneFormat::Usda);
         }
         if text.starts_with('{') {
-            // glTF is JSON with an `asset` object; ours never has one.
-            let is_gltf = serde_json::from_str::<serde_json::Map<String, serde_json::Value>>(text)
-                .is_ok_and(|m| m.contains_key("asset"));
+            // glTF is JSON with an `asset` object; ours never has one. Every
+            // other value is skipped, not built: scenes can be large.
+            #[derive(serde::Deserialize)]
+            struct Probe {
+                asset: Option<serde::de::IgnoredAny>,
+            }
+            let is_gltf = match serde_json::from_str::<Probe>(text) {
+                Ok(p) => p.asset.is_some(),
+                // Broken JSON: let the glTF reader explain what is wrong if it looks like glTF.
+                Err(_) => text.contains("\"asset\""),
+            };
             return Some(if is_gltf {
                 SceneFormat::Gltf
             } else {
@@ -341,12 +349,16 @@ mod tests {
 
     #[test]
     fn formats_are_told_from_content_alone() {
-        let cases: [(&[u8], SceneFormat); 7] = [
+        let cases: [(&[u8], SceneFormat); 8] = [
             (b"PK\x03\x04rest", SceneFormat::Zip),
             (b"glTF\x02\x00\x00\x00", SceneFormat::Glb),
             (b"PXR-USDC", SceneFormat::Usdc),
             (b"#usda 1.0\n", SceneFormat::Usda),
             (br#"{"asset":{"version":"2.0"}}"#, SceneFormat::Gltf),
+            (
+                br#"{"asset":{"version":"2.0"},"nodes":[{"#,
+                SceneFormat::Gltf,
+            ),
             (br#" {"format":1}"#, SceneFormat::Json),
             (b"v 0 0 0\n", SceneFormat::Obj),
         ];
