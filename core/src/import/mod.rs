@@ -4,15 +4,32 @@
 //! resolver, so a caller decides where references may point (a bundle, a
 //! directory) and paths cannot escape it.
 
+mod bundle;
 pub mod gltf;
+mod limits;
+mod load;
 pub mod obj;
+mod texture;
+mod usd;
 
 use thiserror::Error;
 
+pub use limits::{ImportLimits, Limit};
+pub use load::{LoadedFile, SceneFormat, load, load_file};
+
+/// Why a scene file could not be imported. Every variant names the file
+/// (inside a bundle: its path there) and the element at fault.
 #[derive(Debug, Error, PartialEq, Eq)]
 pub enum ImportError {
     #[error("{file}: {message}")]
     Malformed { file: String, message: String },
+    /// The scene exceeds one of the [`ImportLimits`].
+    #[error("{file}: {message} (limit `{limit}`)")]
+    Limit {
+        file: String,
+        limit: Limit,
+        message: String,
+    },
     #[error("{file} refers to `{reference}`, which {reason}")]
     Reference {
         file: String,
@@ -22,6 +39,9 @@ pub enum ImportError {
     #[error("{file}: {0}", file = .1)]
     Scene(crate::scene::SceneError, String),
 }
+
+/// Why a reference did not resolve: said the same way by every importer.
+pub(crate) const NOT_FOUND: &str = "was not found next to it (only regular files inside the upload's bundle, or below the scene's directory, count; symlinks are not followed)";
 
 /// A reference inside a scene file is allowed only as a plain relative path
 /// below the scene's own directory: no absolute paths, no `..`, no URLs.

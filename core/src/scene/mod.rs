@@ -297,6 +297,20 @@ impl Scene {
                     position: position.into(),
                     intensity: intensity.into(),
                 },
+                LightDesc::Spot {
+                    position,
+                    direction,
+                    intensity,
+                    inner_angle_degrees,
+                    outer_angle_degrees,
+                } => Light::Spot {
+                    position: position.into(),
+                    direction: Vec3::from(direction).normalize(),
+                    intensity: intensity.into(),
+                    // In f64, rounded once: the same f32 whichever libm variant runs.
+                    cos_inner: (inner_angle_degrees as f64).to_radians().cos() as f32,
+                    cos_outer: (outer_angle_degrees as f64).to_radians().cos() as f32,
+                },
                 LightDesc::Distant {
                     direction,
                     irradiance,
