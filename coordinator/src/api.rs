@@ -6,6 +6,7 @@ use farm_core::{IntegratorKind, Limits, RectLightSampling, RenderSettings};
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::auth::Tenant;
 use crate::error::FarmError;
 
 /// Bounds on what a job may ask for. Configurable per coordinator.
@@ -84,6 +85,8 @@ pub struct CreateJobRequest {
 /// What [`CreateJobRequest`] asks for once validated.
 #[derive(Clone, Debug)]
 pub struct JobSpec {
+    /// Who asked for it (the job's owner).
+    pub tenant: Tenant,
     /// The name or hash as given; resolved by the scheduler.
     pub scene: String,
     pub settings: RenderSettings,
@@ -104,7 +107,7 @@ fn bounded(field: &str, value: u64, min: u64, max: u64) -> Result<u32, FarmError
 }
 
 impl CreateJobRequest {
-    pub fn validate(self, limits: &JobLimits) -> Result<JobSpec, FarmError> {
+    pub fn validate(self, tenant: Tenant, limits: &JobLimits) -> Result<JobSpec, FarmError> {
         let width = bounded("width", self.width, 1, limits.render.max_width as u64)?;
         let height = bounded("height", self.height, 1, limits.render.max_height as u64)?;
         let spp = bounded("spp", self.spp, 1, limits.max_spp as u64)?;
@@ -162,6 +165,7 @@ impl CreateJobRequest {
             return Err(FarmError::Invalid("scene must not be empty".into()));
         }
         Ok(JobSpec {
+            tenant,
             scene: self.scene,
             settings,
             spp,
@@ -202,6 +206,25 @@ pub enum JobStateView {
 }
 
 impl JobStateView {
+    pub const ALL: [JobStateView; 5] = [
+        Self::Queued,
+        Self::Rendering,
+        Self::Done,
+        Self::Failed,
+        Self::Cancelled,
+    ];
+
+    /// The state as the API spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Queued => "queued",
+            Self::Rendering => "rendering",
+            Self::Done => "done",
+            Self::Failed => "failed",
+            Self::Cancelled => "cancelled",
+        }
+    }
+
     pub fn is_terminal(self) -> bool {
         matches!(self, Self::Done | Self::Failed | Self::Cancelled)
     }
@@ -211,6 +234,8 @@ impl JobStateView {
 #[derive(Clone, Debug, Serialize, ToSchema)]
 pub struct JobView {
     pub id: String,
+    /// The tenant that owns the job (`default` on a farm without tokens).
+    pub tenant: String,
     pub name: Option<String>,
     /// Content hash of the scene.
     pub scene: String,

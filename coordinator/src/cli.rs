@@ -4,9 +4,19 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 
+use crate::auth::{AuthConfigError, TenantTokens, Token};
 use crate::{Config, Listeners};
+
+/// How log lines are written to stderr.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object a line, for log collectors.
+    Json,
+}
 
 #[derive(Debug, Parser)]
 #[command(name = "coordinator", version, about = "Render farm coordinator")]
@@ -50,11 +60,58 @@ pub struct Args {
     /// Largest scene upload in bytes.
     #[arg(long, env = "FARM_MAX_SCENE_BYTES", default_value_t = 256 << 20)]
     pub max_scene_bytes: usize,
+    /// File of tenants' REST tokens, one `tenant:token` a line. With no
+    /// tokens at all the REST API is open (fine on loopback only).
+    #[arg(long, env = "FARM_TOKENS_FILE")]
+    pub tokens_file: Option<PathBuf>,
+    /// Tenants' REST tokens, `tenant:token,tenant:token` (added to the file's).
+    #[arg(long, env = "FARM_TOKENS", hide_env_values = true)]
+    pub tokens: Option<String>,
+    /// Token workers must present in gRPC metadata; unset: any worker may connect.
+    #[arg(long, env = "FARM_WORKER_TOKEN", hide_env_values = true)]
+    pub worker_token: Option<String>,
+    /// Bearer token `/metrics` asks for; unset: `/metrics` is open.
+    #[arg(long, env = "FARM_METRICS_TOKEN", hide_env_values = true)]
+    pub metrics_token: Option<String>,
+    /// Largest JSON request body in bytes (scene uploads have their own limit).
+    #[arg(long, env = "FARM_MAX_REQUEST_BYTES", default_value_t = 1 << 20)]
+    pub max_request_bytes: usize,
+    /// REST requests handled at once; more are refused with 429.
+    #[arg(long, env = "FARM_MAX_CONCURRENT_REQUESTS", default_value_t = 256)]
+    pub max_concurrent_requests: usize,
+    /// Jobs each tenant may submit per second (sustained); unset: unlimited.
+    #[arg(long, env = "FARM_SUBMIT_RATE")]
+    pub submit_rate: Option<f64>,
+    /// Jobs each tenant may submit at once above the sustained rate.
+    #[arg(long, env = "FARM_SUBMIT_BURST", default_value_t = 10)]
+    pub submit_burst: u32,
+    /// Largest gRPC message in bytes, sent or received (a tile's sums).
+    #[arg(long, env = "FARM_GRPC_MAX_MESSAGE_BYTES", default_value_t = farm_proto::MAX_MESSAGE_BYTES)]
+    pub grpc_max_message_bytes: usize,
+    /// Log format on stderr (levels via RUST_LOG, default info).
+    #[arg(long, env = "FARM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
 }
 
 impl Args {
-    pub fn config(&self) -> Config {
+    /// The configuration the flags ask for, or why they are inconsistent.
+    pub fn config(&self) -> Result<Config, AuthConfigError> {
         let mut c = Config::new(&self.data_dir);
+        let mut tenants = match &self.tokens_file {
+            Some(path) => TenantTokens::from_file(path)?,
+            None => TenantTokens::default(),
+        };
+        if let Some(text) = &self.tokens {
+            tenants = tenants.merge(TenantTokens::parse(text)?)?;
+        }
+        c.access.tenants = tenants;
+        c.access.worker_token = self.worker_token.as_deref().map(Token::new).transpose()?;
+        c.access.metrics_token = self.metrics_token.as_deref().map(Token::new).transpose()?;
+        c.limits.max_request_bytes = self.max_request_bytes.max(1);
+        c.limits.max_concurrent_requests = self.max_concurrent_requests.max(1);
+        c.limits.submit_rate = self.submit_rate;
+        c.limits.submit_burst = self.submit_burst.max(1);
+        c.limits.grpc_max_message_bytes = self.grpc_max_message_bytes.max(1 << 16);
         c.local_workers = self.local_workers;
         c.local_worker_threads = self.local_worker_threads;
         c.max_scene_bytes = self.max_scene_bytes;
@@ -66,7 +123,7 @@ impl Args {
         c.scheduler.limits.render.max_width = self.max_size.max(1);
         c.scheduler.limits.render.max_height = self.max_size.max(1);
         c.scheduler.limits.render.max_pixels = self.max_pixels.max(1);
-        c
+        Ok(c)
     }
 }
 
@@ -93,15 +150,30 @@ pub async fn termination() {
     }
 }
 
+/// Logs to stderr in `format`, filtered by `RUST_LOG` (default `info`).
+pub fn init_logging(format: LogFormat) {
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
 /// The whole `coordinator` binary.
 pub fn main() -> ExitCode {
     let args = Args::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging(args.log_format);
+    let config = match args.config() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("coordinator: {e}");
+            return ExitCode::from(2);
+        }
+    };
     let runtime = match tokio::runtime::Runtime::new() {
         Ok(r) => r,
         Err(e) => {
@@ -117,7 +189,7 @@ pub fn main() -> ExitCode {
             listeners.http_addr()?,
             listeners.grpc_addr()?
         );
-        crate::run(args.config(), listeners, termination()).await
+        crate::run(config, listeners, termination()).await
     });
     match result {
         Ok(()) => ExitCode::SUCCESS,

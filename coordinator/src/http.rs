@@ -1,12 +1,19 @@
-//! The REST API under `/api/v1` (axum), its OpenAPI document, health and
-//! Prometheus metrics.
+//! The REST API under `/api/v1` (axum), its OpenAPI document, health,
+//! readiness and Prometheus metrics.
+//!
+//! Everything under `/api/v1` except `healthz` and `openapi.json` goes
+//! through the tenant's bearer token (`auth`) and the concurrency limit
+//! (`limits`); `/healthz`, `/readyz` and `/metrics` stay reachable for
+//! probes and scrapers (`/metrics` may have a token of its own).
 
 use std::convert::Infallible;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
+use std::time::Instant;
 
 use axum::extract::rejection::{BytesRejection, JsonRejection};
-use axum::extract::{DefaultBodyLimit, FromRequest, Path, Query, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Path, Query, Request, State};
 use axum::http::{StatusCode, header};
+use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -14,22 +21,21 @@ use axum::{Json, Router};
 use bytes::Bytes;
 use farm_core::output::{exr, png};
 use futures_util::Stream;
-use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
-use tokio::sync::{broadcast, watch};
+use tokio::sync::{Semaphore, broadcast, watch};
 use utoipa::OpenApi;
 
 use crate::api::{
     CreateJobRequest, ErrorBody, ExtendRequest, JobStateView, JobView, SceneCreated, TaskView,
     WorkerView,
 };
+use crate::auth::{self, Access, Tenant};
 use crate::error::{ApiError, FarmError};
 use crate::job::JobId;
+use crate::limits::{self, ServiceLimits, SubmitLimiter};
 use crate::scheduler::{ExtendTo, Scheduler};
-
-/// Largest JSON request body.
-pub const MAX_JSON_BYTES: usize = 1 << 20;
 
 #[derive(Clone)]
 pub struct AppState {
@@ -41,7 +47,30 @@ pub struct AppState {
     pub shutdown: watch::Receiver<bool>,
     /// Limits the job-submission API enforces.
     pub max_scene_bytes: usize,
+    /// Who may call what.
+    pub access: Access,
+    /// Body size, concurrency and submission-rate limits.
+    pub limits: ServiceLimits,
+    /// Each tenant's job-submission budget.
+    pub submissions: SubmitLimiter,
 }
+
+impl AppState {
+    /// `id` as a job of `tenant`: another tenant's job is a 404, like a
+    /// missing one.
+    fn job_of(&self, tenant: &Tenant, id: &str) -> Result<JobId, ApiError> {
+        let job = id
+            .parse()
+            .map_err(|_| FarmError::UnknownJob(id.to_string()))?;
+        Ok(self.scheduler.owned(tenant, job)?)
+    }
+}
+
+/// Buckets of the request-latency histogram, in seconds: from a cached
+/// JSON answer to a large EXR download.
+const LATENCY_BUCKETS: [f64; 12] = [
+    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0,
+];
 
 /// The process-wide Prometheus recorder. Installed once: several
 /// coordinators in one process (tests) share it.
@@ -49,7 +78,13 @@ pub fn metrics_handle() -> PrometheusHandle {
     static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
     HANDLE
         .get_or_init(|| {
-            let recorder = PrometheusBuilder::new().build_recorder();
+            let recorder = PrometheusBuilder::new()
+                .set_buckets_for_metric(
+                    Matcher::Full("farm_http_request_duration_seconds".into()),
+                    &LATENCY_BUCKETS,
+                )
+                .expect("the bucket list is not empty")
+                .build_recorder();
             let handle = recorder.handle();
             if metrics::set_global_recorder(recorder).is_err() {
                 tracing::warn!("a metrics recorder was already installed; /metrics stays empty");
@@ -75,7 +110,8 @@ pub fn metrics_handle() -> PrometheusHandle {
         image_png,
         job_events,
         list_workers,
-        healthz
+        healthz,
+        readyz
     ),
     components(schemas(
         CreateJobRequest,
@@ -92,7 +128,8 @@ struct ApiDoc;
 
 pub fn router(state: AppState) -> Router {
     let scene_limit = state.max_scene_bytes;
-    let api = Router::new()
+    let permits = Arc::new(Semaphore::new(state.limits.max_concurrent_requests.max(1)));
+    let protected = Router::new()
         .route(
             "/scenes",
             post(upload_scene).layer(DefaultBodyLimit::max(scene_limit)),
@@ -106,16 +143,52 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/image.png", get(image_png))
         .route("/jobs/{id}/events", get(job_events))
         .route("/workers", get(list_workers))
+        .route_layer(middleware::from_fn_with_state(
+            state.access.tenants.clone(),
+            auth::require_tenant,
+        ))
+        .route_layer(middleware::from_fn_with_state(permits, limits::concurrency));
+    let api = protected
         .route("/healthz", get(healthz))
         .route("/openapi.json", get(openapi));
+    let metrics_route =
+        Router::new()
+            .route("/metrics", get(metrics))
+            .route_layer(middleware::from_fn_with_state(
+                state.access.metrics_token.clone(),
+                auth::require_metrics_token,
+            ));
     Router::new()
         .nest("/api/v1", api)
+        .merge(metrics_route)
         .route("/healthz", get(healthz))
-        .route("/metrics", get(metrics))
+        .route("/readyz", get(readyz))
+        // A route layer sees the matched route template.
+        .route_layer(middleware::from_fn(record_latency))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(DefaultBodyLimit::max(MAX_JSON_BYTES))
+        .layer(DefaultBodyLimit::max(state.limits.max_request_bytes))
         .with_state(state)
+}
+
+/// Middleware: every request's latency, by route template and status.
+async fn record_latency(request: Request, next: Next) -> Response {
+    let started = Instant::now();
+    let method = request.method().as_str().to_string();
+    // The template (`/api/v1/jobs/{id}`), not the path: one series per route.
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let response = next.run(request).await;
+    metrics::histogram!(
+        "farm_http_request_duration_seconds",
+        "method" => method,
+        "route" => route,
+        "status" => response.status().as_u16().to_string()
+    )
+    .record(started.elapsed().as_secs_f64());
+    response
 }
 
 /// JSON body whose every rejection becomes a JSON error with the right status.
@@ -171,11 +244,6 @@ impl<S: Send + Sync> FromRequest<S> for ApiBytes {
     }
 }
 
-fn job_id(id: &str) -> Result<JobId, ApiError> {
-    id.parse()
-        .map_err(|_| FarmError::UnknownJob(id.to_string()).into())
-}
-
 async fn not_found() -> ApiError {
     ApiError::request(
         StatusCode::NOT_FOUND,
@@ -194,9 +262,11 @@ async fn method_not_allowed() -> ApiError {
     responses((status = 201, body = SceneCreated), (status = 422, body = ErrorBody), (status = 413, body = ErrorBody)))]
 async fn upload_scene(
     State(app): State<AppState>,
+    tenant: Tenant,
     ApiBytes(body): ApiBytes,
 ) -> Result<(StatusCode, Json<SceneCreated>), ApiError> {
     let hash = app.scheduler.put_scene(body.to_vec()).await?;
+    app.scheduler.add_scene_owner(&tenant, &hash).await?;
     Ok((StatusCode::CREATED, Json(SceneCreated { hash })))
 }
 
@@ -204,48 +274,70 @@ async fn upload_scene(
     responses((status = 200, description = "the scene description"), (status = 404, body = ErrorBody)))]
 async fn get_scene(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(hash): Path<String>,
 ) -> Result<Response, ApiError> {
     let s = app.scheduler.clone();
-    let bytes = tokio::task::spawn_blocking(move || s.scene(&hash))
+    let bytes = tokio::task::spawn_blocking(move || s.scene_of(&tenant, &hash))
         .await
         .map_err(|e| ApiError::request(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))??;
     Ok(([(header::CONTENT_TYPE, "application/json")], bytes).into_response())
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs", request_body = CreateJobRequest,
-    responses((status = 201, body = JobView), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody)))]
+    responses((status = 201, body = JobView), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody), (status = 429, body = ErrorBody)))]
 async fn create_job(
     State(app): State<AppState>,
+    tenant: Tenant,
     ApiJson(request): ApiJson<CreateJobRequest>,
-) -> Result<(StatusCode, Json<JobView>), ApiError> {
-    let spec = request.validate(&app.scheduler.config().limits)?;
-    let view = app.scheduler.create_job(spec).await?;
+) -> Result<(StatusCode, Json<JobView>), Response> {
+    if let Err(wait) = app.submissions.check(&tenant, Instant::now()) {
+        metrics::counter!("farm_http_refused_total", "reason" => "submit_rate").increment(1);
+        return Err(limits::too_many(
+            &format!(
+                "tenant `{tenant}` submits jobs faster than this farm allows ({} a second, bursts of {}); retry in {:.1} s",
+                app.submissions.rate().unwrap_or_default(),
+                app.limits.submit_burst,
+                wait.as_secs_f64()
+            ),
+            wait,
+        ));
+    }
+    let spec = request
+        .validate(tenant, &app.scheduler.config().limits)
+        .map_err(|e| ApiError::from(e).into_response())?;
+    let view = app
+        .scheduler
+        .create_job(spec)
+        .await
+        .map_err(|e| ApiError::from(e).into_response())?;
     Ok((StatusCode::CREATED, Json(view)))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs", responses((status = 200, body = Vec<JobView>)))]
-async fn list_jobs(State(app): State<AppState>) -> Json<Vec<JobView>> {
-    Json(app.scheduler.jobs())
+async fn list_jobs(State(app): State<AppState>, tenant: Tenant) -> Json<Vec<JobView>> {
+    Json(app.scheduler.jobs(&tenant))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path)),
     responses((status = 200, body = JobView), (status = 404, body = ErrorBody)))]
 async fn get_job(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    Ok(Json(app.scheduler.job(job_id(&id)?)?))
+    Ok(Json(app.scheduler.job(app.job_of(&tenant, &id)?)?))
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/extend", params(("id" = String, Path)), request_body = ExtendRequest,
     responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)))]
 async fn extend_job(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
     ApiJson(request): ApiJson<ExtendRequest>,
 ) -> Result<Json<JobView>, ApiError> {
-    let job = job_id(&id)?;
+    let job = app.job_of(&tenant, &id)?;
     let to = match (request.spp, request.add_spp, request.noise) {
         (Some(spp), None, None) => ExtendTo::Total(spp),
         (None, Some(add), None) => ExtendTo::Add(add),
@@ -264,18 +356,20 @@ async fn extend_job(
     responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
 async fn cancel_job(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    Ok(Json(app.scheduler.cancel(job_id(&id)?).await?))
+    Ok(Json(app.scheduler.cancel(app.job_of(&tenant, &id)?).await?))
 }
 
 #[utoipa::path(delete, path = "/api/v1/jobs/{id}", params(("id" = String, Path)),
     responses((status = 204), (status = 404, body = ErrorBody)))]
 async fn delete_job(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
-    app.scheduler.delete(job_id(&id)?).await?;
+    app.scheduler.delete(app.job_of(&tenant, &id)?).await?;
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -283,9 +377,10 @@ async fn delete_job(
     responses((status = 200, description = "OpenEXR: beauty, variance and sample-count layers", content_type = "image/x-exr"), (status = 404, body = ErrorBody)))]
 async fn image_exr(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let (image, record) = app.scheduler.image(job_id(&id)?)?;
+    let (image, record) = app.scheduler.image(app.job_of(&tenant, &id)?)?;
     let bytes = tokio::task::spawn_blocking(move || {
         let meta = exr::ExrMetadata {
             spp: image.min_samples(),
@@ -317,6 +412,7 @@ struct PngQuery {
     responses((status = 200, description = "tonemapped sRGB preview", content_type = "image/png"), (status = 404, body = ErrorBody)))]
 async fn image_png(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
     query: Result<Query<PngQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
@@ -327,7 +423,7 @@ async fn image_png(
     if !exposure.is_finite() {
         return Err(FarmError::Invalid("exposure must be a finite number".into()).into());
     }
-    let (image, _) = app.scheduler.image(job_id(&id)?)?;
+    let (image, _) = app.scheduler.image(app.job_of(&tenant, &id)?)?;
     let bytes = tokio::task::spawn_blocking(move || png::encode(&image, exposure))
         .await
         .map_err(|e| ApiError::request(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
@@ -344,9 +440,10 @@ async fn image_png(
     responses((status = 200, description = "server-sent events: one JobView per change, named by the job state", content_type = "text/event-stream"), (status = 404, body = ErrorBody)))]
 async fn job_events(
     State(app): State<AppState>,
+    tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let job = job_id(&id)?;
+    let job = app.job_of(&tenant, &id)?;
     let mut rx = app.scheduler.subscribe();
     let first = app.scheduler.job(job)?;
     let scheduler = app.scheduler.clone();
@@ -404,14 +501,54 @@ async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok" }))
 }
 
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "store open, accepting work"), (status = 503, body = ErrorBody)))]
+async fn readyz(State(app): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
+    if *app.shutdown.borrow() {
+        return Err(FarmError::ShuttingDown.into());
+    }
+    let s = app.scheduler.clone();
+    tokio::task::spawn_blocking(move || s.check_store())
+        .await
+        .map_err(|e| ApiError::request(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+        .map_err(|e| {
+            ApiError::request(
+                StatusCode::SERVICE_UNAVAILABLE,
+                format!("the store does not answer: {e}"),
+            )
+        })?;
+    Ok(Json(serde_json::json!({ "status": "ready" })))
+}
+
 async fn openapi() -> Json<utoipa::openapi::OpenApi> {
     Json(ApiDoc::openapi())
 }
 
 async fn metrics(State(app): State<AppState>) -> Response {
+    publish_stats(&app.scheduler);
     (
         [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
         app.metrics.render(),
     )
         .into_response()
+}
+
+/// Sets the gauges that are read from the scheduler rather than counted, so
+/// a scrape sees the farm as it is now.
+fn publish_stats(scheduler: &Scheduler) {
+    let stats = scheduler.stats();
+    metrics::gauge!("farm_queue_depth").set(stats.queued_tasks as f64);
+    metrics::gauge!("farm_queue_samples").set(stats.queued_samples as f64);
+    metrics::gauge!("farm_tasks_leased").set(stats.leased_tasks as f64);
+    for (state, n) in stats.jobs_by_state {
+        metrics::gauge!("farm_jobs", "state" => state.name()).set(n as f64);
+    }
+    metrics::gauge!("farm_results_merged_per_second").set(stats.results_per_second);
+    metrics::gauge!("farm_workers").set(stats.workers.len() as f64);
+    let mut total = 0.0;
+    for (name, rate) in &stats.workers {
+        total += rate;
+        metrics::gauge!("farm_worker_samples_per_second", "worker" => name.clone()).set(*rate);
+    }
+    metrics::gauge!("farm_samples_per_second").set(total);
+    metrics::gauge!("farm_store_bytes").set(stats.store_bytes as f64);
 }

@@ -6,6 +6,8 @@ use std::str::FromStr;
 use farm_core::{PassGrid, RenderSettings, SampleRange, TileGrid};
 use serde::{Deserialize, Serialize};
 
+use crate::auth::Tenant;
+
 /// Identifies a job for its whole life; never reused (the store keeps a counter).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub struct JobId(pub u64);
@@ -39,6 +41,10 @@ pub enum Lifecycle {
 pub struct JobRecord {
     /// Key of the job in the store and in the API.
     pub id: JobId,
+    /// Who submitted it: only this tenant sees the job. Records stored
+    /// before tenants existed belong to the default tenant.
+    #[serde(default)]
+    pub tenant: Tenant,
     /// Optional label given by the user.
     pub name: Option<String>,
     /// Content hash of the scene description the workers fetch.

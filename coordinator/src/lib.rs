@@ -6,11 +6,13 @@
 //! binary is a thin command line over it (see [`cli`]).
 
 pub mod api;
+pub mod auth;
 pub mod cli;
 pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod job;
+pub mod limits;
 pub mod scheduler;
 pub mod store;
 
@@ -22,10 +24,13 @@ use std::time::Duration;
 use farm_proto::FarmServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
+use tonic::service::interceptor::InterceptedService;
 
 pub use crate::api::JobLimits;
+pub use crate::auth::{Access, Tenant, TenantTokens, Token};
 pub use crate::error::{CoordinatorError, FarmError};
 pub use crate::job::JobId;
+pub use crate::limits::ServiceLimits;
 pub use crate::scheduler::{Scheduler, SchedulerConfig};
 
 /// Everything [`run`] needs besides its sockets.
@@ -41,6 +46,10 @@ pub struct Config {
     pub local_workers: usize,
     /// Render threads of each local worker; 0 shares the cores among them.
     pub local_worker_threads: usize,
+    /// Tokens of tenants, workers and the metrics scraper (default: open).
+    pub access: Access,
+    /// Body and message sizes, concurrency, submission rate.
+    pub limits: ServiceLimits,
 }
 
 impl Config {
@@ -51,6 +60,8 @@ impl Config {
             max_scene_bytes: 256 << 20,
             local_workers: 0,
             local_worker_threads: 0,
+            access: Access::default(),
+            limits: ServiceLimits::default(),
         }
     }
 }
@@ -100,6 +111,7 @@ pub async fn run(
     let grpc_addr = listeners.grpc.local_addr()?;
     let http_addr = listeners.http.local_addr()?;
     tracing::info!(%http_addr, %grpc_addr, data_dir = %config.data_dir.display(), "coordinator serving");
+    warn_if_exposed(&config.access, http_addr, grpc_addr);
 
     let (stop_servers, servers_rx) = watch::channel(false);
     let (stop_workers, workers_rx) = watch::channel(false);
@@ -121,9 +133,13 @@ pub async fn run(
         })
     };
 
-    let service = FarmServer::new(grpc::FarmService::new(scheduler.clone()))
-        .max_decoding_message_size(farm_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(farm_proto::MAX_MESSAGE_BYTES);
+    let max_message = config.limits.grpc_max_message_bytes;
+    let service = InterceptedService::new(
+        FarmServer::new(grpc::FarmService::new(scheduler.clone()))
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message),
+        auth::WorkerAuth::new(config.access.worker_token.clone()),
+    );
     let grpc_server = tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(service)
@@ -141,6 +157,12 @@ pub async fn run(
         metrics: http::metrics_handle(),
         shutdown: servers_rx.clone(),
         max_scene_bytes: config.max_scene_bytes,
+        access: config.access.clone(),
+        submissions: limits::SubmitLimiter::new(
+            config.limits.submit_rate,
+            config.limits.submit_burst,
+        ),
+        limits: config.limits.clone(),
     };
     let http_server = tokio::spawn(
         axum::serve(listeners.http, http::router(state))
@@ -160,6 +182,12 @@ pub async fn run(
             let mut wc = farm_worker::WorkerConfig::new(format!("http://{grpc_addr}"));
             wc.threads = threads;
             wc.name = format!("local-{i}");
+            wc.token = config
+                .access
+                .worker_token
+                .as_ref()
+                .map(|t| t.secret().to_string());
+            wc.max_message_bytes = max_message;
             let rx = workers_rx.clone();
             workers.push(tokio::spawn(farm_worker::run(wc, stopped(rx))));
         }
@@ -192,6 +220,23 @@ pub async fn run(
     grpc_result?;
     http_result?;
     Ok(())
+}
+
+/// Says loudly when a port is reachable from other machines with nobody
+/// checking who calls: fine on a trusted network, a hole anywhere else.
+fn warn_if_exposed(access: &Access, http: SocketAddr, grpc: SocketAddr) {
+    if !http.ip().is_loopback() && access.tenants.is_empty() {
+        tracing::warn!(%http, "REST API listens beyond loopback WITHOUT AUTHENTICATION: anyone who reaches it can submit, read and delete jobs; set --tokens-file or FARM_TOKENS");
+        eprintln!(
+            "coordinator: WARNING: REST API on {http} accepts requests from anyone (no --tokens-file / FARM_TOKENS)"
+        );
+    }
+    if !grpc.ip().is_loopback() && access.worker_token.is_none() {
+        tracing::warn!(%grpc, "gRPC listens beyond loopback WITHOUT A WORKER TOKEN: anyone who reaches it can pose as a worker; set --worker-token or FARM_WORKER_TOKEN");
+        eprintln!(
+            "coordinator: WARNING: gRPC on {grpc} accepts any worker (no --worker-token / FARM_WORKER_TOKEN)"
+        );
+    }
 }
 
 /// Waits `grace` for a server task to drain, then aborts it.

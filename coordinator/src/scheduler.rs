@@ -17,6 +17,7 @@ use farm_proto::v1;
 use tokio::sync::{Notify, broadcast, mpsc, oneshot};
 
 use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView, tasks_of};
+use crate::auth::Tenant;
 use crate::error::FarmError;
 use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
 use crate::store::{Store, StoreError};
@@ -55,6 +56,26 @@ impl Default for SchedulerConfig {
             limits: JobLimits::default(),
         }
     }
+}
+
+/// A snapshot of the farm's load, for `/metrics`.
+#[derive(Clone, Debug)]
+pub struct FarmStats {
+    /// Tasks waiting for a worker.
+    pub queued_tasks: u64,
+    /// Tasks leased to a worker and not yet done.
+    pub leased_tasks: u64,
+    /// Pixel samples the queued tasks stand for (what autoscaling should
+    /// follow: tasks differ in size).
+    pub queued_samples: u64,
+    /// Jobs per API state, every state listed.
+    pub jobs_by_state: [(JobStateView, u64); 5],
+    /// Results merged per second over the last seconds.
+    pub results_per_second: f64,
+    /// (name, pixel samples merged per second) of every registered worker.
+    pub workers: Vec<(String, f64)>,
+    /// Size of the store file.
+    pub store_bytes: u64,
 }
 
 /// What an extend asks for.
@@ -155,6 +176,8 @@ struct State {
     active: HashSet<String>,
     /// Workers registered with this run (they register again after a restart).
     workers: HashMap<String, WorkerRun>,
+    /// Results merged (or stored early) recently, for results/s.
+    merged_rate: RateWindow,
     /// Counters for lease and worker ids.
     next_lease: u64,
     next_worker: u64,
@@ -430,6 +453,7 @@ impl JobRun {
         };
         JobView {
             id: r.id.to_string(),
+            tenant: r.tenant.to_string(),
             name: r.name.clone(),
             scene: r.scene_hash.clone(),
             scene_name: r.scene_name.clone(),
@@ -621,6 +645,7 @@ impl Scheduler {
                 leases: HashMap::new(),
                 active: HashSet::new(),
                 workers: HashMap::new(),
+                merged_rate: RateWindow::default(),
                 next_lease: 1,
                 next_worker: 1,
             }),
@@ -1158,6 +1183,79 @@ impl Scheduler {
         Ok(hash)
     }
 
+    /// Lets `tenant` use the stored scene `hash` (after its upload).
+    pub async fn add_scene_owner(&self, tenant: &Tenant, hash: &str) -> Result<(), FarmError> {
+        let (tenant, hash) = (tenant.clone(), hash.to_string());
+        self.control(move |inner| {
+            let mut txn = inner.store.write()?;
+            txn.add_scene_owner(&hash, tenant.as_str())?;
+            txn.commit()?;
+            Ok(())
+        })
+        .await
+    }
+
+    /// Scene `hash` if `tenant` may see it; another tenant's scene is
+    /// unknown, exactly like a missing one.
+    pub fn scene_of(&self, tenant: &Tenant, hash: &str) -> Result<Vec<u8>, FarmError> {
+        if !self.inner.store.scene_visible(hash, tenant.as_str())? {
+            return Err(FarmError::UnknownScene(hash.to_string()));
+        }
+        self.scene(hash)
+    }
+
+    /// `job` if it belongs to `tenant`; another tenant's job is unknown,
+    /// exactly like a missing one, so its existence does not leak.
+    pub fn owned(&self, tenant: &Tenant, job: JobId) -> Result<JobId, FarmError> {
+        let st = lock(&self.inner.state);
+        match st.jobs.get(&job) {
+            Some(j) if j.record.tenant == *tenant => Ok(job),
+            _ => Err(FarmError::UnknownJob(job.to_string())),
+        }
+    }
+
+    /// Whether the store answers (for `/readyz`).
+    pub fn check_store(&self) -> Result<(), FarmError> {
+        Ok(self.inner.store.check()?)
+    }
+
+    /// Figures for `/metrics` that are read rather than counted.
+    pub fn stats(&self) -> FarmStats {
+        let now = Instant::now();
+        let st = lock(&self.inner.state);
+        let mut stats = FarmStats {
+            queued_tasks: 0,
+            leased_tasks: 0,
+            queued_samples: 0,
+            jobs_by_state: JobStateView::ALL.map(|s| (s, 0)),
+            results_per_second: 0.0,
+            workers: Vec::new(),
+            store_bytes: self.inner.store.size_bytes(),
+        };
+        for j in st.jobs.values() {
+            stats.queued_tasks += j.queue.len() as u64;
+            stats.leased_tasks += j.in_flight.len() as u64;
+            for &(pass, tile) in &j.queue {
+                let pixels = j.grid.tile(tile as usize).map_or(0, |r| r.pixel_count()) as u64;
+                let samples = j.passes.get(pass as usize).map_or(0, |p| p.count()) as u64;
+                stats.queued_samples += pixels * samples;
+            }
+            let state = j.state_view();
+            let k = JobStateView::ALL
+                .iter()
+                .position(|s| *s == state)
+                .expect("every state is listed");
+            stats.jobs_by_state[k].1 += 1;
+        }
+        stats.results_per_second = st.merged_rate.per_second(now);
+        stats.workers = st
+            .workers
+            .values()
+            .map(|w| (w.name.clone(), w.rate.per_second(now)))
+            .collect();
+        stats
+    }
+
     pub fn scene(&self, hash: &str) -> Result<Vec<u8>, FarmError> {
         self.inner
             .store
@@ -1171,7 +1269,12 @@ impl Scheduler {
                 .ok_or_else(|| FarmError::UnknownScene(spec.scene.clone()))?;
             Some(desc.to_json())
         } else {
-            if !self.inner.store.has_scene(&spec.scene)? {
+            // Another tenant's scene is as unknown as a missing one.
+            if !self
+                .inner
+                .store
+                .scene_visible(&spec.scene, spec.tenant.as_str())?
+            {
                 return Err(FarmError::UnknownScene(spec.scene.clone()));
             }
             None
@@ -1189,6 +1292,7 @@ impl Scheduler {
                 };
                 let record = JobRecord {
                     id: txn.next_job_id()?,
+                    tenant: spec.tenant,
                     name: spec.name,
                     scene_hash,
                     scene_name,
@@ -1399,10 +1503,15 @@ impl Scheduler {
             .ok_or_else(|| FarmError::UnknownJob(job.to_string()))
     }
 
-    pub fn jobs(&self) -> Vec<JobView> {
+    /// The jobs of `tenant`, in id order.
+    pub fn jobs(&self, tenant: &Tenant) -> Vec<JobView> {
         let now = Instant::now();
         let st = lock(&self.inner.state);
-        st.jobs.values().map(|j| j.view(now)).collect()
+        st.jobs
+            .values()
+            .filter(|j| j.record.tenant == *tenant)
+            .map(|j| j.view(now))
+            .collect()
     }
 
     /// The job's current image and the record describing it.
@@ -1748,6 +1857,9 @@ impl Inner {
                         },
                     );
                 }
+            }
+            if merged_count > 0 {
+                st.merged_rate.add(now, merged_count);
             }
             metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
         }

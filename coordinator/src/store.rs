@@ -8,13 +8,15 @@
 //!   in one value, so a merge is one write;
 //! - `pending`: (job, tile, pass) → packed sums of a pass that arrived before
 //!   its predecessors and waits for its in-order merge;
+//! - `scene_owners`: (scene hash, tenant) → (): who may use a scene (a
+//!   tenant sees only the scenes it uploaded; the bytes are stored once);
 //! - `meta`: counters (next job id).
 //!
 //! Queued/leased task states are not stored: a task is done iff its pass is
 //! merged or pending, so a restart re-queues every other task, leased ones
 //! included. Every commit is `Durability::Immediate` (fsync'd).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use farm_core::{ENCODED_PIXEL_BYTES, TileSums};
 use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
@@ -27,6 +29,7 @@ const JOBS: TableDefinition<u64, &[u8]> = TableDefinition::new("jobs");
 const TILES: TableDefinition<(u64, u32), &[u8]> = TableDefinition::new("tiles");
 const PENDING: TableDefinition<(u64, u32, u32), &[u8]> = TableDefinition::new("pending");
 const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
+const SCENE_OWNERS: TableDefinition<(&str, &str), ()> = TableDefinition::new("scene_owners");
 
 const NEXT_JOB_ID: &str = "next_job_id";
 
@@ -73,6 +76,8 @@ pub struct Snapshot {
 pub struct Store {
     /// The one database file; redb serialises write transactions.
     db: Database,
+    /// Where that file is, for its size in the metrics.
+    path: PathBuf,
 }
 
 impl Store {
@@ -82,7 +87,8 @@ impl Store {
             path: dir.display().to_string(),
             source,
         })?;
-        let db = Database::create(dir.join("farm.redb"))?;
+        let path = dir.join("farm.redb");
+        let db = Database::create(&path)?;
         let txn = db.begin_write()?;
         {
             txn.open_table(SCENES)?;
@@ -90,9 +96,39 @@ impl Store {
             txn.open_table(TILES)?;
             txn.open_table(PENDING)?;
             txn.open_table(META)?;
+            txn.open_table(SCENE_OWNERS)?;
         }
         txn.commit()?;
-        Ok(Store { db })
+        Ok(Store { db, path })
+    }
+
+    /// Size of the store file in bytes.
+    pub fn size_bytes(&self) -> u64 {
+        std::fs::metadata(&self.path).map_or(0, |m| m.len())
+    }
+
+    /// Whether the store answers a read (for `/readyz`).
+    pub fn check(&self) -> Result<(), StoreError> {
+        let txn = self.db.begin_read()?;
+        txn.open_table(META)?;
+        Ok(())
+    }
+
+    /// Whether `tenant` may use scene `hash`: it uploaded it, or the scene
+    /// has no owner at all (stored before tenants existed) and the tenant
+    /// is the default one.
+    pub fn scene_visible(&self, hash: &str, tenant: &str) -> Result<bool, StoreError> {
+        let txn = self.db.begin_read()?;
+        let owners = txn.open_table(SCENE_OWNERS)?;
+        if owners.get((hash, tenant))?.is_some() {
+            return Ok(true);
+        }
+        let unowned = owners
+            .range((hash, "")..)?
+            .next()
+            .transpose()?
+            .is_none_or(|(k, _)| k.value().0 != hash);
+        Ok(unowned && tenant == crate::auth::Tenant::default().as_str() && self.has_scene(hash)?)
     }
 
     pub fn load(&self) -> Result<Snapshot, StoreError> {
@@ -167,6 +203,14 @@ impl StoreTxn {
         if t.get(hash)?.is_none() {
             t.insert(hash, bytes)?;
         }
+        Ok(())
+    }
+
+    /// Lets `tenant` use the stored scene `hash`.
+    pub fn add_scene_owner(&mut self, hash: &str, tenant: &str) -> Result<(), StoreError> {
+        self.txn
+            .open_table(SCENE_OWNERS)?
+            .insert((hash, tenant), ())?;
         Ok(())
     }
 
@@ -325,6 +369,26 @@ mod tests {
         assert!(packed.len() < sums.encode().len() * 2 / 3);
         assert_eq!(unpack(&packed).unwrap(), sums.encode());
         assert!(unpack(&packed[..packed.len() - 1]).is_err());
+    }
+
+    #[test]
+    fn a_scene_is_visible_to_its_uploaders_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let mut txn = store.write().unwrap();
+        txn.put_scene("h1", b"{}").unwrap();
+        txn.add_scene_owner("h1", "alice").unwrap();
+        txn.put_scene("h2", b"{}").unwrap();
+        txn.put_scene("h10", b"{}").unwrap();
+        txn.add_scene_owner("h10", "bob").unwrap();
+        txn.commit().unwrap();
+        assert!(store.scene_visible("h1", "alice").unwrap());
+        assert!(!store.scene_visible("h1", "bob").unwrap());
+        assert!(!store.scene_visible("h1", "default").unwrap());
+        // Stored before tenants existed: the default tenant's.
+        assert!(store.scene_visible("h2", "default").unwrap());
+        assert!(!store.scene_visible("h2", "alice").unwrap());
+        assert!(!store.scene_visible("missing", "default").unwrap());
     }
 
     #[test]

@@ -22,6 +22,8 @@ pub struct FarmRequest {
     pub out: Option<PathBuf>,
     pub png: Option<PathBuf>,
     pub show_progress: bool,
+    /// Bearer token of the tenant, for a farm with authentication.
+    pub token: Option<String>,
 }
 
 /// An error reported by the farm or the network, in words a user can act on.
@@ -51,7 +53,16 @@ fn net(what: &str) -> impl Fn(reqwest::Error) -> FarmError + '_ {
 
 /// Runs the request to completion; returns the final job as JSON.
 pub async fn run(req: FarmRequest) -> Result<Value, FarmError> {
-    let client = reqwest::Client::new();
+    let mut headers = reqwest::header::HeaderMap::new();
+    if let Some(token) = &req.token {
+        let value = reqwest::header::HeaderValue::from_str(&format!("Bearer {token}"))
+            .map_err(|_| FarmError("the token contains characters a header cannot carry".into()))?;
+        headers.insert(reqwest::header::AUTHORIZATION, value);
+    }
+    let client = reqwest::Client::builder()
+        .default_headers(headers)
+        .build()
+        .map_err(net("cannot start the HTTP client"))?;
     let job = match &req.extend {
         Some((id, add)) => {
             let resp = client

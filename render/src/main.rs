@@ -81,6 +81,9 @@ struct Args {
     /// With --extend: samples per pixel to add.
     #[arg(long, requires = "extend")]
     add_spp: Option<u32>,
+    /// With --farm: the tenant's bearer token, for a farm that requires one.
+    #[arg(long, env = "FARM_TOKEN", hide_env_values = true, requires = "farm")]
+    token: Option<String>,
 }
 
 fn parse_rect(s: &str) -> Result<RectLightSampling, String> {
@@ -263,6 +266,7 @@ fn run_on_farm(
         out: args.out.clone(),
         png: args.png.clone(),
         show_progress: std::io::stderr().is_terminal(),
+        token: args.token.clone(),
     };
     let start = Instant::now();
     let runtime = tokio::runtime::Builder::new_current_thread()

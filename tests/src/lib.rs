@@ -473,3 +473,74 @@ pub fn assert_same_image(farm: &[u8], local: &[u8]) -> Result<()> {
     }
     Ok(())
 }
+
+impl Api {
+    /// A client that presents `token` as `Authorization: Bearer` on every request.
+    pub fn with_token(base: &str, token: &str) -> Self {
+        let mut headers = reqwest::header::HeaderMap::new();
+        let value = reqwest::header::HeaderValue::from_str(&format!("Bearer {token}"))
+            .expect("test tokens are header-safe");
+        headers.insert(reqwest::header::AUTHORIZATION, value);
+        Self {
+            base: base.to_string(),
+            client: reqwest::Client::builder()
+                .timeout(Duration::from_secs(60))
+                .default_headers(headers)
+                .build()
+                .expect("client builds"),
+        }
+    }
+
+    /// The `/metrics` text as served.
+    pub async fn metrics_text(&self) -> Result<String> {
+        let r = self.client.get(self.url("/metrics")).send().await?;
+        let status = r.status();
+        let text = r.text().await?;
+        if !status.is_success() {
+            bail!("/metrics returned {status}: {text}");
+        }
+        Ok(text)
+    }
+}
+
+/// The value of the sample `series` (metric name with its labels exactly as
+/// the exporter prints them, e.g. `farm_jobs{state="done"}`) in a Prometheus
+/// text page; `None` when absent.
+pub fn metric_value(text: &str, series: &str) -> Option<f64> {
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|l| {
+        let (name, value) = l.rsplit_once(' ')?;
+        (name == series).then(|| value.parse().ok())?
+    })
+}
+
+impl InProcessWorker {
+    /// Starts a worker with a configuration adjusted by `tweak` (token,
+    /// message size) on top of [`start`](Self::start)'s test settings.
+    pub fn start_with(
+        grpc: &str,
+        threads: usize,
+        name: &str,
+        tweak: impl FnOnce(&mut farm_worker::WorkerConfig),
+    ) -> Self {
+        let mut config = farm_worker::WorkerConfig::new(grpc);
+        config.threads = threads;
+        config.name = name.to_string();
+        config.lease_wait = Duration::from_secs(2);
+        config.backoff_cap = Duration::from_millis(500);
+        tweak(&mut config);
+        let (stop, stopped) = oneshot::channel::<()>();
+        let handle = tokio::spawn(farm_worker::run(config, async {
+            let _ = stopped.await;
+        }));
+        Self {
+            stop: Some(stop),
+            handle: Some(handle),
+        }
+    }
+
+    /// Waits for the worker to end by itself (e.g. refused credentials).
+    pub async fn join(mut self) -> Result<Result<(), farm_worker::WorkerError>> {
+        let h = self.handle.take().context("already joined")?;
+        Ok(h.await?)
+    }
+}

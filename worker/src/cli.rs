@@ -2,7 +2,7 @@
 
 use std::process::ExitCode;
 
-use clap::Parser;
+use clap::{Parser, ValueEnum};
 
 use crate::WorkerConfig;
 
@@ -22,6 +22,24 @@ pub struct Args {
     /// Name shown by the coordinator (default: host name and process id).
     #[arg(long, env = "FARM_WORKER_NAME")]
     pub name: Option<String>,
+    /// Token to present to a coordinator that requires one (its --worker-token).
+    #[arg(long, env = "FARM_WORKER_TOKEN", hide_env_values = true)]
+    pub worker_token: Option<String>,
+    /// Largest gRPC message in bytes, sent or received; at least the coordinator's.
+    #[arg(long, env = "FARM_GRPC_MAX_MESSAGE_BYTES", default_value_t = farm_proto::MAX_MESSAGE_BYTES)]
+    pub grpc_max_message_bytes: usize,
+    /// Log format on stderr (levels via RUST_LOG, default info).
+    #[arg(long, env = "FARM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+/// How log lines are written to stderr.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object a line, for log collectors.
+    Json,
 }
 
 /// Completes on SIGTERM or Ctrl-C.
@@ -43,13 +61,18 @@ async fn termination() {
 /// The whole `worker` binary.
 pub fn main() -> ExitCode {
     let args = Args::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let logs = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match args.log_format {
+        LogFormat::Text => logs.init(),
+        LogFormat::Json => logs.json().init(),
+    }
     let mut config = WorkerConfig::new(args.coordinator);
+    config.token = args.worker_token;
+    config.max_message_bytes = args.grpc_max_message_bytes.max(1 << 16);
     if let Some(t) = args.threads {
         config.threads = t.max(1);
     }

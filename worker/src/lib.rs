@@ -8,6 +8,7 @@
 pub mod backoff;
 pub mod cache;
 pub mod cli;
+pub mod connection;
 
 use std::future::Future;
 use std::pin::Pin;
@@ -18,14 +19,13 @@ use std::time::{Duration, Instant};
 use farm_core::render::render_tile_cancellable;
 use farm_core::scene::{Scene, SceneDesc, content_hash};
 use farm_core::{RenderSettings, SampleRange, TileRect};
-use farm_proto::FarmClient;
 use farm_proto::v1::{self, FailureKind};
 use thiserror::Error;
-use tonic::transport::{Channel, Endpoint};
 use tonic::{Code, Status};
 
 use crate::backoff::Backoff;
 use crate::cache::SceneCache;
+use crate::connection::Client;
 
 /// How a worker is set up.
 #[derive(Clone, Debug)]
@@ -44,6 +44,11 @@ pub struct WorkerConfig {
     pub backoff_base: Duration,
     /// Largest delay between retries.
     pub backoff_cap: Duration,
+    /// Token presented to a coordinator that asks for one.
+    pub token: Option<String>,
+    /// Largest gRPC message sent or accepted; must be at least the
+    /// coordinator's for large tiles.
+    pub max_message_bytes: usize,
 }
 
 impl WorkerConfig {
@@ -57,6 +62,8 @@ impl WorkerConfig {
             scene_cache: 8,
             backoff_base: Duration::from_millis(100),
             backoff_cap: Duration::from_secs(3),
+            token: None,
+            max_message_bytes: farm_proto::MAX_MESSAGE_BYTES,
         }
     }
 }
@@ -69,6 +76,10 @@ pub enum WorkerError {
     Pool(#[from] rayon::ThreadPoolBuildError),
     #[error("the coordinator quarantined this worker: {0}")]
     Quarantined(String),
+    #[error("the coordinator refused this worker's credentials: {0}")]
+    Unauthenticated(String),
+    #[error("the worker token contains characters a gRPC header cannot carry")]
+    Token,
 }
 
 /// Why a step of the loop did not complete.
@@ -83,6 +94,9 @@ impl From<Status> for StepError {
     fn from(s: Status) -> Self {
         if s.code() == Code::PermissionDenied {
             StepError::Fatal(WorkerError::Quarantined(s.message().to_string()))
+        } else if s.code() == Code::Unauthenticated {
+            // Retrying with the same credentials cannot succeed.
+            StepError::Fatal(WorkerError::Unauthenticated(s.message().to_string()))
         } else {
             StepError::Retry(s)
         }
@@ -97,15 +111,7 @@ pub async fn run(
     config: WorkerConfig,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), WorkerError> {
-    let endpoint = Endpoint::from_shared(config.coordinator.clone())
-        .map_err(|e| WorkerError::Endpoint(config.coordinator.clone(), e.to_string()))?
-        .connect_timeout(Duration::from_secs(3))
-        .tcp_nodelay(true)
-        .http2_keep_alive_interval(Duration::from_secs(10))
-        .keep_alive_timeout(Duration::from_secs(20));
-    let client = FarmClient::new(endpoint.connect_lazy())
-        .max_decoding_message_size(farm_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(farm_proto::MAX_MESSAGE_BYTES);
+    let client = connection::client(&config)?;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(config.threads.max(1))
         .thread_name(|i| format!("render-{i}"))
@@ -148,7 +154,7 @@ enum Step {
 
 struct Worker {
     /// gRPC client of the coordinator (cheap to clone).
-    client: FarmClient<Channel>,
+    client: Client,
     /// Render threads; tasks run inside `pool.install`.
     pool: Arc<rayon::ThreadPool>,
     /// Built scenes by hash.
@@ -170,7 +176,7 @@ const MAX_UPLOADS: usize = 2;
 /// Sends a result, retrying while the coordinator is unreachable. Returns the
 /// coordinator's refusal, if any.
 async fn deliver(
-    mut client: FarmClient<Channel>,
+    mut client: Client,
     request: v1::ResultRequest,
     mut backoff: Backoff,
 ) -> Result<(), Status> {
