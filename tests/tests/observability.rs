@@ -1,0 +1,244 @@
+//! `/metrics`, `/readyz` and structured logs, end to end. The Prometheus
+//! recorder is process-wide, so this file runs one coordinator at a time
+//! (its tests hold a lock) and compares values before and after.
+
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use farm_proto::{FarmClient, v1};
+use farm_tests::{InProcessCoordinator, InProcessWorker, Render, metric_value};
+use serde_json::Value;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::sync::Mutex;
+
+/// One coordinator at a time in this process: they share the recorder.
+static ONE_FARM: Mutex<()> = Mutex::const_new(());
+
+fn value(text: &str, series: &str) -> f64 {
+    metric_value(text, series).unwrap_or(0.0)
+}
+
+#[tokio::test]
+async fn metrics_follow_a_job_from_queued_to_done() -> Result<()> {
+    let _one = ONE_FARM.lock().await;
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let api = farm.api();
+    let before = api.metrics_text().await?;
+    let render = Render::small();
+    let id = api.submit_render(&render).await?;
+    let tiles =
+        (render.width / render.tile_size) as f64 * (render.height / render.tile_size) as f64;
+    let tasks = tiles * (render.spp / render.pass_spp) as f64;
+    let samples = (render.width * render.height * render.spp) as f64;
+
+    // Queued, no worker yet: the whole job is waiting.
+    let queued = api.metrics_text().await?;
+    assert_eq!(value(&queued, "farm_queue_depth"), tasks);
+    assert_eq!(value(&queued, "farm_queue_samples"), samples);
+    assert_eq!(value(&queued, r#"farm_jobs{state="queued"}"#), 1.0);
+    assert_eq!(value(&queued, r#"farm_jobs{state="done"}"#), 0.0);
+    assert!(value(&queued, "farm_store_bytes") > 0.0);
+
+    let worker = InProcessWorker::start(&farm.grpc, 2, "metrics-worker");
+    api.wait_done(&id).await?;
+    let done = api.metrics_text().await?;
+    assert_eq!(value(&done, "farm_queue_depth"), 0.0);
+    assert_eq!(value(&done, "farm_queue_samples"), 0.0);
+    assert_eq!(value(&done, r#"farm_jobs{state="done"}"#), 1.0);
+    assert_eq!(value(&done, r#"farm_jobs{state="queued"}"#), 0.0);
+    let moved = |series: &str| value(&done, series) - value(&before, series);
+    assert!(moved("farm_leases_granted_total") >= tasks);
+    assert_eq!(moved("farm_results_merged_total"), tasks);
+    assert_eq!(moved("farm_samples_merged_total"), samples);
+    assert_eq!(value(&done, "farm_workers"), 1.0);
+    // Rates over the last seconds: the job just finished.
+    assert!(value(&done, "farm_results_merged_per_second") > 0.0);
+    assert!(
+        value(
+            &done,
+            r#"farm_worker_samples_per_second{worker="metrics-worker"}"#
+        ) > 0.0
+    );
+    assert!(value(&done, "farm_samples_per_second") > 0.0);
+    // Request latencies, by route template.
+    let submits = r#"farm_http_request_duration_seconds_count{method="POST",route="/api/v1/jobs",status="201"}"#;
+    assert!(value(&done, submits) >= 1.0, "{done}");
+    assert!(done.contains(r#"route="/api/v1/jobs/{id}""#));
+    worker.stop().await?;
+    farm.stop().await
+}
+
+#[tokio::test]
+async fn expired_leases_and_refused_results_are_counted() -> Result<()> {
+    let _one = ONE_FARM.lock().await;
+    let farm = InProcessCoordinator::start(|c| {
+        c.scheduler.lease_timeout = Duration::from_millis(300);
+    })
+    .await?;
+    let api = farm.api();
+    let before = api.metrics_text().await?;
+    api.submit_render(&Render::small()).await?;
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let worker_id = client
+        .register(v1::RegisterRequest {
+            name: "silent".into(),
+            threads: 1,
+            version: "test".into(),
+        })
+        .await?
+        .into_inner()
+        .worker_id;
+    let lease = |wait_ms| v1::LeaseRequest {
+        worker_id: worker_id.clone(),
+        wait_ms,
+    };
+    let task = client
+        .lease(lease(1000))
+        .await?
+        .into_inner()
+        .task
+        .context("a task")?;
+    // A result whose sums do not fit the tile is refused and counted.
+    let refused = client
+        .submit_result(v1::ResultRequest {
+            worker_id: worker_id.clone(),
+            lease_id: task.lease_id.clone(),
+            tile: task.tile,
+            samples: task.samples,
+            sums: vec![0; 7],
+            rays: 0,
+            render_ms: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::InvalidArgument);
+    // Another lease, then silence: no heartbeat, so it expires.
+    client
+        .lease(lease(1000))
+        .await?
+        .into_inner()
+        .task
+        .context("a task")?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let now = api.metrics_text().await?;
+        let expired =
+            value(&now, "farm_leases_expired_total") - value(&before, "farm_leases_expired_total");
+        if expired >= 1.0 {
+            let refused: f64 = now
+                .lines()
+                .filter(|l| l.starts_with("farm_results_refused_total{"))
+                .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+                .sum::<f64>()
+                - before
+                    .lines()
+                    .filter(|l| l.starts_with("farm_results_refused_total{"))
+                    .filter_map(|l| l.rsplit(' ').next()?.parse::<f64>().ok())
+                    .sum::<f64>();
+            assert_eq!(refused, 1.0);
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("no lease expired within 30 s");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    farm.stop().await
+}
+
+#[tokio::test]
+async fn readyz_reports_an_open_store() -> Result<()> {
+    let _one = ONE_FARM.lock().await;
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let api = farm.api();
+    let r = api.client().get(api.url("/readyz")).send().await?;
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.json::<Value>().await?["status"], "ready");
+    farm.stop().await
+}
+
+#[tokio::test]
+async fn json_logs_are_one_object_a_line() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    let mut child = tokio::process::Command::new(env!("CARGO_BIN_EXE_farm-test-coordinator"))
+        .args([
+            "--http",
+            "127.0.0.1:0",
+            "--grpc",
+            "127.0.0.1:0",
+            "--data-dir",
+        ])
+        .arg(dir.path())
+        .env("FARM_LOG_FORMAT", "json")
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .kill_on_drop(true)
+        .spawn()?;
+    let mut lines = BufReader::new(child.stderr.take().context("stderr")?).lines();
+    let mut messages = Vec::new();
+    while messages.len() < 2 {
+        let line = tokio::time::timeout(Duration::from_secs(60), lines.next_line())
+            .await??
+            .context("coordinator exited")?;
+        let v: Value = serde_json::from_str(&line).with_context(|| format!("not JSON: {line}"))?;
+        assert_eq!(v["level"], "INFO", "{v}");
+        messages.push(
+            v["fields"]["message"]
+                .as_str()
+                .unwrap_or_default()
+                .to_string(),
+        );
+    }
+    assert!(
+        messages.iter().any(|m| m == "coordinator serving"),
+        "{messages:?}"
+    );
+    child.kill().await?;
+    Ok(())
+}
+
+#[tokio::test]
+async fn help_names_every_option_with_its_environment_variable() -> Result<()> {
+    for (bin, vars) in [
+        (
+            env!("CARGO_BIN_EXE_farm-test-coordinator"),
+            &[
+                "FARM_TOKENS_FILE",
+                "FARM_TOKENS",
+                "FARM_WORKER_TOKEN",
+                "FARM_METRICS_TOKEN",
+                "FARM_MAX_REQUEST_BYTES",
+                "FARM_MAX_CONCURRENT_REQUESTS",
+                "FARM_SUBMIT_RATE",
+                "FARM_SUBMIT_BURST",
+                "FARM_GRPC_MAX_MESSAGE_BYTES",
+                "FARM_LOG_FORMAT",
+            ][..],
+        ),
+        (
+            env!("CARGO_BIN_EXE_farm-test-worker"),
+            &[
+                "FARM_WORKER_TOKEN",
+                "FARM_GRPC_MAX_MESSAGE_BYTES",
+                "FARM_LOG_FORMAT",
+            ][..],
+        ),
+    ] {
+        let out = std::process::Command::new(bin)
+            .arg("--help")
+            .env("FARM_WORKER_TOKEN", "worker-token-from-env")
+            .output()?;
+        let help = String::from_utf8(out.stdout)?;
+        for var in vars {
+            assert!(
+                help.contains(&format!("[env: {var}")),
+                "{bin}: {var} missing"
+            );
+        }
+        // Secrets' values never show in --help.
+        assert!(!help.contains("worker-token-from-env"));
+    }
+    Ok(())
+}
