@@ -232,13 +232,16 @@ async fn help_names_every_option_with_its_environment_variable() -> Result<()> {
             .output()?;
         let help = String::from_utf8(out.stdout)?;
         for var in vars {
-            assert!(
-                help.contains(&format!("[env: {var}")),
-                "{bin}: {var} missing"
-            );
+            assert!(reads_env(&help, var), "{bin}: {var} missing");
         }
         // Secrets' values never show in --help.
         assert!(!help.contains("worker-token-from-env"));
     }
     Ok(())
+}
+
+/// Whether clap's `--help` lists `var` exactly (`[env: VAR=…]`, or
+/// `[env: VAR]` for hidden values), not merely a longer name starting so.
+fn reads_env(help: &str, var: &str) -> bool {
+    help.contains(&format!("[env: {var}=")) || help.contains(&format!("[env: {var}]"))
 }
