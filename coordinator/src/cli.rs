@@ -88,6 +88,16 @@ pub struct Args {
     /// Largest gRPC message in bytes, sent or received (a tile's sums).
     #[arg(long, env = "FARM_GRPC_MAX_MESSAGE_BYTES", default_value_t = farm_proto::MAX_MESSAGE_BYTES)]
     pub grpc_max_message_bytes: usize,
+    /// PEM certificate chain: serve HTTPS and gRPC over TLS (with --tls-key).
+    #[arg(long, env = "FARM_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "FARM_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificate: workers must present a client certificate it
+    /// signed (mutual TLS on gRPC).
+    #[arg(long, env = "FARM_TLS_CLIENT_CA", requires = "tls_cert")]
+    pub tls_client_ca: Option<PathBuf>,
     /// Log format on stderr (levels via RUST_LOG, default info).
     #[arg(long, env = "FARM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -112,6 +122,15 @@ impl Args {
         c.limits.submit_rate = self.submit_rate;
         c.limits.submit_burst = self.submit_burst.max(1);
         c.limits.grpc_max_message_bytes = self.grpc_max_message_bytes.max(1 << 16);
+        c.tls = self
+            .tls_cert
+            .clone()
+            .zip(self.tls_key.clone())
+            .map(|(cert, key)| crate::TlsFiles {
+                cert,
+                key,
+                client_ca: self.tls_client_ca.clone(),
+            });
         c.local_workers = self.local_workers;
         c.local_worker_threads = self.local_worker_threads;
         c.max_scene_bytes = self.max_scene_bytes;

@@ -120,4 +120,9 @@ pub enum CoordinatorError {
     Io(#[from] std::io::Error),
     #[error("gRPC server: {0}")]
     Grpc(#[from] tonic::transport::Error),
+    #[error("TLS: {0}")]
+    Tls(#[from] crate::tls::TlsError),
+    /// Options that contradict each other.
+    #[error("{0}")]
+    Config(String),
 }

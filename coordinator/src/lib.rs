@@ -15,6 +15,7 @@ pub mod job;
 pub mod limits;
 pub mod scheduler;
 pub mod store;
+pub mod tls;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -32,6 +33,7 @@ pub use crate::error::{CoordinatorError, FarmError};
 pub use crate::job::JobId;
 pub use crate::limits::ServiceLimits;
 pub use crate::scheduler::{Scheduler, SchedulerConfig};
+pub use crate::tls::TlsFiles;
 
 /// Everything [`run`] needs besides its sockets.
 #[derive(Clone, Debug)]
@@ -50,6 +52,9 @@ pub struct Config {
     pub access: Access,
     /// Body and message sizes, concurrency, submission rate.
     pub limits: ServiceLimits,
+    /// Serve HTTPS and gRPC over TLS with these files; `None`: plaintext
+    /// (fine on loopback or behind a TLS-terminating proxy).
+    pub tls: Option<TlsFiles>,
 }
 
 impl Config {
@@ -62,6 +67,7 @@ impl Config {
             local_worker_threads: 0,
             access: Access::default(),
             limits: ServiceLimits::default(),
+            tls: None,
         }
     }
 }
@@ -102,6 +108,16 @@ pub async fn run(
     listeners: Listeners,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), CoordinatorError> {
+    let tls = config
+        .tls
+        .as_ref()
+        .map(tls::TlsMaterial::load)
+        .transpose()?;
+    if tls.is_some() && config.local_workers > 0 {
+        return Err(CoordinatorError::Config(
+            "--local-workers cannot be combined with TLS: local workers dial plaintext loopback; run workers as their own processes with --tls-ca".into(),
+        ));
+    }
     let data_dir = config.data_dir.clone();
     let scheduler_config = config.scheduler.clone();
     let scheduler =
@@ -140,8 +156,12 @@ pub async fn run(
             .max_encoding_message_size(max_message),
         auth::WorkerAuth::new(config.access.worker_token.clone()),
     );
+    let mut grpc_builder = tonic::transport::Server::builder();
+    if let Some(m) = &tls {
+        grpc_builder = grpc_builder.tls_config(m.grpc_config())?;
+    }
     let grpc_server = tokio::spawn(
-        tonic::transport::Server::builder()
+        grpc_builder
             .add_service(service)
             .serve_with_incoming_shutdown(
                 // No Nagle: small responses would otherwise wait for the
@@ -164,11 +184,23 @@ pub async fn run(
         ),
         limits: config.limits.clone(),
     };
-    let http_server = tokio::spawn(
-        axum::serve(listeners.http, http::router(state))
-            .with_graceful_shutdown(stopped(servers_rx.clone()))
+    let router = http::router(state);
+    let http_stop = stopped(servers_rx.clone());
+    let http_server = match &tls {
+        Some(m) => tokio::spawn(
+            axum::serve(
+                tls::TlsListener::new(listeners.http, m.http_acceptor()?)?,
+                router,
+            )
+            .with_graceful_shutdown(http_stop)
             .into_future(),
-    );
+        ),
+        None => tokio::spawn(
+            axum::serve(listeners.http, router)
+                .with_graceful_shutdown(http_stop)
+                .into_future(),
+        ),
+    };
 
     let mut workers = Vec::new();
     if config.local_workers > 0 {

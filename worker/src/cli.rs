@@ -28,6 +28,19 @@ pub struct Args {
     /// Largest gRPC message in bytes, sent or received; at least the coordinator's.
     #[arg(long, env = "FARM_GRPC_MAX_MESSAGE_BYTES", default_value_t = farm_proto::MAX_MESSAGE_BYTES)]
     pub grpc_max_message_bytes: usize,
+    /// PEM CA certificate the coordinator's TLS certificate must chain to
+    /// (use with an https:// --coordinator).
+    #[arg(long, env = "FARM_TLS_CA")]
+    pub tls_ca: Option<std::path::PathBuf>,
+    /// PEM client certificate, for a coordinator that requires one (mTLS).
+    #[arg(long, env = "FARM_TLS_CERT", requires = "tls_key", requires = "tls_ca")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "FARM_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
+    /// Name to verify the coordinator's certificate against (default: the URL's host).
+    #[arg(long, env = "FARM_TLS_DOMAIN", requires = "tls_ca")]
+    pub tls_domain: Option<String>,
     /// Log format on stderr (levels via RUST_LOG, default info).
     #[arg(long, env = "FARM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -73,6 +86,11 @@ pub fn main() -> ExitCode {
     let mut config = WorkerConfig::new(args.coordinator);
     config.token = args.worker_token;
     config.max_message_bytes = args.grpc_max_message_bytes.max(1 << 16);
+    config.tls = args.tls_ca.map(|ca| crate::connection::WorkerTls {
+        ca,
+        identity: args.tls_cert.zip(args.tls_key),
+        domain: args.tls_domain,
+    });
     if let Some(t) = args.threads {
         config.threads = t.max(1);
     }

@@ -1,13 +1,15 @@
-//! How a worker reaches its coordinator: the gRPC channel (with explicit
-//! message-size limits) and the worker token presented on every call.
+//! How a worker reaches its coordinator: the gRPC channel (TLS when asked
+//! for, with explicit message-size limits) and the worker token presented
+//! on every call.
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use farm_proto::FarmClient;
 use tonic::metadata::{AsciiMetadataValue, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
 use crate::{WorkerConfig, WorkerError};
 
@@ -33,6 +35,37 @@ impl Interceptor for PresentToken {
     }
 }
 
+/// TLS settings of a worker.
+#[derive(Clone, Debug)]
+pub struct WorkerTls {
+    /// PEM CA certificate(s) the coordinator's certificate must chain to.
+    pub ca: PathBuf,
+    /// PEM client certificate and key, for a coordinator that asks workers
+    /// for one (mutual TLS).
+    pub identity: Option<(PathBuf, PathBuf)>,
+    /// Name to check the coordinator's certificate against, when it is not
+    /// the host of the coordinator URL.
+    pub domain: Option<String>,
+}
+
+fn read(path: &PathBuf) -> Result<Vec<u8>, WorkerError> {
+    std::fs::read(path)
+        .map_err(|e| WorkerError::Tls(format!("cannot read {}: {e}", path.display())))
+}
+
+impl WorkerTls {
+    fn client_config(&self) -> Result<ClientTlsConfig, WorkerError> {
+        let mut c = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read(&self.ca)?));
+        if let Some((cert, key)) = &self.identity {
+            c = c.identity(Identity::from_pem(read(cert)?, read(key)?));
+        }
+        if let Some(d) = &self.domain {
+            c = c.domain_name(d.clone());
+        }
+        Ok(c)
+    }
+}
+
 /// A lazily connecting client of the configured coordinator.
 pub fn client(config: &WorkerConfig) -> Result<Client, WorkerError> {
     let endpoint = Endpoint::from_shared(config.coordinator.clone())
@@ -41,6 +74,18 @@ pub fn client(config: &WorkerConfig) -> Result<Client, WorkerError> {
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(20));
+    let endpoint = match &config.tls {
+        Some(tls) => endpoint
+            .tls_config(tls.client_config()?)
+            .map_err(|e| WorkerError::Tls(e.to_string()))?,
+        None if config.coordinator.starts_with("https://") => {
+            return Err(WorkerError::Tls(
+                "an https:// coordinator needs --tls-ca (the CA that signed its certificate)"
+                    .into(),
+            ));
+        }
+        None => endpoint,
+    };
     let header = config
         .token
         .as_deref()

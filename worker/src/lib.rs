@@ -49,6 +49,8 @@ pub struct WorkerConfig {
     /// Largest gRPC message sent or accepted; must be at least the
     /// coordinator's for large tiles.
     pub max_message_bytes: usize,
+    /// TLS towards an `https://` coordinator; `None`: plaintext.
+    pub tls: Option<connection::WorkerTls>,
 }
 
 impl WorkerConfig {
@@ -64,6 +66,7 @@ impl WorkerConfig {
             backoff_cap: Duration::from_secs(3),
             token: None,
             max_message_bytes: farm_proto::MAX_MESSAGE_BYTES,
+            tls: None,
         }
     }
 }
@@ -80,6 +83,8 @@ pub enum WorkerError {
     Unauthenticated(String),
     #[error("the worker token contains characters a gRPC header cannot carry")]
     Token,
+    #[error("TLS: {0}")]
+    Tls(String),
 }
 
 /// Why a step of the loop did not complete.
