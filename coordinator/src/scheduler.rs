@@ -1198,10 +1198,25 @@ impl Scheduler {
     /// Scene `hash` if `tenant` may see it; another tenant's scene is
     /// unknown, exactly like a missing one.
     pub fn scene_of(&self, tenant: &Tenant, hash: &str) -> Result<Vec<u8>, FarmError> {
-        if !self.inner.store.scene_visible(hash, tenant.as_str())? {
+        if !self.scene_visible(tenant, hash)? {
             return Err(FarmError::UnknownScene(hash.to_string()));
         }
         self.scene(hash)
+    }
+
+    /// Built-in scenes (named by their hash, as job views show them) are
+    /// everyone's; an uploaded one is its uploaders'.
+    fn scene_visible(&self, tenant: &Tenant, hash: &str) -> Result<bool, FarmError> {
+        static BUILTIN_HASHES: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+        let builtin = BUILTIN_HASHES.get_or_init(|| {
+            BUILTIN_SCENES
+                .iter()
+                .filter_map(|name| SceneDesc::builtin(name))
+                .map(|d| content_hash(&d.to_json()))
+                .collect()
+        });
+        Ok(builtin.iter().any(|h| h == hash)
+            || self.inner.store.scene_visible(hash, tenant.as_str())?)
     }
 
     /// `job` if it belongs to `tenant`; another tenant's job is unknown,
@@ -1270,11 +1285,7 @@ impl Scheduler {
             Some(desc.to_json())
         } else {
             // Another tenant's scene is as unknown as a missing one.
-            if !self
-                .inner
-                .store
-                .scene_visible(&spec.scene, spec.tenant.as_str())?
-            {
+            if !self.scene_visible(&spec.tenant, &spec.scene)? {
                 return Err(FarmError::UnknownScene(spec.scene.clone()));
             }
             None

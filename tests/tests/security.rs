@@ -48,6 +48,14 @@ fn endpoints(id: &str, hash: &str) -> Vec<(Method, String, Option<Value>)> {
     ]
 }
 
+/// A scene of the user's own: a built-in's description with one more byte,
+/// so its hash is not a built-in's (those are everyone's).
+fn uploaded_scene() -> Vec<u8> {
+    let mut bytes = SceneDesc::builtin("furnace").unwrap().to_json();
+    bytes.push(b'\n');
+    bytes
+}
+
 async fn call(api: &Api, method: &Method, path: &str, body: &Option<Value>) -> Result<StatusCode> {
     let mut r = api.client().request(method.clone(), api.url(path));
     if let Some(b) = body {
@@ -105,7 +113,7 @@ async fn another_tenants_jobs_scenes_and_images_are_not_found() -> Result<()> {
     let farm = farm(0).await?;
     let alice = Api::with_token(&farm.http, ALICE);
     let bob = Api::with_token(&farm.http, BOB);
-    let scene = SceneDesc::builtin("furnace").unwrap().to_json();
+    let scene = uploaded_scene();
     let r = alice
         .client()
         .post(alice.url("/api/v1/scenes"))
@@ -191,12 +199,25 @@ async fn another_tenants_jobs_scenes_and_images_are_not_found() -> Result<()> {
         .json()
         .await?;
     assert_eq!(listed.as_array().unwrap().len(), 1);
+    // Built-in scenes are everyone's, by name and by hash.
+    let builtin = bob.submit(&Render::small().job_body()).await?;
+    let builtin_hash = builtin["scene"].as_str().unwrap();
+    assert_eq!(
+        call(
+            &alice,
+            &Method::GET,
+            &format!("/api/v1/scenes/{builtin_hash}"),
+            &None
+        )
+        .await?,
+        200
+    );
     // Uploading the same bytes makes the scene Bob's too (he has them).
     let r = bob
         .client()
         .post(bob.url("/api/v1/scenes"))
         .header("content-type", "application/json")
-        .body(SceneDesc::builtin("furnace").unwrap().to_json())
+        .body(uploaded_scene())
         .send()
         .await?;
     assert_eq!(r.status(), 201);
