@@ -101,7 +101,9 @@ impl TlsMaterial {
             path: "the key file".into(),
         })?;
         let mut config = server_config(certs, key)?;
-        config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
+        // The REST server speaks HTTP/1.1 only (axum without `http2`): a
+        // client offering h2 as well must be told to use HTTP/1.1.
+        config.alpn_protocols = vec![b"http/1.1".to_vec()];
         Ok(TlsAcceptor::from(Arc::new(config)))
     }
 

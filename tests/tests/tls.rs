@@ -148,13 +148,19 @@ async fn https(
     for cert in CertificateDer::pem_file_iter(ca)? {
         roots.add(cert?)?;
     }
-    let config = rustls::ClientConfig::builder()
+    let mut config = rustls::ClientConfig::builder()
         .with_root_certificates(roots)
         .with_no_client_auth();
+    // Offer what curl and browsers offer; the server must pick HTTP/1.1.
+    config.alpn_protocols = vec![b"h2".to_vec(), b"http/1.1".to_vec()];
     let connector = tokio_rustls::TlsConnector::from(Arc::new(config));
     let tcp = tokio::net::TcpStream::connect(addr).await?;
     let host = addr.split(':').next().context("host")?.to_string();
     let mut tls = connector.connect(ServerName::try_from(host)?, tcp).await?;
+    ensure!(
+        tls.get_ref().1.alpn_protocol() == Some(b"http/1.1"),
+        "the server did not choose HTTP/1.1"
+    );
     let body = body
         .map(serde_json::to_vec)
         .transpose()?
