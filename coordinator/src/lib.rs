@@ -6,13 +6,16 @@
 //! binary is a thin command line over it (see [`cli`]).
 
 pub mod api;
+pub mod auth;
 pub mod cli;
 pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod job;
+pub mod limits;
 pub mod scheduler;
 pub mod store;
+pub mod tls;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -22,11 +25,15 @@ use std::time::Duration;
 use farm_proto::FarmServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
+use tonic::service::interceptor::InterceptedService;
 
 pub use crate::api::JobLimits;
+pub use crate::auth::{Access, Tenant, TenantTokens, Token};
 pub use crate::error::{CoordinatorError, FarmError};
 pub use crate::job::JobId;
+pub use crate::limits::ServiceLimits;
 pub use crate::scheduler::{Scheduler, SchedulerConfig};
+pub use crate::tls::TlsFiles;
 
 /// Everything [`run`] needs besides its sockets.
 #[derive(Clone, Debug)]
@@ -45,6 +52,13 @@ pub struct Config {
     pub local_workers: usize,
     /// Render threads of each local worker; 0 shares the cores among them.
     pub local_worker_threads: usize,
+    /// Tokens of tenants, workers and the metrics scraper (default: open).
+    pub access: Access,
+    /// Body and message sizes, concurrency, submission rate.
+    pub limits: ServiceLimits,
+    /// Serve HTTPS and gRPC over TLS with these files; `None`: plaintext
+    /// (fine on loopback or behind a TLS-terminating proxy).
+    pub tls: Option<TlsFiles>,
 }
 
 impl Config {
@@ -56,6 +70,9 @@ impl Config {
             scene_limits: farm_core::import::ImportLimits::default(),
             local_workers: 0,
             local_worker_threads: 0,
+            access: Access::default(),
+            limits: ServiceLimits::default(),
+            tls: None,
         }
     }
 }
@@ -96,6 +113,16 @@ pub async fn run(
     listeners: Listeners,
     shutdown: impl Future<Output = ()> + Send,
 ) -> Result<(), CoordinatorError> {
+    let tls = config
+        .tls
+        .as_ref()
+        .map(tls::TlsMaterial::load)
+        .transpose()?;
+    if tls.is_some() && config.local_workers > 0 {
+        return Err(CoordinatorError::Config(
+            "--local-workers cannot be combined with TLS: local workers dial plaintext loopback; run workers as their own processes with --tls-ca".into(),
+        ));
+    }
     let data_dir = config.data_dir.clone();
     let scheduler_config = config.scheduler.clone();
     let scheduler =
@@ -105,6 +132,7 @@ pub async fn run(
     let grpc_addr = listeners.grpc.local_addr()?;
     let http_addr = listeners.http.local_addr()?;
     tracing::info!(%http_addr, %grpc_addr, data_dir = %config.data_dir.display(), "coordinator serving");
+    warn_if_exposed(&config.access, http_addr, grpc_addr);
 
     let (stop_servers, servers_rx) = watch::channel(false);
     let (stop_workers, workers_rx) = watch::channel(false);
@@ -126,11 +154,19 @@ pub async fn run(
         })
     };
 
-    let service = FarmServer::new(grpc::FarmService::new(scheduler.clone()))
-        .max_decoding_message_size(farm_proto::MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(farm_proto::MAX_MESSAGE_BYTES);
+    let max_message = config.limits.grpc_max_message_bytes;
+    let service = InterceptedService::new(
+        FarmServer::new(grpc::FarmService::new(scheduler.clone()))
+            .max_decoding_message_size(max_message)
+            .max_encoding_message_size(max_message),
+        auth::WorkerAuth::new(config.access.worker_token.clone()),
+    );
+    let mut grpc_builder = tonic::transport::Server::builder();
+    if let Some(m) = &tls {
+        grpc_builder = grpc_builder.tls_config(m.grpc_config())?;
+    }
     let grpc_server = tokio::spawn(
-        tonic::transport::Server::builder()
+        grpc_builder
             .add_service(service)
             .serve_with_incoming_shutdown(
                 // No Nagle: small responses would otherwise wait for the
@@ -150,12 +186,30 @@ pub async fn run(
             max_upload_bytes: config.max_scene_bytes as u64,
             ..config.scene_limits
         },
+        access: config.access.clone(),
+        submissions: limits::SubmitLimiter::new(
+            config.limits.submit_rate,
+            config.limits.submit_burst,
+        ),
+        limits: config.limits.clone(),
     };
-    let http_server = tokio::spawn(
-        axum::serve(listeners.http, http::router(state))
-            .with_graceful_shutdown(stopped(servers_rx.clone()))
+    let router = http::router(state);
+    let http_stop = stopped(servers_rx.clone());
+    let http_server = match &tls {
+        Some(m) => tokio::spawn(
+            axum::serve(
+                tls::TlsListener::new(listeners.http, m.http_acceptor()?)?,
+                router,
+            )
+            .with_graceful_shutdown(http_stop)
             .into_future(),
-    );
+        ),
+        None => tokio::spawn(
+            axum::serve(listeners.http, router)
+                .with_graceful_shutdown(http_stop)
+                .into_future(),
+        ),
+    };
 
     let mut workers = Vec::new();
     if config.local_workers > 0 {
@@ -169,6 +223,12 @@ pub async fn run(
             let mut wc = farm_worker::WorkerConfig::new(format!("http://{grpc_addr}"));
             wc.threads = threads;
             wc.name = format!("local-{i}");
+            wc.token = config
+                .access
+                .worker_token
+                .as_ref()
+                .map(|t| t.secret().to_string());
+            wc.max_message_bytes = max_message;
             let rx = workers_rx.clone();
             workers.push(tokio::spawn(farm_worker::run(wc, stopped(rx))));
         }
@@ -201,6 +261,23 @@ pub async fn run(
     grpc_result?;
     http_result?;
     Ok(())
+}
+
+/// Says loudly when a port is reachable from other machines with nobody
+/// checking who calls: fine on a trusted network, a hole anywhere else.
+fn warn_if_exposed(access: &Access, http: SocketAddr, grpc: SocketAddr) {
+    if !http.ip().is_loopback() && access.tenants.is_empty() {
+        tracing::warn!(%http, "REST API listens beyond loopback WITHOUT AUTHENTICATION: anyone who reaches it can submit, read and delete jobs; set --tokens-file or FARM_TOKENS");
+        eprintln!(
+            "coordinator: WARNING: REST API on {http} accepts requests from anyone (no --tokens-file / FARM_TOKENS)"
+        );
+    }
+    if !grpc.ip().is_loopback() && access.worker_token.is_none() {
+        tracing::warn!(%grpc, "gRPC listens beyond loopback WITHOUT A WORKER TOKEN: anyone who reaches it can pose as a worker; set --worker-token or FARM_WORKER_TOKEN");
+        eprintln!(
+            "coordinator: WARNING: gRPC on {grpc} accepts any worker (no --worker-token / FARM_WORKER_TOKEN)"
+        );
+    }
 }
 
 /// Waits `grace` for a server task to drain, then aborts it.
