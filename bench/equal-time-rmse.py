@@ -56,12 +56,13 @@ def main():
     ap.add_argument("--res", type=int, default=64, help="resolution of the error measurement")
     ap.add_argument("--ref-spp", type=int, default=32768)
     ap.add_argument("--spps", default="16,32,64,128,256")
+    ap.add_argument("--seeds", type=int, default=8, help="renders per spp and renderer")
     ap.add_argument("--variant", default="llvm_ad_rgb")
     ap.add_argument("--sampler", default="independent", help="Mitsuba's sampler (cornell_box() uses independent)")
     ap.add_argument("--max-depth", type=int, default=8)
     ap.add_argument("--speed-res", type=int, default=512)
     ap.add_argument("--budget-spp", type=int, default=64, help="Mitsuba's spp at --speed-res that sets the time T")
-    ap.add_argument("--rounds", type=int, default=2, help="alternating speed measurements of each")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating speed measurements of each (0: error curves only)")
     ap.add_argument("--ref", default=str(ROOT / "target/bench/cornell-ref.exr"))
     ap.add_argument("--render", default=str(ROOT / "target/release/render"))
     a = ap.parse_args()
@@ -75,22 +76,34 @@ def main():
         ours(a.render, a.res, a.ref_spp, 1000, str(ref_path), a.max_depth)
     ref = np.array(mi.Bitmap(str(ref_path)))[:, :, :3].astype(np.float64)
 
-    d = mi.cornell_box()
-    d["sensor"]["film"].update(width=a.res, height=a.res, rfilter={"type": "box"})
-    d["sensor"]["sampler"] = {"type": a.sampler, "sample_count": max(spps)}
-    d["integrator"] = {"type": "path", "max_depth": a.max_depth}
-    scene = mi.load_dict(d)
+    def mitsuba_scene(spp):
+        # Stratified samplers are set up for their sample count at load time.
+        d = mi.cornell_box()
+        d["sensor"]["film"].update(width=a.res, height=a.res, rfilter={"type": "box"})
+        d["sensor"]["sampler"] = {"type": a.sampler, "sample_count": spp}
+        d["integrator"] = {"type": "path", "max_depth": a.max_depth}
+        return mi.load_dict(d)
+
     curve_ours, curve_mi = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for spp in spps:
-            e_o = rmse(ours(a.render, a.res, spp, 0, f"{tmp}/o.exr", a.max_depth), ref)
-            e_m = rmse(np.array(mi.render(scene, spp=spp, seed=7))[:, :, :3].astype(np.float64), ref)
+            scene = mitsuba_scene(spp)
+            # RMSE over several seeds (root of the mean squared error): one
+            # image's RMSE swings with its few brightest outliers.
+            e_o = math.sqrt(statistics.mean(
+                rmse(ours(a.render, a.res, spp, s, f"{tmp}/o.exr", a.max_depth), ref) ** 2
+                for s in range(a.seeds)))
+            e_m = math.sqrt(statistics.mean(
+                rmse(np.array(mi.render(scene, spp=spp, seed=100 + s))[:, :, :3].astype(np.float64), ref) ** 2
+                for s in range(a.seeds)))
             curve_ours.append((spp, e_o))
             curve_mi.append((spp, e_m))
             print(f"  {spp:5d} spp: RMSE ours {e_o:.5f}, mitsuba {a.variant}/{a.sampler} {e_m:.5f} "
                   f"(ratio {e_m / e_o:.2f})")
     print(f"log-log slope: ours {slope(curve_ours):.3f}, mitsuba {slope(curve_mi):.3f} (1/sqrt(N) is -0.5)")
 
+    if a.rounds == 0:
+        return
     # Speed, side by side: alternate the two, take the medians.
     r_o, r_m = [], []
     n = a.speed_res * a.speed_res

@@ -19,6 +19,8 @@ pub struct FarmRequest {
     pub job: Value,
     /// Scene file bytes to upload first, when the scene is not built in.
     pub scene_file: Option<Vec<u8>>,
+    /// The scene file's name, so the coordinator's errors name it.
+    pub scene_name: Option<String>,
     pub out: Option<PathBuf>,
     pub png: Option<PathBuf>,
     pub show_progress: bool,
@@ -80,8 +82,13 @@ pub async fn run(req: FarmRequest) -> Result<Value, FarmError> {
         None => {
             let mut body = req.job.clone();
             if let Some(bytes) = &req.scene_file {
+                let mut url = reqwest::Url::parse(&api(&req.url, "/scenes"))
+                    .map_err(|e| FarmError(format!("bad farm URL {}: {e}", req.url)))?;
+                if let Some(name) = &req.scene_name {
+                    url.query_pairs_mut().append_pair("name", name);
+                }
                 let resp = client
-                    .post(api(&req.url, "/scenes"))
+                    .post(url)
                     .body(bytes.clone())
                     .send()
                     .await

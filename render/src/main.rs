@@ -244,6 +244,13 @@ fn run_on_farm(
         extend: args.extend.clone().zip(args.add_spp),
         job,
         scene_file: (!builtin).then_some(scene_bytes),
+        scene_name: (!builtin)
+            .then(|| {
+                Path::new(&args.scene)
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+            })
+            .flatten(),
         out: args.out.clone(),
         png: args.png.clone(),
         show_progress: std::io::stderr().is_terminal(),
@@ -257,12 +264,20 @@ fn run_on_farm(
     let job = runtime
         .block_on(farm::run(request))
         .map_err(|e| Failure::Farm(e.0))?;
+    // The rate this command saw end to end (upload, queueing, rendering,
+    // download) for the samples it asked for; the job's own
+    // `samples_per_second` is a recent rate, zero some seconds after it ends.
+    let secs = start.elapsed().as_secs_f64();
+    let pixels = job["width"].as_u64().unwrap_or(0) * job["height"].as_u64().unwrap_or(0);
+    let asked = match args.add_spp {
+        Some(add) if args.extend.is_some() => add as u64,
+        _ => job["spp"].as_u64().unwrap_or(0),
+    };
     println!(
-        "job {} on {url}: {} spp, {:.3} s, {:.3} M samples/s on the farm (noise {:.4})",
+        "job {} on {url}: {} spp, {secs:.3} s, {:.3} M samples/s end to end (noise {:.4})",
         job["id"].as_str().unwrap_or("?"),
         job["spp_reached"],
-        start.elapsed().as_secs_f64(),
-        job["samples_per_second"].as_f64().unwrap_or(0.0) / 1e6,
+        (asked * pixels) as f64 / secs / 1e6,
         job["noise"].as_f64().unwrap_or(0.0),
     );
     Ok(())
