@@ -109,6 +109,25 @@ struct SphericalRect {
     s: f64,
 }
 
+/// Whether sampling the rectangle in solid angle is worth its cost from `p`:
+/// only where the rectangle subtends more than [`SPHERICAL_MIN_SOLID_ANGLE`]
+/// (estimated as A·cos θ'/d² from its centre). Further away, area sampling's
+/// density varies little over the rectangle, so its variance is nearly the
+/// same, for a fifth of the instructions (cornell-box: RMSE +0.9…2.3 % per
+/// sample with area sampling everywhere, −16 % instructions per sample).
+/// Sampling and [`Light::pdf`] decide alike from `p`, so MIS stays exact.
+#[inline]
+fn spherical_pays(corner: Vec3, ex: Vec3, ey: Vec3, normal: Vec3, p: Vec3) -> bool {
+    let v = corner + 0.5 * (ex + ey) - p;
+    let d2 = v.length_squared();
+    let area = ex.cross(ey).length();
+    // A·cos θ'/d² = A·|n·v|/d³.
+    area * v.dot(normal).abs() > SPHERICAL_MIN_SOLID_ANGLE * d2 * d2.sqrt()
+}
+
+/// See [`spherical_pays`].
+const SPHERICAL_MIN_SOLID_ANGLE: f32 = 0.1;
+
 /// Below this solid angle the spherical-rectangle map loses precision and
 /// area sampling is used instead (the pdf follows the same rule).
 const MIN_SOLID_ANGLE: f64 = 1e-5;
@@ -304,9 +323,10 @@ impl Light {
                 if (p - corner).dot(normal) <= 0.0 {
                     return None; // behind a one-sided emitter
                 }
-                let sph = (rect == RectLightSampling::SolidAngle)
-                    .then(|| SphericalRect::new(corner, ex, ey, p))
-                    .filter(|s| s.s > MIN_SOLID_ANGLE);
+                let sph = (rect == RectLightSampling::SolidAngle
+                    && spherical_pays(corner, ex, ey, normal, p))
+                .then(|| SphericalRect::new(corner, ex, ey, p))
+                .filter(|s| s.s > MIN_SOLID_ANGLE);
                 match sph {
                     Some(s) => {
                         towards_surface(p, s.sample(u), normal, radiance, |_, _| (1.0 / s.s) as f32)
@@ -387,7 +407,9 @@ impl Light {
                 if (p - corner).dot(normal) <= 0.0 {
                     return 0.0;
                 }
-                if rect == RectLightSampling::SolidAngle {
+                if rect == RectLightSampling::SolidAngle
+                    && spherical_pays(corner, ex, ey, normal, p)
+                {
                     let s = SphericalRect::new(corner, ex, ey, p);
                     if s.s > MIN_SOLID_ANGLE {
                         return (1.0 / s.s) as f32;
