@@ -58,8 +58,30 @@ fn every_seed_loads_before_it_is_mutated() {
     }
 }
 
+/// The gltf crate's validation indexes `accessors` with an unchecked
+/// POSITION index and panics; found by `scenes_with_overwritten_bytes_never_panic`.
+#[test]
+fn gltf_with_an_out_of_range_position_accessor_is_an_error_not_a_panic() {
+    let gltf = r#"{"asset":{"version":"2.0"},"scene":0,"scenes":[{"nodes":[0]}],
+        "nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":7}}]}]}"#;
+    let err = load(
+        Some("broken.gltf"),
+        gltf.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .expect_err("an accessor index out of range must not load");
+    assert!(err.to_string().contains("broken.gltf"), "{err}");
+}
+
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 96, ..ProptestConfig::default() })]
+    // A fixed seed keeps CI reproducible (a random one found the glTF panic
+    // below once; search wider with PROPTEST_CASES and another seed here).
+    #![proptest_config(ProptestConfig {
+        cases: 96,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_f00d),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    })]
 
     #[test]
     fn random_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {

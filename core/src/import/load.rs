@@ -146,6 +146,24 @@ pub fn load(
         .and_then(|n| n.rsplit(['/', '\\']).next())
         .filter(|n| !n.is_empty())
         .unwrap_or("scene");
+    // The readers we build on are not all panic-free on hostile input (the
+    // gltf crate's validation indexes accessors unchecked; proptest found
+    // it): a panic must become this upload's error, not take down the
+    // coordinator or a worker.
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        load_guarded(name, bytes, limits)
+    }))
+    .unwrap_or_else(|_| {
+        Err(ImportError::Malformed {
+            file: name.to_string(),
+            message: "the scene reader failed on this file (it is malformed, or uses a \
+                      feature the reader does not support)"
+                .into(),
+        })
+    })
+}
+
+fn load_guarded(name: &str, bytes: &[u8], limits: &ImportLimits) -> Result<SceneDesc, ImportError> {
     if bytes.len() as u64 > limits.max_upload_bytes {
         return Err(ImportError::Limit {
             file: name.to_string(),
