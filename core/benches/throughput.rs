@@ -65,6 +65,8 @@ fn height_field(n: usize) -> SceneDesc {
     desc.materials
         .insert("white".into(), MaterialDesc::Diffuse { albedo: [0.5; 3] });
     desc.shapes = vec![ShapeDesc::Mesh {
+        normals: None,
+        uvs: None,
         positions,
         triangles,
         material: "white".into(),

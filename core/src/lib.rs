@@ -19,6 +19,7 @@ mod sampling;
 pub mod scene;
 pub mod settings;
 mod shape;
+mod texture;
 #[cfg(test)]
 mod stats_test;
 

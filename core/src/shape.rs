@@ -1,9 +1,22 @@
 //! Primitives the rays hit: triangles (watertight test) and analytic spheres.
 
-use glam::{Mat3A, Vec3, Vec3A};
+use glam::{Mat3A, Vec2, Vec3, Vec3A};
 
 /// No light on this primitive.
 pub(crate) const NO_LIGHT: u32 = u32::MAX;
+
+/// No shading attributes on this primitive: it shades with its geometric
+/// normal and texture coordinates (0, 0) (spheres compute theirs).
+pub(crate) const NO_ATTRIBUTES: u32 = u32::MAX;
+
+/// What a triangle carries besides its geometry, read only at its hits —
+/// kept out of [`Primitive`] so traversal touches no more memory for it.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct TriangleAttributes {
+    /// Unit shading normals at p0, p1, p2, on the side of the geometric normal.
+    pub normals: Option<[Vec3; 3]>,
+    pub uvs: Option<[Vec2; 3]>,
+}
 
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Triangle {
@@ -31,6 +44,8 @@ pub(crate) struct Primitive {
     pub material: u32,
     /// Index into the scene's lights when emissive, else [`NO_LIGHT`].
     pub light: u32,
+    /// Index into the scene's triangle attributes, else [`NO_ATTRIBUTES`].
+    pub attributes: u32,
 }
 
 impl Primitive {

@@ -605,7 +605,7 @@ def Mesh "two" {
 }
 
 #[test]
-fn a_usd_diffuse_texture_in_the_bundle_gives_its_mean_linear_colour() {
+fn a_usd_diffuse_texture_in_the_bundle_is_looked_up_through_st() {
     let usda = r#"#usda 1.0
 (
     upAxis = "Y"
@@ -625,9 +625,10 @@ def Material "wood" {
     }
 }
 def Mesh "board" (prepend apiSchemas = ["MaterialBindingAPI"]) {
-    int[] faceVertexCounts = [3]
-    int[] faceVertexIndices = [0, 1, 2]
-    point3f[] points = [(0,0,0), (1,0,0), (0,1,0)]
+    int[] faceVertexCounts = [4]
+    int[] faceVertexIndices = [0, 1, 2, 3]
+    point3f[] points = [(0,0,0), (1,0,0), (1,1,0), (0,1,0)]
+    texCoord2f[] primvars:st = [(0,0), (1,0), (1,1), (0,1)] (interpolation = "vertex")
     rel material:binding = </wood>
 }
 "#;
@@ -650,11 +651,32 @@ def Mesh "board" (prepend apiSchemas = ["MaterialBindingAPI"]) {
     let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
     assert_eq!(
         desc.materials["usd:/wood"],
-        MaterialDesc::Diffuse {
-            albedo: [0.5, 0.0, 0.5]
+        MaterialDesc::DiffuseTexture {
+            texture: "textures/wood.png".into(),
+            scale: [1.0; 3]
         },
-        "half red, half blue"
     );
+    assert_eq!(
+        desc.textures["textures/wood.png"],
+        farm_core::scene::TextureDesc::Rgb8 {
+            width: 2,
+            height: 1,
+            data: vec![255, 0, 0, 0, 0, 255]
+        }
+    );
+    // Rendered under the white sky the importer adds, the board's left
+    // part (u ≈ 0.35) shows the red texel, its right part (u ≈ 0.65) the blue.
+    let scene = Scene::build(&desc).unwrap();
+    let img = render_tile(
+        &scene,
+        &RenderSettings::new(32, 32),
+        TileRect::full(32, 32).unwrap(),
+        SampleRange::new(0, 16).unwrap(),
+    );
+    let left = img.pixel(13, 16).unwrap().mean();
+    let right = img.pixel(19, 16).unwrap().mean();
+    assert!(left[0] > 2.0 * left[2] && left[1] < 0.05, "left {left:?}");
+    assert!(right[2] > 2.0 * right[0] && right[1] < 0.05, "right {right:?}");
     // The same stage uploaded alone cannot resolve its texture, and says so.
     let err = load(
         Some("board.usda"),

@@ -479,6 +479,8 @@ fn kitchen_sink() -> SceneDesc {
         emission: Some([20.0, 20.0, 20.0]),
     });
     desc.shapes.push(ShapeDesc::Mesh {
+        normals: None,
+        uvs: None,
         positions: vec![[-0.9, -0.9, -0.9], [-0.5, -0.9, -0.9], [-0.7, -0.3, -0.9]],
         triangles: vec![[0, 1, 2]],
         material: "mirror".into(),

@@ -9,16 +9,18 @@
 //! emitter. `KHR_lights_punctual`: point → point light, directional →
 //! distant light, spot → spot light (glTF's cone falloff). The
 //! first camera in the scene is used; otherwise one frames the geometry.
-//! A base-colour texture (PNG, embedded, in a buffer view or a file next to
-//! the scene) is decoded and multiplies the base colour factor as its mean
-//! linear colour: the core has no UVs yet.
+//! A base-colour texture (PNG or JPEG, embedded, in a buffer view or a file
+//! next to the scene) multiplies a diffuse base colour factor per texel,
+//! looked up with the texture's `TEXCOORD_n` (v flipped: glTF's v points
+//! down the image); a metal takes its mean linear colour. `NORMAL`s become
+//! shading normals.
 
 use glam::{Mat4, Vec3, Vec4};
 
 use super::{
     ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
 };
-use crate::scene::{CameraDesc, LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
+use crate::scene::{CameraDesc, LightDesc, MaterialDesc, SceneDesc, ShapeDesc, TextureDesc};
 
 /// Deepest node hierarchy accepted (glTF forbids cycles; this bounds the walk anyway).
 const MAX_DEPTH: usize = 64;
@@ -43,13 +45,19 @@ fn decode_data_uri(file: &str, uri: &str) -> Result<Vec<u8>, ImportError> {
         .map_err(|e| malformed(file, format!("data URI: {e}")))
 }
 
-/// `texture` is the mean linear colour of the base-colour texture, if any.
-fn material_of(m: &gltf::Material, texture: Option<[f32; 3]>) -> (MaterialDesc, Option<[f32; 3]>) {
+/// `texture` is the base-colour texture's name and decoded texels, if any.
+fn material_of(
+    m: &gltf::Material,
+    texture: Option<(String, &TextureDesc)>,
+) -> (MaterialDesc, Option<[f32; 3]>) {
     let pbr = m.pbr_metallic_roughness();
     let base = pbr.base_color_factor();
-    let texture = texture.unwrap_or([1.0; 3]);
+    let factor = [base[0], base[1], base[2]];
+    let mean = texture
+        .as_ref()
+        .map_or([1.0; 3], |(_, t)| super::texture::mean_linear_rgb(t));
     let rgb = [0, 1, 2].map(|c| {
-        let v = base[c] * texture[c];
+        let v = base[c] * mean[c];
         if v.is_finite() {
             v.clamp(0.0, 1.0)
         } else {
@@ -73,7 +81,7 @@ fn material_of(m: &gltf::Material, texture: Option<[f32; 3]>) -> (MaterialDesc, 
     } else if metallic >= 0.5 {
         conductor_with_reflectance(rgb, roughness)
     } else {
-        MaterialDesc::Diffuse { albedo: rgb }
+        super::diffuse(factor, texture.map(|(name, _)| name))
     };
     let strength = m.emissive_strength().unwrap_or(1.0);
     let emission = m.emissive_factor().map(|c| c * strength);
@@ -115,19 +123,21 @@ fn uri_bytes(
     })
 }
 
-/// Mean linear colour of a material's base-colour texture.
+/// A material's base-colour texture: its name (`image N`), decoded
+/// texels and the texture-coordinate set it is looked up with.
 fn base_color_texture(
     file_name: &str,
     m: &gltf::Material,
     buffers: &[Vec<u8>],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
     limits: &ImportLimits,
-) -> Result<Option<[f32; 3]>, ImportError> {
+) -> Result<Option<(String, TextureDesc, u32)>, ImportError> {
     let Some(info) = m.pbr_metallic_roughness().base_color_texture() else {
         return Ok(None);
     };
     let image = info.texture().source();
-    let label = format!("{file_name} image {}", image.index());
+    let name = format!("image {}", image.index());
+    let label = format!("{file_name} {name}");
     let bytes = match image.source() {
         gltf::image::Source::View { view, .. } => {
             let buffer = buffers.get(view.buffer().index()).ok_or_else(|| {
@@ -152,7 +162,8 @@ fn base_color_texture(
         }
         gltf::image::Source::Uri { uri, .. } => uri_bytes(file_name, uri, resolve)?,
     };
-    super::texture::mean_linear_rgb(&label, &bytes, limits).map(Some)
+    let texture = super::texture::decode(&label, &bytes, limits)?;
+    Ok(Some((name, texture, info.tex_coord())))
 }
 
 /// [`import`] under `limits` (texture dimensions).
@@ -193,17 +204,30 @@ pub(crate) fn import_with_limits(
         "default".to_string(),
         MaterialDesc::Diffuse { albedo: [0.8; 3] },
     )]);
+    // Per material: its name, emission, and the texture-coordinate set
+    // its texture reads (None without a per-texel texture).
     let mut emission_of = std::collections::HashMap::new();
+    let mut textures = std::collections::BTreeMap::new();
     for m in document.materials() {
         let texture = base_color_texture(file_name, &m, &buffers, resolve, limits)?;
-        let (desc, emission) = material_of(&m, texture);
+        let (desc, emission) = material_of(
+            &m,
+            texture.as_ref().map(|(name, t, _)| (name.clone(), t)),
+        );
+        let tex_coord = match (&desc, texture) {
+            (MaterialDesc::DiffuseTexture { .. }, Some((name, t, set))) => {
+                textures.insert(name, t);
+                Some(set)
+            }
+            _ => None,
+        };
         let name = format!(
             "{}:{}",
             m.index().unwrap_or(0),
             m.name().unwrap_or("material")
         );
         materials.insert(name.clone(), desc);
-        emission_of.insert(m.index(), (name, emission));
+        emission_of.insert(m.index(), (name, emission, tex_coord));
     }
 
     let scene = document
@@ -261,13 +285,25 @@ pub(crate) fn import_with_limits(
                     min = min.min(Vec3::from(*p));
                     max = max.max(Vec3::from(*p));
                 }
-                let (material, emission) = emission_of
+                let (material, emission, tex_coord) = emission_of
                     .get(&primitive.material().index())
                     .cloned()
-                    .unwrap_or(("default".to_string(), None));
+                    .unwrap_or(("default".to_string(), None, None));
+                let normals = reader
+                    .read_normals()
+                    .map(|n| super::transform_normals(world, &n.collect::<Vec<_>>()));
+                let uvs = tex_coord
+                    .and_then(|set| reader.read_tex_coords(set))
+                    .map(|uv| {
+                        uv.into_f32()
+                            .map(|[u, v]| [u, 1.0 - v])
+                            .collect::<Vec<_>>()
+                    });
                 shapes.push(ShapeDesc::Mesh {
                     positions,
                     triangles,
+                    normals,
+                    uvs,
                     material,
                     emission,
                     transform: None,
@@ -321,7 +357,15 @@ pub(crate) fn import_with_limits(
             });
         }
     }
-    finish(file_name, camera, (min, max), materials, shapes, lights)
+    finish(
+        file_name,
+        camera,
+        (min, max),
+        materials,
+        shapes,
+        lights,
+        textures,
+    )
 }
 
 /// Percent-decoding of a URI path (glTF URIs are RFC 3986 references).

@@ -14,7 +14,7 @@ use std::rc::Rc;
 use super::bundle::{Bundle, ZIP_MAGIC, join, normalise, parent};
 use super::limits::{ImportLimits, Limit};
 use super::{ImportError, gltf, obj, usd};
-use crate::scene::{SceneDesc, ShapeDesc};
+use crate::scene::{SceneDesc, ShapeDesc, TextureDesc};
 
 /// What a scene file is, told from its bytes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -234,7 +234,20 @@ fn import_root(
     })?;
     let desc = match format {
         SceneFormat::Json => {
-            SceneDesc::from_json(bytes).map_err(|e| ImportError::Scene(e, name.to_string()))?
+            let mut desc = SceneDesc::from_json(bytes)
+                .map_err(|e| ImportError::Scene(e, name.to_string()))?;
+            // Texture files resolve next to the scene, like every other format's.
+            for texture in desc.textures.values_mut() {
+                if let TextureDesc::File { path } = texture {
+                    let bytes = resolve(path).ok_or_else(|| ImportError::Reference {
+                        file: name.to_string(),
+                        reference: path.clone(),
+                        reason: super::NOT_FOUND.into(),
+                    })?;
+                    *texture = super::texture::decode(path, &bytes, limits)?;
+                }
+            }
+            desc
         }
         SceneFormat::Gltf | SceneFormat::Glb => {
             gltf::import_with_limits(name, bytes, &resolve, limits)?
@@ -432,10 +445,27 @@ mod tests {
         }
     }
 
+    /// The texture and scale of the first shape's textured diffuse material.
+    fn textured(desc: &SceneDesc) -> (&crate::scene::TextureDesc, [f32; 3]) {
+        let ShapeDesc::Mesh { material, .. } = &desc.shapes[0] else {
+            panic!("{:?}", desc.shapes[0])
+        };
+        match &desc.materials[material] {
+            crate::scene::MaterialDesc::DiffuseTexture { texture, scale } => {
+                (&desc.textures[texture], *scale)
+            }
+            m => panic!("{m:?}"),
+        }
+    }
+
     #[test]
-    fn base_colour_textures_multiply_the_colour_by_their_mean_linear_colour() {
-        // sRGB 188 is linear 0.5029; 255 is 1.
+    fn base_colour_textures_become_textured_diffuse_materials_scaled_by_the_colour() {
         let tex = png([255, 188, 255]);
+        let texels = crate::scene::TextureDesc::Rgb8 {
+            width: 2,
+            height: 2,
+            data: [255u8, 188, 255].repeat(4),
+        };
         let obj = "mtllib m.mtl\nusemtl m\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
         let mtl = "newmtl m\nKd 0.5 0.8 1\nmap_Kd tex/a.png\n";
         let bundle = zip_of(&[
@@ -443,12 +473,8 @@ mod tests {
             ("m.mtl", mtl.as_bytes()),
             ("tex/a.png", &tex),
         ]);
-        let got = albedo(&load(None, &bundle, &ImportLimits::default()).unwrap());
-        let want = [0.5, 0.8 * 0.5029, 1.0];
-        assert!(
-            got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-3),
-            "OBJ map_Kd: {got:?}"
-        );
+        let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
+        assert_eq!(textured(&desc), (&texels, [0.5, 0.8, 1.0]), "OBJ map_Kd");
 
         let gltf = r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],
             "meshes":[{"primitives":[{"attributes":{"POSITION":0},"material":0}]}],
@@ -465,11 +491,8 @@ mod tests {
             ("tri.bin", &tri),
             ("tex/a.png", &tex),
         ]);
-        let got = albedo(&load(None, &bundle, &ImportLimits::default()).unwrap());
-        assert!(
-            got.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-3),
-            "glTF: {got:?}"
-        );
+        let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
+        assert_eq!(textured(&desc), (&texels, [0.5, 0.8, 1.0]), "glTF");
 
         let small = ImportLimits {
             max_texture_dimension: 1,

@@ -107,6 +107,32 @@ pub(crate) fn conductor_with_reflectance(
     crate::scene::MaterialDesc::Conductor { eta, k, roughness }
 }
 
+/// A diffuse material of albedo `factor ×` the texture `texture` (when
+/// there is one): what every format's textured diffuse surface becomes.
+pub(crate) fn diffuse(factor: [f32; 3], texture: Option<String>) -> crate::scene::MaterialDesc {
+    let factor = factor.map(|c| if c.is_finite() { c.clamp(0.0, 1.0) } else { 0.8 });
+    match texture {
+        Some(texture) => crate::scene::MaterialDesc::DiffuseTexture {
+            texture,
+            scale: factor,
+        },
+        None => crate::scene::MaterialDesc::Diffuse { albedo: factor },
+    }
+}
+
+/// Normals transformed by `m`'s inverse transpose (pbrt-v4 §3.10.3) and
+/// normalised; zero where they degenerate (the core then shades flat).
+pub(crate) fn transform_normals(m: glam::Mat4, normals: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    let nm = glam::Mat3::from_mat4(m).inverse().transpose();
+    normals
+        .iter()
+        .map(|&n| {
+            let v = (nm * glam::Vec3::from(n)).normalize_or_zero();
+            if v.is_finite() { v.to_array() } else { [0.0; 3] }
+        })
+        .collect()
+}
+
 /// Assembles and validates an imported scene: the camera defaults to one
 /// framing the geometry's bounds, and a scene without any light or emitter
 /// gets a white environment of radiance 1 so that it is not black.
@@ -117,6 +143,7 @@ pub(crate) fn finish(
     materials: std::collections::BTreeMap<String, crate::scene::MaterialDesc>,
     shapes: Vec<crate::scene::ShapeDesc>,
     mut lights: Vec<crate::scene::LightDesc>,
+    textures: std::collections::BTreeMap<String, crate::scene::TextureDesc>,
 ) -> Result<crate::scene::SceneDesc, ImportError> {
     if shapes.is_empty() {
         return Err(ImportError::Malformed {
@@ -133,6 +160,7 @@ pub(crate) fn finish(
         materials,
         shapes,
         lights,
+        textures,
     };
     desc.validate()
         .map_err(|e| ImportError::Scene(e, file_name.to_string()))?;

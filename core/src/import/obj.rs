@@ -6,8 +6,10 @@
 //! - otherwise diffuse `Kd`.
 //!
 //! Glossiness: Blinn–Phong `Ns` → GGX α = √(2/(Ns+2)), roughness = √α.
-//! `Ke` makes a material emissive. `map_Kd` (resolved next to the OBJ) is
-//! decoded and multiplies `Kd` as its mean linear colour (no UVs yet). OBJ has no cameras or lights: the camera
+//! `Ke` makes a material emissive. `map_Kd` (resolved next to the OBJ)
+//! multiplies a diffuse `Kd` per texel through the `vt` coordinates (a
+//! metal takes its mean linear colour); `vn` normals become shading
+//! normals. OBJ has no cameras or lights: the camera
 //! frames the geometry from +z, and a scene without emitters gets a white
 //! environment of radiance 1 so it is not black.
 
@@ -21,17 +23,22 @@ use super::{
     ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
     roughness_from_shininess,
 };
-use crate::scene::{MaterialDesc, SceneDesc, ShapeDesc};
+use crate::scene::{MaterialDesc, SceneDesc, ShapeDesc, TextureDesc};
 
 fn finite3(v: Option<[f32; 3]>) -> Option<[f32; 3]> {
     v.filter(|c| c.iter().all(|x| x.is_finite()))
 }
 
-/// `texture` is the mean linear colour of `map_Kd`, if any.
-fn material_of(m: &tobj::Material, texture: Option<[f32; 3]>) -> (MaterialDesc, Option<[f32; 3]>) {
-    let texture = texture.unwrap_or([1.0; 3]);
-    let kd = finite3(m.diffuse).unwrap_or([0.8; 3]);
-    let kd = [0, 1, 2].map(|c| (kd[c] * texture[c]).clamp(0.0, 1.0));
+/// `texture` is `map_Kd`'s name and decoded texels, if any.
+fn material_of(
+    m: &tobj::Material,
+    texture: Option<(String, &TextureDesc)>,
+) -> (MaterialDesc, Option<[f32; 3]>) {
+    let mean = texture
+        .as_ref()
+        .map_or([1.0; 3], |(_, t)| super::texture::mean_linear_rgb(t));
+    let kd_factor = finite3(m.diffuse).unwrap_or([0.8; 3]);
+    let kd = [0, 1, 2].map(|c| (kd_factor[c] * mean[c]).clamp(0.0, 1.0));
     let ks = finite3(m.specular)
         .unwrap_or([0.0; 3])
         .map(|c| c.clamp(0.0, 1.0));
@@ -67,7 +74,7 @@ fn material_of(m: &tobj::Material, texture: Option<[f32; 3]>) -> (MaterialDesc, 
     } else if illum == 3 || max(ks) > max(kd) {
         conductor_with_reflectance(ks, roughness)
     } else {
-        MaterialDesc::Diffuse { albedo: kd }
+        super::diffuse(kd_factor, texture.map(|(name, _)| name))
     };
     (desc, emission)
 }
@@ -83,13 +90,14 @@ pub fn import(
     import_with_limits(file_name, obj, resolve, &ImportLimits::default())
 }
 
-/// The mean linear colour of a material's `map_Kd`, resolved next to the OBJ.
+/// A material's `map_Kd`, resolved next to the OBJ: its name (the
+/// reference) and decoded texels.
 fn diffuse_texture(
     file_name: &str,
     m: &tobj::Material,
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
     limits: &ImportLimits,
-) -> Result<Option<[f32; 3]>, ImportError> {
+) -> Result<Option<(String, TextureDesc)>, ImportError> {
     let Some(reference) = m.diffuse_texture.as_deref() else {
         return Ok(None);
     };
@@ -100,7 +108,8 @@ fn diffuse_texture(
     };
     check_relative_reference(reference).map_err(reference_error)?;
     let bytes = resolve(reference).ok_or_else(|| reference_error(super::NOT_FOUND.into()))?;
-    super::texture::mean_linear_rgb(reference, &bytes, limits).map(Some)
+    let texture = super::texture::decode(reference, &bytes, limits)?;
+    Ok(Some((reference.to_string(), texture)))
 }
 
 /// [`import`] under `limits` (texture dimensions).
@@ -159,9 +168,13 @@ pub(crate) fn import_with_limits(
         MaterialDesc::Diffuse { albedo: [0.8; 3] },
     )]);
     let mut emissions = BTreeMap::new();
+    let mut textures = BTreeMap::new();
     for (i, m) in materials.iter().enumerate() {
         let texture = diffuse_texture(file_name, m, resolve, limits)?;
-        let (desc, emission) = material_of(m, texture);
+        let (desc, emission) = material_of(m, texture.as_ref().map(|(n, t)| (n.clone(), t)));
+        if let (MaterialDesc::DiffuseTexture { .. }, Some((name, t))) = (&desc, texture) {
+            textures.insert(name, t);
+        }
         let name = format!("{i}:{}", m.name);
         descs.insert(name.clone(), desc);
         emissions.insert(i, (name, emission));
@@ -200,15 +213,39 @@ pub(crate) fn import_with_limits(
             Some((name, emission)) => (name.clone(), *emission),
             None => ("default".to_string(), None),
         };
+        // With `single_index`, tobj gives normals and coordinates per
+        // position, or none at all.
+        let normals = (!mesh.normals.is_empty()).then(|| {
+            mesh.normals
+                .chunks_exact(3)
+                .map(|n| [n[0], n[1], n[2]])
+                .collect::<Vec<_>>()
+        });
+        let uvs = (!mesh.texcoords.is_empty()).then(|| {
+            mesh.texcoords
+                .chunks_exact(2)
+                .map(|t| [t[0], t[1]])
+                .collect::<Vec<_>>()
+        });
         shapes.push(ShapeDesc::Mesh {
             positions,
             triangles,
+            normals,
+            uvs,
             material,
             emission,
             transform: None,
         });
     }
-    finish(file_name, None, (min, max), descs, shapes, Vec::new())
+    finish(
+        file_name,
+        None,
+        (min, max),
+        descs,
+        shapes,
+        Vec::new(),
+        textures,
+    )
 }
 
 #[cfg(test)]
@@ -255,7 +292,7 @@ newmtl lamp\nKd 0.5 0.5 0.5\nKe 4 4 4\n";
             .materials
             .values()
             .map(|m| match m {
-                MaterialDesc::Diffuse { .. } => "diffuse",
+                MaterialDesc::Diffuse { .. } | MaterialDesc::DiffuseTexture { .. } => "diffuse",
                 MaterialDesc::Conductor { .. } => "conductor",
                 MaterialDesc::Dielectric { .. } => "dielectric",
             })

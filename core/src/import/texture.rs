@@ -1,19 +1,19 @@
-//! Textures referenced by imported materials. The core has no UVs yet, so a
-//! texture stands for its mean colour: decoded (PNG), sRGB-decoded to
-//! linear, averaged. Dimensions are checked against the limits from the
-//! header, before any pixel is decoded.
+//! Images referenced by imported materials, decoded (PNG or JPEG) into the
+//! scene description's 8-bit sRGB texels. Dimensions are checked against
+//! the limits from the header, before any pixel is decoded.
 
 use std::io::Cursor;
 
 use super::ImportError;
 use super::limits::{ImportLimits, Limit};
+use crate::scene::TextureDesc;
 
-/// Mean linear RGB of the image `file` (`bytes`), alpha ignored.
-pub(crate) fn mean_linear_rgb(
+/// Decodes the image `file` (`bytes`) into texels, alpha dropped.
+pub(crate) fn decode(
     file: &str,
     bytes: &[u8],
     limits: &ImportLimits,
-) -> Result<[f32; 3], ImportError> {
+) -> Result<TextureDesc, ImportError> {
     let malformed = |message: String| ImportError::Malformed {
         file: file.to_string(),
         message,
@@ -24,7 +24,9 @@ pub(crate) fn mean_linear_rgb(
     let (w, h) = reader
         .into_dimensions()
         .map_err(|e| malformed(format!("texture header: {e}")))?;
-    let max = limits.max_texture_dimension;
+    let max = limits
+        .max_texture_dimension
+        .min(TextureDesc::MAX_DIMENSION);
     if w > max || h > max {
         return Err(ImportError::Limit {
             file: file.to_string(),
@@ -38,24 +40,27 @@ pub(crate) fn mean_linear_rgb(
         .decode()
         .map_err(|e| malformed(format!("texture: {e}")))?
         .into_rgb8();
-    let n = (image.width() as u64 * image.height() as u64).max(1) as f64;
-    let mut sum = [0f64; 3];
-    for p in image.pixels() {
-        for (s, &v) in sum.iter_mut().zip(&p.0) {
-            *s += srgb_to_linear(v) as f64;
-        }
-    }
-    Ok(sum.map(|s| (s / n) as f32))
+    Ok(TextureDesc::Rgb8 {
+        width: image.width(),
+        height: image.height(),
+        data: image.into_raw(),
+    })
 }
 
-/// The sRGB transfer function's inverse (IEC 61966-2-1).
-fn srgb_to_linear(v: u8) -> f32 {
-    let c = v as f32 / 255.0;
-    if c <= 0.04045 {
-        c / 12.92
-    } else {
-        ((c + 0.055) / 1.055).powf(2.4)
+/// Mean linear RGB of decoded texels: what a material whose colour cannot
+/// vary over the surface (a conductor's reflectance) takes from a texture.
+pub(crate) fn mean_linear_rgb(texture: &TextureDesc) -> [f32; 3] {
+    let TextureDesc::Rgb8 { data, .. } = texture else {
+        return [1.0; 3];
+    };
+    let n = (data.len() / 3).max(1) as f64;
+    let mut sum = [0f64; 3];
+    for p in data.chunks_exact(3) {
+        for (s, &v) in sum.iter_mut().zip(p) {
+            *s += crate::texture::srgb_to_linear(v) as f64;
+        }
     }
+    sum.map(|s| (s / n) as f32)
 }
 
 #[cfg(test)]
@@ -70,9 +75,19 @@ mod tests {
     }
 
     #[test]
-    fn a_texture_stands_for_its_mean_linear_colour() {
-        let rgb =
-            mean_linear_rgb("t.png", &png(4, 2, [255, 188, 0]), &ImportLimits::default()).unwrap();
+    fn a_decoded_texture_keeps_its_texels_and_has_a_mean_linear_colour() {
+        let t = decode("t.png", &png(4, 2, [255, 188, 0]), &ImportLimits::default()).unwrap();
+        let TextureDesc::Rgb8 {
+            width,
+            height,
+            ref data,
+        } = t
+        else {
+            panic!("{t:?}");
+        };
+        assert_eq!((width, height, data.len()), (4, 2, 24));
+        assert_eq!(&data[..3], &[255, 188, 0]);
+        let rgb = mean_linear_rgb(&t);
         assert!((rgb[0] - 1.0).abs() < 1e-6);
         assert!(
             (rgb[1] - 0.5029).abs() < 1e-3,
@@ -87,7 +102,7 @@ mod tests {
             max_texture_dimension: 8,
             ..ImportLimits::default()
         };
-        let err = mean_linear_rgb("big.png", &png(9, 1, [0; 3]), &limits).unwrap_err();
+        let err = decode("big.png", &png(9, 1, [0; 3]), &limits).unwrap_err();
         assert!(
             matches!(
                 err,
@@ -100,7 +115,7 @@ mod tests {
         );
         let mut truncated = png(4, 4, [9; 3]);
         truncated.truncate(truncated.len() / 2);
-        assert!(mean_linear_rgb("t.png", &truncated, &limits).is_err());
-        assert!(mean_linear_rgb("t.png", b"not an image", &limits).is_err());
+        assert!(decode("t.png", &truncated, &limits).is_err());
+        assert!(decode("t.png", b"not an image", &limits).is_err());
     }
 }

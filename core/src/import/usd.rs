@@ -209,6 +209,19 @@ fn vec3_array_of(v: &Value) -> Option<Vec<DVec3>> {
     })
 }
 
+fn vec2_array_of(v: &Value) -> Option<Vec<glam::DVec2>> {
+    use glam::DVec2;
+    Some(match v {
+        Value::Vec2fVec(a) => a.iter().map(|v| DVec2::new(v.x as f64, v.y as f64)).collect(),
+        Value::Vec2dVec(a) => a.iter().map(|v| DVec2::new(v.x, v.y)).collect(),
+        Value::Vec2hVec(a) => a
+            .iter()
+            .map(|v| DVec2::new(v.x.to_f64(), v.y.to_f64()))
+            .collect(),
+        _ => return None,
+    })
+}
+
 fn int_array_of(v: &Value) -> Option<Vec<i64>> {
     Some(match v {
         Value::IntVec(a) => a.iter().map(|&i| i as i64).collect(),
@@ -234,6 +247,8 @@ struct Reader<'a> {
     limits: &'a ImportLimits,
     time: TimeCode,
     materials: BTreeMap<String, MaterialDesc>,
+    /// Decoded diffuse textures by their path inside the upload.
+    textures: BTreeMap<String, crate::scene::TextureDesc>,
     /// Bound material path → (material name, emission).
     bound: BTreeMap<String, (String, Option<[f32; 3]>)>,
     shapes: Vec<ShapeDesc>,
@@ -434,6 +449,7 @@ impl Reader<'_> {
                     }
                     _ => None,
                 };
+                let mut texture = None;
                 let diffuse = match &s.diffuse_color {
                     Channel::Texture(file) => {
                         let resolved = self.texture_path(prim, file)?;
@@ -445,7 +461,10 @@ impl Reader<'_> {
                                     reference: file.clone(),
                                     reason: super::NOT_FOUND.into(),
                                 })?;
-                        super::texture::mean_linear_rgb(&resolved, &bytes, self.limits)?
+                        let decoded = super::texture::decode(&resolved, &bytes, self.limits)?;
+                        let mean = super::texture::mean_linear_rgb(&decoded);
+                        texture = Some((resolved, decoded));
+                        mean
                     }
                     c => color(c).unwrap_or(DEFAULT_DIFFUSE),
                 }
@@ -463,6 +482,10 @@ impl Reader<'_> {
                     MaterialDesc::Dielectric { ior, roughness }
                 } else if metallic >= 0.5 {
                     conductor_with_reflectance(diffuse, roughness)
+                } else if let Some((name, decoded)) = texture {
+                    // The texture replaces diffuseColor, read through `st`.
+                    self.textures.insert(name.clone(), decoded);
+                    super::diffuse([1.0; 3], Some(name))
                 } else {
                     MaterialDesc::Diffuse { albedo: diffuse }
                 };
@@ -545,7 +568,13 @@ impl Reader<'_> {
             return Err(self.err(prim, format!("points[{i}] = {p} is not finite")));
         }
         let left_handed = self.token(prim, "orientation")?.as_deref() == Some("leftHanded");
-        let normals = self.normals(prim, &counts, points.len(), indices.len())?;
+        let shape = MeshShape {
+            faces: counts.len(),
+            points: points.len(),
+            face_vertices: indices.len(),
+        };
+        let normals = self.primvar(prim, &["primvars:normals", "normals"], &shape, vec3_array_of)?;
+        let uvs = self.primvar(prim, &["primvars:st", "primvars:UVMap", "st"], &shape, vec2_array_of)?;
         let normal_matrix = world.inverse().transpose();
 
         let positions: Vec<[f32; 3]> = points
@@ -556,8 +585,9 @@ impl Reader<'_> {
             self.grow(Vec3::from(*p));
         }
         let (subset_bindings, face_group) = self.subsets(prim, counts.len())?;
-        // Triangles per material: the mesh's own binding, then each subset's.
-        let mut groups: Vec<Vec<[u32; 3]>> = vec![Vec::new(); subset_bindings.len() + 1];
+        // Triangles per material (the mesh's own binding, then each
+        // subset's), each corner as (face, face-vertex slot, point).
+        let mut groups: Vec<Vec<[Corner; 3]>> = vec![Vec::new(); subset_bindings.len() + 1];
         let mut start = 0usize;
         for (face, &count) in counts.iter().enumerate() {
             let count = count as usize;
@@ -567,17 +597,22 @@ impl Reader<'_> {
                     format!("face {face} has {count} vertices (at least 3 needed)"),
                 ));
             }
-            let fv = |k: usize| indices[start + k] as u32;
+            let corner = |k: usize| Corner {
+                face,
+                slot: start + k,
+                point: indices[start + k] as u32,
+            };
             for k in 1..count - 1 {
                 let (a, mut b, mut c) = (0, k, k + 1);
                 if left_handed {
                     std::mem::swap(&mut b, &mut c);
                 }
-                let mut t = [fv(a), fv(b), fv(c)];
+                let mut t = [corner(a), corner(b), corner(c)];
                 if let Some(normals) = &normals {
-                    let authored = normals.at(face, [start + a, start + b, start + c], t);
+                    // The authored normals decide which side faces out.
+                    let authored: DVec3 = t.iter().map(|c| normals.corner(c)).sum();
                     let authored = normal_matrix.transform_vector3(authored);
-                    let p = t.map(|i| Vec3::from(positions[i as usize]));
+                    let p = t.map(|c| Vec3::from(positions[c.point as usize]));
                     let geometric = (p[1] - p[0]).cross(p[2] - p[0]).as_dvec3();
                     if geometric.dot(authored) < 0.0 {
                         t.swap(1, 2);
@@ -587,6 +622,10 @@ impl Reader<'_> {
             }
             start += count;
         }
+        // Only normals that vary over a face shade smoothly.
+        let smooth = normals
+            .as_ref()
+            .filter(|n| matches!(n.kind, Interpolation::Vertex | Interpolation::FaceVarying));
         let bindings = std::iter::once(binding.map(str::to_string))
             .chain(subset_bindings.into_iter().map(Some));
         for (triangles, binding) in groups.into_iter().zip(bindings) {
@@ -594,9 +633,43 @@ impl Reader<'_> {
                 continue;
             }
             let (material, emission) = self.material(prim, binding.as_deref())?;
+            let textured = matches!(
+                self.materials.get(&material),
+                Some(MaterialDesc::DiffuseTexture { .. })
+            );
+            let uvs = uvs.as_ref().filter(|_| textured);
+            if smooth.is_none() && uvs.is_none() {
+                self.shapes.push(ShapeDesc::Mesh {
+                    positions: positions.clone(),
+                    triangles: triangles.iter().map(|t| t.map(|c| c.point)).collect(),
+                    normals: None,
+                    uvs: None,
+                    material,
+                    emission,
+                    transform: None,
+                });
+                continue;
+            }
+            // Attributes may differ per face-vertex: one vertex per corner.
+            let corners = || triangles.iter().flatten();
+            let normal_of = |c: &Corner, n: &FaceData<DVec3>| {
+                let v = normal_matrix.transform_vector3(n.corner(c)).normalize_or_zero();
+                v.as_vec3().to_array()
+            };
             self.shapes.push(ShapeDesc::Mesh {
-                positions: positions.clone(),
-                triangles,
+                positions: corners().map(|c| positions[c.point as usize]).collect(),
+                triangles: (0..triangles.len() as u32)
+                    .map(|i| [3 * i, 3 * i + 1, 3 * i + 2])
+                    .collect(),
+                normals: smooth.map(|n| corners().map(|c| normal_of(c, n)).collect()),
+                uvs: uvs.map(|uv| {
+                    corners()
+                        .map(|c| {
+                            let t = uv.corner(c);
+                            [t.x as f32, t.y as f32]
+                        })
+                        .collect()
+                }),
                 material,
                 emission,
                 transform: None,
@@ -659,19 +732,23 @@ impl Reader<'_> {
         Ok((bindings, face_group))
     }
 
-    fn normals(
+    /// A mesh primitive variable (normals, texture coordinates): the first
+    /// of `attrs` that is authored, with its interpolation and indices,
+    /// checked to cover every face, point or face-vertex it must.
+    fn primvar<T: Copy>(
         &self,
         prim: &Prim,
-        counts: &[i64],
-        points: usize,
-        face_vertices: usize,
-    ) -> Result<Option<Normals>, ImportError> {
-        for attr in ["primvars:normals", "normals"] {
+        attrs: &[&str],
+        shape: &MeshShape,
+        values_of: fn(&Value) -> Option<Vec<T>>,
+    ) -> Result<Option<FaceData<T>>, ImportError> {
+        for &attr in attrs {
             let Some(v) = self.value(prim, attr)? else {
                 continue;
             };
-            let values = vec3_array_of(&v)
-                .ok_or_else(|| self.err(prim, format!("`{attr}` is not a normal3 array")))?;
+            let values = values_of(&v).ok_or_else(|| {
+                self.err(prim, format!("`{attr}` is not an array of the expected type"))
+            })?;
             let interpolation = prim
                 .attribute(attr)
                 .get_metadata::<Value>("interpolation")
@@ -681,10 +758,10 @@ impl Reader<'_> {
                 .unwrap_or("vertex")
                 .to_string();
             let (kind, expected) = match interpolation.as_str() {
-                "constant" => (NormalKind::Constant, 1),
-                "uniform" => (NormalKind::Uniform, counts.len()),
-                "vertex" | "varying" => (NormalKind::Vertex, points),
-                "faceVarying" => (NormalKind::FaceVarying, face_vertices),
+                "constant" => (Interpolation::Constant, 1),
+                "uniform" => (Interpolation::Uniform, shape.faces),
+                "vertex" | "varying" => (Interpolation::Vertex, shape.points),
+                "faceVarying" => (Interpolation::FaceVarying, shape.face_vertices),
                 other => {
                     return Err(self.err(
                         prim,
@@ -692,16 +769,43 @@ impl Reader<'_> {
                     ));
                 }
             };
-            if values.len() < expected {
+            let indices = match self.value(prim, &format!("{attr}:indices"))? {
+                None => None,
+                Some(v) => {
+                    let raw = int_array_of(&v).ok_or_else(|| {
+                        self.err(prim, format!("`{attr}:indices` is not an int array"))
+                    })?;
+                    if let Some((i, &bad)) = raw
+                        .iter()
+                        .enumerate()
+                        .find(|&(_, &x)| x < 0 || x as usize >= values.len())
+                    {
+                        return Err(self.err(
+                            prim,
+                            format!(
+                                "`{attr}:indices`[{i}] = {bad} is out of range: `{attr}` has {} values",
+                                values.len()
+                            ),
+                        ));
+                    }
+                    Some(raw.into_iter().map(|x| x as usize).collect::<Vec<_>>())
+                }
+            };
+            let available = indices.as_ref().map_or(values.len(), Vec::len);
+            if available < expected {
                 return Err(self.err(
                     prim,
                     format!(
-                        "`{attr}` ({interpolation}) has {} values, {expected} needed",
-                        values.len()
+                        "`{attr}` ({interpolation}) has {available} {}, {expected} needed",
+                        if indices.is_some() { "indices" } else { "values" }
                     ),
                 ));
             }
-            return Ok(Some(Normals { kind, values }));
+            return Ok(Some(FaceData {
+                kind,
+                values,
+                indices,
+            }));
         }
         Ok(None)
     }
@@ -863,6 +967,8 @@ impl Reader<'_> {
                 }
                 self.light_material();
                 self.shapes.push(ShapeDesc::Mesh {
+                    normals: None,
+                    uvs: None,
                     positions: positions.iter().map(|p| p.as_vec3().to_array()).collect(),
                     triangles,
                     material: LIGHT_MATERIAL.into(),
@@ -939,30 +1045,49 @@ impl Reader<'_> {
     }
 }
 
+/// How a primitive variable's values spread over a mesh (USD's `interpolation`).
 #[derive(Clone, Copy)]
-enum NormalKind {
+enum Interpolation {
     Constant,
     Uniform,
     Vertex,
     FaceVarying,
 }
 
-/// Authored normals of a mesh, in the mesh's local space.
-struct Normals {
-    kind: NormalKind,
-    values: Vec<DVec3>,
+/// Counts a mesh's primitive variables are checked against.
+struct MeshShape {
+    faces: usize,
+    points: usize,
+    face_vertices: usize,
 }
 
-impl Normals {
-    /// The mean authored normal of one triangle: `face` index, its corners'
-    /// face-vertex slots and point indices.
-    fn at(&self, face: usize, slots: [usize; 3], points: [u32; 3]) -> DVec3 {
-        match self.kind {
-            NormalKind::Constant => self.values[0],
-            NormalKind::Uniform => self.values[face],
-            NormalKind::Vertex => points.iter().map(|&i| self.values[i as usize]).sum(),
-            NormalKind::FaceVarying => slots.iter().map(|&i| self.values[i]).sum(),
-        }
+/// One triangle corner of a mesh: its face, face-vertex slot and point.
+#[derive(Clone, Copy)]
+struct Corner {
+    face: usize,
+    slot: usize,
+    point: u32,
+}
+
+/// An authored primitive variable of a mesh, in the mesh's local space.
+struct FaceData<T> {
+    kind: Interpolation,
+    values: Vec<T>,
+    /// `<name>:indices`: values are looked up through these when present.
+    indices: Option<Vec<usize>>,
+}
+
+impl<T: Copy> FaceData<T> {
+    /// The value at one corner (every index was range-checked on reading).
+    fn corner(&self, c: &Corner) -> T {
+        let element = match self.kind {
+            Interpolation::Constant => 0,
+            Interpolation::Uniform => c.face,
+            Interpolation::Vertex => c.point as usize,
+            Interpolation::FaceVarying => c.slot,
+        };
+        let i = self.indices.as_ref().map_or(element, |ix| ix[element]);
+        self.values[i]
     }
 }
 
@@ -1046,6 +1171,7 @@ fn import_stage(
         limits,
         time: TimeCode::new(stage.start_time_code()),
         materials: BTreeMap::new(),
+        textures: BTreeMap::new(),
         bound: BTreeMap::new(),
         shapes: Vec::new(),
         lights: Vec::new(),
@@ -1073,7 +1199,16 @@ fn import_stage(
         materials,
         shapes,
         lights,
+        textures,
         ..
     } = reader;
-    finish(name, camera, (min, max), materials, shapes, lights)
+    finish(
+        name,
+        camera,
+        (min, max),
+        materials,
+        shapes,
+        lights,
+        textures,
+    )
 }

@@ -20,7 +20,8 @@ use crate::light::LightDistribution;
 use crate::sampler::Sampler;
 use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
-use crate::shape::{NO_LIGHT, Primitive, Shape};
+use crate::bvh::Hit;
+use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape};
 
 /// The random numbers one path vertex consumes.
 #[derive(Clone, Copy)]
@@ -75,6 +76,49 @@ fn surface(prim: &Primitive, t: f32, b1: f32, b2: f32, org: Vec3, dir: Vec3) -> 
     }
 }
 
+/// Texture coordinates on the unit sphere: u the longitude about +y from
+/// +x (towards +z), v = 1 at the +y pole and 0 at the −y pole.
+#[inline]
+fn sphere_uv(d: Vec3) -> Vec2 {
+    let phi = libm::atan2f(d.z, d.x);
+    let u = phi / std::f32::consts::TAU;
+    let u = if u < 0.0 { u + 1.0 } else { u };
+    let v = 1.0 - libm::acosf(d.y.clamp(-1.0, 1.0)) * std::f32::consts::FRAC_1_PI;
+    Vec2::new(u, v)
+}
+
+/// What the surface is at a hit: its material with textures applied, and
+/// the normal its BSDF is evaluated about — the interpolated shading
+/// normal where the triangle has one and the viewer (`wo`, world, pointing
+/// away) is on the same side of it as of the geometric normal `ng`, else
+/// `ng` itself.
+#[inline]
+fn shade(scene: &Scene, prim: &Primitive, hit: &Hit, p: Vec3, ng: Vec3, wo: Vec3) -> (Material, Vec3) {
+    let mut mat = scene.materials[prim.material as usize];
+    let attributes = (prim.attributes != NO_ATTRIBUTES)
+        .then(|| &scene.attributes[prim.attributes as usize]);
+    let b0 = 1.0 - hit.b1 - hit.b2;
+    if let Some(texture) = scene.albedo_textures[prim.material as usize] {
+        let uv = match prim.shape {
+            Shape::Triangle(_) => attributes.and_then(|a| a.uvs).map_or(Vec2::ZERO, |uv| {
+                b0 * uv[0] + hit.b1 * uv[1] + hit.b2 * uv[2]
+            }),
+            Shape::Sphere(s) => sphere_uv((p - s.center) / s.radius),
+        };
+        if let Material::Diffuse(d) = &mut mat {
+            d.albedo *= scene.textures[texture as usize].lookup(uv);
+        }
+    }
+    let mut n = ng;
+    if let Some(ns) = attributes.and_then(|a| a.normals) {
+        let s = (b0 * ns[0] + hit.b1 * ns[1] + hit.b2 * ns[2]).normalize_or_zero();
+        if s.dot(wo) * ng.dot(wo) > 0.0 {
+            n = s;
+        }
+    }
+    (mat, n)
+}
+
 /// One light-sampling estimate of direct light at a vertex (`wo` local).
 #[allow(clippy::too_many_arguments)]
 #[inline]
@@ -84,6 +128,7 @@ fn sample_direct(
     choice: &LightDistribution,
     mat: &Material,
     frame: &Frame,
+    ng: Vec3,
     p: Vec3,
     wo: Vec3,
     u: &VertexSamples,
@@ -100,6 +145,12 @@ fn sample_direct(
         return Vec3::ZERO;
     }
     let wi = frame.to_local(ls.wi);
+    // With a shading normal, the geometric normal still decides whether
+    // light arrives from the side the BSDF lobe is on; otherwise light
+    // would leak through the surface (Veach 1997, §5.3).
+    if frame.n != ng && ls.wi.dot(ng) * wi.z <= 0.0 {
+        return Vec3::ZERO;
+    }
     let f = mat.eval(wo, wi);
     if f.max_element() <= 0.0 {
         return Vec3::ZERO;
@@ -109,7 +160,7 @@ fn sample_direct(
     // the ray hit the light itself just before the sampled point and light
     // near the emitter's plane is lost (a bias of several per cent seen on
     // the Cornell box's walls just below the light).
-    let origin = spawn_origin(p, frame.n, ls.wi);
+    let origin = spawn_origin(p, ng, ls.wi);
     let (shadow_dir, tmax) = if ls.dist.is_finite() {
         let target = p + ls.wi * ls.dist;
         let target = if ls.n == Vec3::ZERO {
@@ -207,15 +258,16 @@ pub(crate) fn radiance(
         if depth >= params.max_depth || last_segment {
             break;
         }
-        let mat = &scene.materials[prim.material as usize];
+        let (mat, ns) = shade(scene, prim, &hit, p, n, -dir);
+        let mat = &mat;
         if mat.one_sided() && !front {
             break; // the back of a one-sided surface is a black absorber
         }
-        let frame = Frame::new(n);
+        let frame = Frame::new(ns);
         let wo = frame.to_local(-dir);
         let u = VertexSamples::new(sampler, vertex);
         if !mat.is_delta() {
-            l += beta * sample_direct(scene, params, choice, mat, &frame, p, wo, &u, rays);
+            l += beta * sample_direct(scene, params, choice, mat, &frame, n, p, wo, &u, rays);
             last_segment = params.first_vertex_only;
         }
         let Some(bs) = mat.sample(wo, u.lobe, u.bsdf) else {
@@ -238,6 +290,9 @@ pub(crate) fn radiance(
             beta /= q;
         }
         let wi = frame.to_world(bs.wi);
+        if ns != n && wi.dot(n) * bs.wi.z <= 0.0 {
+            break; // sampled about the shading normal into the wrong geometric side
+        }
         org = spawn_origin(p, n, wi);
         dir = wi.normalize();
         depth += 1;

@@ -102,6 +102,7 @@ fn cornell_box() -> SceneDesc {
         materials,
         shapes,
         lights: vec![],
+        textures: BTreeMap::new(),
     }
 }
 
@@ -137,6 +138,7 @@ fn furnace() -> SceneDesc {
         lights: vec![LightDesc::Environment {
             radiance: [1.0, 1.0, 1.0],
         }],
+        textures: BTreeMap::new(),
     }
 }
 

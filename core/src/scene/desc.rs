@@ -27,6 +27,48 @@ pub struct SceneDesc {
     /// Lights without geometry (area lights are shapes with `emission`).
     #[serde(default)]
     pub lights: Vec<LightDesc>,
+    /// Images by name; `diffuse-texture` materials refer to them by name.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub textures: BTreeMap<String, TextureDesc>,
+}
+
+/// An RGB image a material looks up by texture coordinates: (0, 0) is the
+/// image's bottom-left corner, (1, 1) its top-right (USD's and OBJ's
+/// convention; the glTF importer flips v), repeating outside [0, 1].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum TextureDesc {
+    /// A PNG or JPEG file next to the scene (in its bundle or directory),
+    /// sRGB-encoded. The loader ([`crate::import::load`]) decodes it into
+    /// [`TextureDesc::Rgb8`]; a scene compiled with a file left unresolved
+    /// is refused.
+    File { path: String },
+    /// Decoded texels: `width`×`height` RGB triples, 8-bit sRGB-encoded,
+    /// rows from the top of the image; base64 in JSON.
+    Rgb8 {
+        width: u32,
+        height: u32,
+        #[serde(with = "base64_bytes")]
+        data: Vec<u8>,
+    },
+}
+
+/// Bytes as one base64 string (RFC 4648, with padding) in JSON.
+mod base64_bytes {
+    use base64::Engine;
+    use base64::engine::general_purpose::STANDARD;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(bytes: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&STANDARD.encode(bytes))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        let text = String::deserialize(d)?;
+        STANDARD
+            .decode(text.as_bytes())
+            .map_err(|e| serde::de::Error::custom(format!("not base64: {e}")))
+    }
 }
 
 /// Pinhole or thin-lens camera.
@@ -52,6 +94,10 @@ fn default_outer_angle() -> f32 {
     45.0
 }
 
+fn unit_scale() -> Vec3Desc {
+    [1.0; 3]
+}
+
 fn up_y() -> Vec3Desc {
     [0.0, 1.0, 0.0]
 }
@@ -61,6 +107,13 @@ fn up_y() -> Vec3Desc {
 pub enum MaterialDesc {
     /// Lambertian, `albedo / π`, one-sided.
     Diffuse { albedo: Vec3Desc },
+    /// Lambertian whose albedo is `scale ×` the texture `texture` at the
+    /// hit's texture coordinates (surfaces without any get (0, 0)).
+    DiffuseTexture {
+        texture: String,
+        #[serde(default = "unit_scale")]
+        scale: Vec3Desc,
+    },
     /// GGX microfacet metal with complex index of refraction `eta + i·k`, one-sided.
     /// `roughness` 0 is a perfect mirror; GGX α = roughness².
     Conductor {
@@ -123,6 +176,15 @@ pub enum ShapeDesc {
     Mesh {
         positions: Vec<Vec3Desc>,
         triangles: Vec<[u32; 3]>,
+        /// Per-position shading normals, interpolated across each triangle
+        /// (smooth shading); the geometric normal still decides which side
+        /// is the front and where light may go. A triangle with a zero
+        /// normal at a corner shades flat.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        normals: Option<Vec<Vec3Desc>>,
+        /// Per-position texture coordinates, for textured materials.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        uvs: Option<Vec<[f32; 2]>>,
         material: String,
         #[serde(default, skip_serializing_if = "Option::is_none")]
         emission: Option<Vec3Desc>,
@@ -198,8 +260,12 @@ impl SceneDesc {
         self.camera
             .validate()
             .map_err(|m| SceneError::invalid("camera", m))?;
+        for (name, t) in &self.textures {
+            t.validate()
+                .map_err(|msg| SceneError::invalid(format!("textures.{name}"), msg))?;
+        }
         for (name, m) in &self.materials {
-            m.validate()
+            m.validate(&self.textures)
                 .map_err(|msg| SceneError::invalid(format!("materials.{name}"), msg))?;
         }
         for (i, s) in self.shapes.iter().enumerate() {
@@ -298,8 +364,41 @@ impl CameraDesc {
     }
 }
 
-impl MaterialDesc {
+impl TextureDesc {
+    /// Largest width or height accepted, whatever a loader's limits say:
+    /// texel offsets must fit comfortably in 32-bit arithmetic.
+    pub const MAX_DIMENSION: u32 = 1 << 15;
+
     fn validate(&self) -> Result<(), String> {
+        match self {
+            TextureDesc::File { path } => crate::import::check_relative_reference(path)
+                .map_err(|reason| format!(".path `{path}` {reason}")),
+            TextureDesc::Rgb8 {
+                width,
+                height,
+                data,
+            } => {
+                let max = Self::MAX_DIMENSION;
+                if *width == 0 || *height == 0 || *width > max || *height > max {
+                    return Err(format!(
+                        "is {width}×{height} texels; each side must be in 1..={max}"
+                    ));
+                }
+                let expected = *width as u64 * *height as u64 * 3;
+                if data.len() as u64 != expected {
+                    return Err(format!(
+                        ".data holds {} bytes; {width}×{height} RGB texels need {expected}",
+                        data.len()
+                    ));
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+impl MaterialDesc {
+    fn validate(&self, textures: &BTreeMap<String, TextureDesc>) -> Result<(), String> {
         let rough = |r: f32| {
             if (0.0..=1.0).contains(&r) {
                 Ok(())
@@ -310,6 +409,15 @@ impl MaterialDesc {
         match self {
             MaterialDesc::Diffuse { albedo } => {
                 check_color("albedo", albedo, Some(1.0)).map_err(|(f, m)| format!("{f}: {m}"))
+            }
+            MaterialDesc::DiffuseTexture { texture, scale } => {
+                if !textures.contains_key(texture) {
+                    return Err(format!(
+                        ".texture: unknown texture `{texture}` (defined: {})",
+                        textures.keys().cloned().collect::<Vec<_>>().join(", ")
+                    ));
+                }
+                check_color("scale", scale, Some(1.0)).map_err(|(f, m)| format!("{f}: {m}"))
             }
             MaterialDesc::Conductor { eta, k, roughness } => {
                 check_color("eta", eta, None).map_err(|(f, m)| format!("{f}: {m}"))?;
@@ -377,11 +485,38 @@ impl ShapeDesc {
             ShapeDesc::Mesh {
                 positions,
                 triangles,
+                normals,
+                uvs,
                 transform,
                 ..
             } => {
                 for (i, p) in positions.iter().enumerate() {
                     check_vec(&format!("positions[{i}]"), p)?;
+                }
+                let per_position = |field: &str, len: usize| {
+                    if len == positions.len() {
+                        Ok(())
+                    } else {
+                        Err((
+                            format!(".{field}"),
+                            format!(
+                                "has {len} entries; it needs one per position ({})",
+                                positions.len()
+                            ),
+                        ))
+                    }
+                };
+                if let Some(normals) = normals {
+                    per_position("normals", normals.len())?;
+                    for (i, n) in normals.iter().enumerate() {
+                        check_vec(&format!("normals[{i}]"), n)?;
+                    }
+                }
+                if let Some(uvs) = uvs {
+                    per_position("uvs", uvs.len())?;
+                    if let Some(i) = uvs.iter().position(|uv| !finite(uv)) {
+                        return Err((format!(".uvs[{i}]"), format!("{:?} is not finite", uvs[i])));
+                    }
                 }
                 for (i, t) in triangles.iter().enumerate() {
                     if let Some(&bad) = t.iter().find(|&&v| v as usize >= positions.len()) {

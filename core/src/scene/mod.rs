@@ -14,7 +14,8 @@ pub use desc::*;
 use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
 use crate::bvh::Geometry;
 use crate::light::{Light, LightDistribution};
-use crate::shape::{NO_LIGHT, Primitive, Shape, Sphere, Triangle};
+use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape, Sphere, Triangle, TriangleAttributes};
+use crate::texture::Texture;
 
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
 pub enum SceneError {
@@ -46,6 +47,12 @@ pub struct Scene {
     pub(crate) camera: CameraDesc,
     pub(crate) geometry: Geometry,
     pub(crate) materials: Vec<Material>,
+    /// Per material: the texture its diffuse albedo is multiplied by
+    /// (the material's albedo then holds the scale).
+    pub(crate) albedo_textures: Vec<Option<u32>>,
+    pub(crate) textures: Vec<Texture>,
+    /// Shading normals and texture coordinates of the triangles that have them.
+    pub(crate) attributes: Vec<TriangleAttributes>,
     pub(crate) lights: Vec<Light>,
     /// Light selection ∝ power over all lights (NEE).
     pub(crate) light_choice: LightDistribution,
@@ -128,11 +135,11 @@ impl From<Option<Vec3>> for Emitter {
 fn push_triangles(
     prims: &mut Vec<Primitive>,
     lights: &mut Vec<Light>,
-    tris: Vec<Triangle>,
+    tris: impl IntoIterator<Item = (Triangle, u32)>,
     material: u32,
     emitter: Emitter,
 ) {
-    for t in tris {
+    for (t, attributes) in tris {
         let light = match emitter {
             Emitter::None => NO_LIGHT,
             Emitter::Shared(light) => light,
@@ -149,6 +156,7 @@ fn push_triangles(
             shape: Shape::Triangle(t),
             material,
             light,
+            attributes,
         });
     }
 }
@@ -163,12 +171,45 @@ impl Scene {
     pub fn build(desc: &SceneDesc) -> Result<Scene, SceneError> {
         desc.validate()?;
         let names: Vec<&String> = desc.materials.keys().collect();
+        let texture_names: Vec<&String> = desc.textures.keys().collect();
+        let textures = desc
+            .textures
+            .iter()
+            .map(|(name, t)| match t {
+                TextureDesc::Rgb8 {
+                    width,
+                    height,
+                    data,
+                } => Ok(Texture::new(*width, *height, data.clone())),
+                TextureDesc::File { path } => Err(SceneError::invalid(
+                    format!("textures.{name}"),
+                    format!(
+                        "refers to the file `{path}`, which was not loaded: load scenes that \
+                         reference files with `farm_core::import::load` (as `render --scene` \
+                         and the farm do), which decodes it"
+                    ),
+                )),
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let albedo_textures = desc
+            .materials
+            .values()
+            .map(|m| match m {
+                MaterialDesc::DiffuseTexture { texture, .. } => {
+                    texture_names.iter().position(|n| *n == texture).map(|i| i as u32)
+                }
+                _ => None,
+            })
+            .collect();
         let materials = desc
             .materials
             .values()
             .map(|m| match *m {
                 MaterialDesc::Diffuse { albedo } => Material::Diffuse(Diffuse {
                     albedo: albedo.into(),
+                }),
+                MaterialDesc::DiffuseTexture { scale, .. } => Material::Diffuse(Diffuse {
+                    albedo: scale.into(),
                 }),
                 MaterialDesc::Conductor { eta, k, roughness } => Material::Conductor(Conductor {
                     eta: eta.into(),
@@ -187,16 +228,19 @@ impl Scene {
         let mut prims = Vec::new();
         let mut lights = Vec::new();
         let mut spheres = Vec::new();
+        let mut attributes = Vec::new();
+        let plain = |t: Triangle| (t, NO_ATTRIBUTES);
         for shape in &desc.shapes {
             let material = material_index(shape.material());
             let emission = emission_of(shape.emission());
             match shape {
                 ShapeDesc::Quad { corners, .. } => {
                     let c = corners.map(Vec3::from);
-                    let tris: Vec<Triangle> =
+                    let tris: Vec<(Triangle, u32)> =
                         [triangle(c[0], c[1], c[2]), triangle(c[0], c[2], c[3])]
                             .into_iter()
                             .flatten()
+                            .map(plain)
                             .collect();
                     match (emission, as_rectangle(&c)) {
                         (Some(radiance), Some((corner, ex, ey))) => {
@@ -223,6 +267,8 @@ impl Scene {
                 ShapeDesc::Mesh {
                     positions,
                     triangles,
+                    normals,
+                    uvs,
                     transform,
                     ..
                 } => {
@@ -233,12 +279,44 @@ impl Scene {
                         .iter()
                         .map(|&p| m.transform_point3(p.into()))
                         .collect();
-                    let tris = triangles
-                        .iter()
-                        .filter_map(|t| {
-                            triangle(pos[t[0] as usize], pos[t[1] as usize], pos[t[2] as usize])
-                        })
-                        .collect();
+                    // Normals transform by the inverse transpose (pbrt-v4 §3.10.3).
+                    let normal_matrix = glam::Mat3::from_mat4(m).inverse().transpose();
+                    let normals: Option<Vec<Vec3>> = normals.as_ref().map(|ns| {
+                        ns.iter()
+                            .map(|&n| (normal_matrix * Vec3::from(n)).normalize_or_zero())
+                            .collect()
+                    });
+                    let mut tris = Vec::with_capacity(triangles.len());
+                    for t in triangles {
+                        let [a, b, c] = t.map(|i| i as usize);
+                        let Some(tri) = triangle(pos[a], pos[b], pos[c]) else {
+                            continue;
+                        };
+                        let shading_normals = normals.as_ref().and_then(|ns| {
+                            // Flipped onto the geometric side: importers'
+                            // normals may disagree with the winding.
+                            let n = [ns[a], ns[b], ns[c]]
+                                .map(|n| if n.dot(tri.n) < 0.0 { -n } else { n });
+                            // Zero (degenerate transform) or all equal to the
+                            // face normal: nothing to interpolate.
+                            let useful = n.iter().all(|n| *n != Vec3::ZERO)
+                                && n.iter().any(|n| *n != tri.n);
+                            useful.then_some(n)
+                        });
+                        let tex = uvs
+                            .as_ref()
+                            .map(|uv| [uv[a], uv[b], uv[c]].map(glam::Vec2::from));
+                        let index = if shading_normals.is_some() || tex.is_some() {
+                            attributes.push(TriangleAttributes {
+                                normals: shading_normals,
+                                uvs: tex,
+                            });
+                            attributes.len() as u32 - 1
+                        } else {
+                            NO_ATTRIBUTES
+                        };
+                        tris.push((tri, index));
+                    }
                     push_triangles(
                         &mut prims,
                         &mut lights,
@@ -254,7 +332,7 @@ impl Scene {
                     push_triangles(
                         &mut prims,
                         &mut lights,
-                        cube_triangles(&m),
+                        cube_triangles(&m).into_iter().map(plain),
                         material,
                         Emitter::from(emission),
                     );
@@ -285,6 +363,7 @@ impl Scene {
                 shape: Shape::Sphere(s),
                 material,
                 light,
+                attributes: NO_ATTRIBUTES,
             });
         }
         let mut environment = None;
@@ -337,6 +416,9 @@ impl Scene {
             camera: desc.camera.clone(),
             geometry: Geometry::build(prims),
             materials,
+            albedo_textures,
+            textures,
+            attributes,
             lights,
             light_choice,
             delta_light_choice,
