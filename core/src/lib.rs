@@ -19,9 +19,9 @@ mod sampling;
 pub mod scene;
 pub mod settings;
 mod shape;
-mod texture;
 #[cfg(test)]
 mod stats_test;
+mod texture;
 
 pub use accum::{
     AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums,

@@ -87,19 +87,23 @@ mod tests {
 
     /// 2×2: top row red, green; bottom row blue, white.
     fn checker() -> Texture {
-        Texture::new(
-            2,
-            2,
-            vec![255, 0, 0, 0, 255, 0, 0, 0, 255, 255, 255, 255],
-        )
+        Texture::new(2, 2, vec![255, 0, 0, 0, 255, 0, 0, 0, 255, 255, 255, 255])
     }
 
     #[test]
     fn texel_centres_return_their_texel_with_v_pointing_up() {
         let t = checker();
         assert_eq!(t.lookup(Vec2::new(0.25, 0.75)), Vec3::X, "top-left is red");
-        assert_eq!(t.lookup(Vec2::new(0.75, 0.75)), Vec3::Y, "top-right is green");
-        assert_eq!(t.lookup(Vec2::new(0.25, 0.25)), Vec3::Z, "bottom-left is blue");
+        assert_eq!(
+            t.lookup(Vec2::new(0.75, 0.75)),
+            Vec3::Y,
+            "top-right is green"
+        );
+        assert_eq!(
+            t.lookup(Vec2::new(0.25, 0.25)),
+            Vec3::Z,
+            "bottom-left is blue"
+        );
         assert_eq!(t.lookup(Vec2::new(0.75, 0.25)), Vec3::ONE);
     }
 

@@ -298,10 +298,7 @@ fn textured_obj() -> String {
     }
     for t in TRIANGLES {
         let v = t.map(|i| i + 1);
-        s += &format!(
-            "f {0}/{0}/{0} {1}/{1}/{1} {2}/{2}/{2}\n",
-            v[0], v[1], v[2]
-        );
+        s += &format!("f {0}/{0}/{0} {1}/{1}/{1} {2}/{2}/{2}\n", v[0], v[1], v[2]);
     }
     s
 }
@@ -343,7 +340,11 @@ fn textured_usda() -> String {
     let triple = |v: &[f32; 3]| format!("({}, {}, {})", v[0], v[1], v[2]);
     let points = list(POSITIONS.iter().map(triple).collect());
     let normals = list(NORMALS.iter().map(triple).collect());
-    let st = list(UVS.iter().map(|t| format!("({}, {})", t[0], t[1])).collect());
+    let st = list(
+        UVS.iter()
+            .map(|t| format!("({}, {})", t[0], t[1]))
+            .collect(),
+    );
     let indices = list(TRIANGLES.iter().flatten().map(|i| i.to_string()).collect());
     let counts = list(TRIANGLES.iter().map(|_| "3".to_string()).collect());
     format!(

@@ -676,7 +676,10 @@ def Mesh "board" (prepend apiSchemas = ["MaterialBindingAPI"]) {
     let left = img.pixel(13, 16).unwrap().mean();
     let right = img.pixel(19, 16).unwrap().mean();
     assert!(left[0] > 2.0 * left[2] && left[1] < 0.05, "left {left:?}");
-    assert!(right[2] > 2.0 * right[0] && right[1] < 0.05, "right {right:?}");
+    assert!(
+        right[2] > 2.0 * right[0] && right[1] < 0.05,
+        "right {right:?}"
+    );
     // The same stage uploaded alone cannot resolve its texture, and says so.
     let err = load(
         Some("board.usda"),

@@ -478,6 +478,56 @@ fn kitchen_sink() -> SceneDesc {
         material: "white".into(),
         emission: Some([20.0, 20.0, 20.0]),
     });
+    // A textured sphere, and smooth-shaded triangles of a metal and a glass.
+    m.insert(
+        "checker".into(),
+        MaterialDesc::DiffuseTexture {
+            texture: "checker".into(),
+            scale: [0.9, 0.8, 0.7],
+        },
+    );
+    desc.textures.insert(
+        "checker".into(),
+        farm_core::scene::TextureDesc::Rgb8 {
+            width: 2,
+            height: 2,
+            data: vec![255, 255, 255, 20, 20, 20, 20, 20, 20, 255, 255, 255],
+        },
+    );
+    desc.shapes.push(ShapeDesc::Sphere {
+        center: [-0.4, -0.75, 0.5],
+        radius: 0.25,
+        material: "checker".into(),
+        emission: None,
+    });
+    desc.shapes.push(ShapeDesc::Mesh {
+        normals: Some(vec![[0.3, 0.2, 1.0], [-0.4, 0.1, 1.0], [0.0, -0.5, 1.0]]),
+        uvs: Some(vec![[0.0, 0.0], [1.0, 0.0], [0.5, 1.0]]),
+        positions: vec![[0.2, 0.1, -0.9], [0.6, 0.1, -0.9], [0.4, 0.5, -0.9]],
+        triangles: vec![[0, 1, 2]],
+        material: "gold".into(),
+        emission: None,
+        transform: None,
+    });
+    desc.shapes.push(ShapeDesc::Mesh {
+        normals: Some(vec![
+            [0.0, -1.0, 0.3],
+            [1.0, 0.2, 0.3],
+            [-1.0, 0.2, 0.3],
+            [0.0, 0.0, 1.0],
+        ]),
+        uvs: None,
+        positions: vec![
+            [0.0, -0.2, 0.2],
+            [0.25, 0.1, 0.2],
+            [-0.25, 0.1, 0.2],
+            [0.0, 0.0, 0.45],
+        ],
+        triangles: vec![[0, 2, 1], [0, 1, 3], [1, 2, 3], [2, 0, 3]],
+        material: "frosted".into(),
+        emission: None,
+        transform: None,
+    });
     desc.shapes.push(ShapeDesc::Mesh {
         normals: None,
         uvs: None,
@@ -522,4 +572,77 @@ fn every_material_and_light_gives_finite_non_negative_radiance() {
             "{integrator}: the scene is lit"
         );
     }
+}
+
+/// A UV sphere of radius 1 at the origin as a triangle mesh, `stacks` ×
+/// `slices` facets, with the true normals at its vertices when `smooth`.
+fn faceted_sphere(stacks: u32, slices: u32, smooth: bool) -> ShapeDesc {
+    let mut positions = Vec::new();
+    for i in 0..=stacks {
+        let theta = std::f32::consts::PI * i as f32 / stacks as f32;
+        for j in 0..=slices {
+            let phi = std::f32::consts::TAU * j as f32 / slices as f32;
+            positions.push([
+                theta.sin() * phi.cos(),
+                theta.cos(),
+                -theta.sin() * phi.sin(),
+            ]);
+        }
+    }
+    let at = |i: u32, j: u32| i * (slices + 1) + j;
+    let mut triangles = Vec::new();
+    for i in 0..stacks {
+        for j in 0..slices {
+            // Counter-clockwise seen from outside.
+            triangles.push([at(i, j), at(i + 1, j), at(i + 1, j + 1)]);
+            triangles.push([at(i, j), at(i + 1, j + 1), at(i, j + 1)]);
+        }
+    }
+    ShapeDesc::Mesh {
+        normals: smooth.then(|| positions.clone()),
+        uvs: None,
+        positions,
+        triangles,
+        material: "white".into(),
+        emission: None,
+        transform: None,
+    }
+}
+
+#[test]
+fn shading_normals_make_a_faceted_sphere_shade_like_the_round_one() {
+    let mut round = SceneDesc::builtin("furnace").unwrap();
+    round.lights = vec![LightDesc::Distant {
+        direction: [-0.5, -0.6, -1.0],
+        irradiance: [2.0; 3],
+    }];
+    round
+        .materials
+        .insert("white".into(), MaterialDesc::Diffuse { albedo: [0.8; 3] });
+    let s = settings(48, 48, IntegratorKind::Direct, 2);
+    let rmse = |shape: ShapeDesc| {
+        let want = render(&round, &s, 16);
+        let mut desc = round.clone();
+        desc.shapes = vec![shape];
+        let got = render(&desc, &s, 16);
+        // Inside the silhouette (which spans ≈ 23 pixels from the centre),
+        // away from where the polygon and the circle differ.
+        let mut sq = Vec::new();
+        for y in 0..48u32 {
+            for x in 0..48u32 {
+                let (dx, dy) = (x as f64 - 23.5, y as f64 - 23.5);
+                if dx.hypot(dy) < 17.0 {
+                    let (a, b) = (got.pixel(x, y).unwrap(), want.pixel(x, y).unwrap());
+                    sq.push((a.mean()[1] as f64 - b.mean()[1] as f64).powi(2));
+                }
+            }
+        }
+        (sq.iter().sum::<f64>() / sq.len() as f64).sqrt()
+    };
+    let flat = rmse(faceted_sphere(8, 16, false));
+    let smooth = rmse(faceted_sphere(8, 16, true));
+    assert!(
+        smooth < 0.3 * flat,
+        "RMSE against the analytic sphere: smooth {smooth:.4}, flat {flat:.4}"
+    );
 }

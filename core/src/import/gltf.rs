@@ -210,10 +210,8 @@ pub(crate) fn import_with_limits(
     let mut textures = std::collections::BTreeMap::new();
     for m in document.materials() {
         let texture = base_color_texture(file_name, &m, &buffers, resolve, limits)?;
-        let (desc, emission) = material_of(
-            &m,
-            texture.as_ref().map(|(name, t, _)| (name.clone(), t)),
-        );
+        let (desc, emission) =
+            material_of(&m, texture.as_ref().map(|(name, t, _)| (name.clone(), t)));
         let tex_coord = match (&desc, texture) {
             (MaterialDesc::DiffuseTexture { .. }, Some((name, t, set))) => {
                 textures.insert(name, t);
@@ -294,11 +292,7 @@ pub(crate) fn import_with_limits(
                     .map(|n| super::transform_normals(world, &n.collect::<Vec<_>>()));
                 let uvs = tex_coord
                     .and_then(|set| reader.read_tex_coords(set))
-                    .map(|uv| {
-                        uv.into_f32()
-                            .map(|[u, v]| [u, 1.0 - v])
-                            .collect::<Vec<_>>()
-                    });
+                    .map(|uv| uv.into_f32().map(|[u, v]| [u, 1.0 - v]).collect::<Vec<_>>());
                 shapes.push(ShapeDesc::Mesh {
                     positions,
                     triangles,

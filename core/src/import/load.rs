@@ -234,8 +234,8 @@ fn import_root(
     })?;
     let desc = match format {
         SceneFormat::Json => {
-            let mut desc = SceneDesc::from_json(bytes)
-                .map_err(|e| ImportError::Scene(e, name.to_string()))?;
+            let mut desc =
+                SceneDesc::from_json(bytes).map_err(|e| ImportError::Scene(e, name.to_string()))?;
             // Texture files resolve next to the scene, like every other format's.
             for texture in desc.textures.values_mut() {
                 if let TextureDesc::File { path } = texture {

@@ -110,7 +110,13 @@ pub(crate) fn conductor_with_reflectance(
 /// A diffuse material of albedo `factor ×` the texture `texture` (when
 /// there is one): what every format's textured diffuse surface becomes.
 pub(crate) fn diffuse(factor: [f32; 3], texture: Option<String>) -> crate::scene::MaterialDesc {
-    let factor = factor.map(|c| if c.is_finite() { c.clamp(0.0, 1.0) } else { 0.8 });
+    let factor = factor.map(|c| {
+        if c.is_finite() {
+            c.clamp(0.0, 1.0)
+        } else {
+            0.8
+        }
+    });
     match texture {
         Some(texture) => crate::scene::MaterialDesc::DiffuseTexture {
             texture,
@@ -128,7 +134,11 @@ pub(crate) fn transform_normals(m: glam::Mat4, normals: &[[f32; 3]]) -> Vec<[f32
         .iter()
         .map(|&n| {
             let v = (nm * glam::Vec3::from(n)).normalize_or_zero();
-            if v.is_finite() { v.to_array() } else { [0.0; 3] }
+            if v.is_finite() {
+                v.to_array()
+            } else {
+                [0.0; 3]
+            }
         })
         .collect()
 }

@@ -24,9 +24,7 @@ pub(crate) fn decode(
     let (w, h) = reader
         .into_dimensions()
         .map_err(|e| malformed(format!("texture header: {e}")))?;
-    let max = limits
-        .max_texture_dimension
-        .min(TextureDesc::MAX_DIMENSION);
+    let max = limits.max_texture_dimension.min(TextureDesc::MAX_DIMENSION);
     if w > max || h > max {
         return Err(ImportError::Limit {
             file: file.to_string(),

@@ -5,8 +5,10 @@
 //!
 //! - `Mesh`: points, faceVertexCounts/Indices (n-gons fan-triangulated),
 //!   `orientation`; authored `normals` (vertex, faceVarying, uniform,
-//!   constant) decide which side of each triangle faces out, because the
-//!   core's materials are one-sided and has no shading normals yet.
+//!   constant, with `:indices`) decide which side of each triangle faces
+//!   out, because the core's materials are one-sided, and vertex or
+//!   faceVarying ones become shading normals; `primvars:st` gives textured
+//!   meshes their texture coordinates (one vertex per face corner then).
 //!   `GeomSubset`s of faces with their own `material:binding` split the mesh
 //!   by material.
 //! - `Sphere` (uniformly scaled) and `Cube` (`size`) as analytic shapes.
@@ -18,8 +20,8 @@
 //! - `UsdPreviewSurface` via `material:binding` (inherited): `opacity` < 1 →
 //!   dielectric of `ior`; `metallic` ≥ 0.5 → conductor reproducing
 //!   `diffuseColor`; else diffuse. `emissiveColor` makes the mesh an area
-//!   light. A `UsdUVTexture` on `diffuseColor` is decoded and contributes its
-//!   mean linear colour (the core has no UVs yet). An unbound gprim takes
+//!   light. A `UsdUVTexture` on `diffuseColor` makes a textured diffuse
+//!   material read through `st` (a metal takes its mean linear colour). An unbound gprim takes
 //!   its `primvars:displayColor` (mean) as a diffuse colour.
 //! - `UsdLux` with radiance `intensity × color × 2^exposure` (÷ area when
 //!   `normalize`): `RectLight` and `DiskLight` → emissive quad / disk facing
@@ -212,7 +214,10 @@ fn vec3_array_of(v: &Value) -> Option<Vec<DVec3>> {
 fn vec2_array_of(v: &Value) -> Option<Vec<glam::DVec2>> {
     use glam::DVec2;
     Some(match v {
-        Value::Vec2fVec(a) => a.iter().map(|v| DVec2::new(v.x as f64, v.y as f64)).collect(),
+        Value::Vec2fVec(a) => a
+            .iter()
+            .map(|v| DVec2::new(v.x as f64, v.y as f64))
+            .collect(),
         Value::Vec2dVec(a) => a.iter().map(|v| DVec2::new(v.x, v.y)).collect(),
         Value::Vec2hVec(a) => a
             .iter()
@@ -573,8 +578,18 @@ impl Reader<'_> {
             points: points.len(),
             face_vertices: indices.len(),
         };
-        let normals = self.primvar(prim, &["primvars:normals", "normals"], &shape, vec3_array_of)?;
-        let uvs = self.primvar(prim, &["primvars:st", "primvars:UVMap", "st"], &shape, vec2_array_of)?;
+        let normals = self.primvar(
+            prim,
+            &["primvars:normals", "normals"],
+            &shape,
+            vec3_array_of,
+        )?;
+        let uvs = self.primvar(
+            prim,
+            &["primvars:st", "primvars:UVMap", "st"],
+            &shape,
+            vec2_array_of,
+        )?;
         let normal_matrix = world.inverse().transpose();
 
         let positions: Vec<[f32; 3]> = points
@@ -653,7 +668,9 @@ impl Reader<'_> {
             // Attributes may differ per face-vertex: one vertex per corner.
             let corners = || triangles.iter().flatten();
             let normal_of = |c: &Corner, n: &FaceData<DVec3>| {
-                let v = normal_matrix.transform_vector3(n.corner(c)).normalize_or_zero();
+                let v = normal_matrix
+                    .transform_vector3(n.corner(c))
+                    .normalize_or_zero();
                 v.as_vec3().to_array()
             };
             self.shapes.push(ShapeDesc::Mesh {
@@ -747,7 +764,10 @@ impl Reader<'_> {
                 continue;
             };
             let values = values_of(&v).ok_or_else(|| {
-                self.err(prim, format!("`{attr}` is not an array of the expected type"))
+                self.err(
+                    prim,
+                    format!("`{attr}` is not an array of the expected type"),
+                )
             })?;
             let interpolation = prim
                 .attribute(attr)
@@ -797,7 +817,11 @@ impl Reader<'_> {
                     prim,
                     format!(
                         "`{attr}` ({interpolation}) has {available} {}, {expected} needed",
-                        if indices.is_some() { "indices" } else { "values" }
+                        if indices.is_some() {
+                            "indices"
+                        } else {
+                            "values"
+                        }
                     ),
                 ));
             }

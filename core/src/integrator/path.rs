@@ -16,11 +16,11 @@ use glam::{Vec2, Vec3};
 
 use super::{Params, Strategy};
 use crate::bsdf::Material;
+use crate::bvh::Hit;
 use crate::light::LightDistribution;
 use crate::sampler::Sampler;
 use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
-use crate::bvh::Hit;
 use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape};
 
 /// The random numbers one path vertex consumes.
@@ -93,10 +93,17 @@ fn sphere_uv(d: Vec3) -> Vec2 {
 /// away) is on the same side of it as of the geometric normal `ng`, else
 /// `ng` itself.
 #[inline]
-fn shade(scene: &Scene, prim: &Primitive, hit: &Hit, p: Vec3, ng: Vec3, wo: Vec3) -> (Material, Vec3) {
+fn shade(
+    scene: &Scene,
+    prim: &Primitive,
+    hit: &Hit,
+    p: Vec3,
+    ng: Vec3,
+    wo: Vec3,
+) -> (Material, Vec3) {
     let mut mat = scene.materials[prim.material as usize];
-    let attributes = (prim.attributes != NO_ATTRIBUTES)
-        .then(|| &scene.attributes[prim.attributes as usize]);
+    let attributes =
+        (prim.attributes != NO_ATTRIBUTES).then(|| &scene.attributes[prim.attributes as usize]);
     let b0 = 1.0 - hit.b1 - hit.b2;
     if let Some(texture) = scene.albedo_textures[prim.material as usize] {
         let uv = match prim.shape {

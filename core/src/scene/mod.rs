@@ -14,7 +14,9 @@ pub use desc::*;
 use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
 use crate::bvh::Geometry;
 use crate::light::{Light, LightDistribution};
-use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape, Sphere, Triangle, TriangleAttributes};
+use crate::shape::{
+    NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape, Sphere, Triangle, TriangleAttributes,
+};
 use crate::texture::Texture;
 
 #[derive(Debug, Error, Clone, PartialEq, Eq)]
@@ -195,9 +197,10 @@ impl Scene {
             .materials
             .values()
             .map(|m| match m {
-                MaterialDesc::DiffuseTexture { texture, .. } => {
-                    texture_names.iter().position(|n| *n == texture).map(|i| i as u32)
-                }
+                MaterialDesc::DiffuseTexture { texture, .. } => texture_names
+                    .iter()
+                    .position(|n| *n == texture)
+                    .map(|i| i as u32),
                 _ => None,
             })
             .collect();
@@ -299,8 +302,8 @@ impl Scene {
                                 .map(|n| if n.dot(tri.n) < 0.0 { -n } else { n });
                             // Zero (degenerate transform) or all equal to the
                             // face normal: nothing to interpolate.
-                            let useful = n.iter().all(|n| *n != Vec3::ZERO)
-                                && n.iter().any(|n| *n != tri.n);
+                            let useful =
+                                n.iter().all(|n| *n != Vec3::ZERO) && n.iter().any(|n| *n != tri.n);
                             useful.then_some(n)
                         });
                         let tex = uvs
