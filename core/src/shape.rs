@@ -44,7 +44,8 @@ pub(crate) struct Primitive {
     pub material: u32,
     /// Index into the scene's lights when emissive, else [`NO_LIGHT`].
     pub light: u32,
-    /// Index into the scene's triangle attributes, else [`NO_ATTRIBUTES`].
+    /// Index into the scene's attributes, else [`NO_ATTRIBUTES`]; set for
+    /// every primitive that needs shading work (attributes or a textured material).
     pub attributes: u32,
 }
 

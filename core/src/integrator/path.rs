@@ -87,11 +87,11 @@ fn sphere_uv(d: Vec3) -> Vec2 {
     Vec2::new(u, v)
 }
 
-/// What the surface is at a hit: its material with textures applied, and
-/// the normal its BSDF is evaluated about — the interpolated shading
-/// normal where the triangle has one and the viewer (`wo`, world, pointing
-/// away) is on the same side of it as of the geometric normal `ng`, else
-/// `ng` itself.
+/// What a primitive with attributes (`prim.attributes` set) is at a hit:
+/// its material with textures applied, and
+/// the shading normal its BSDF is evaluated about — interpolated where the
+/// triangle has normals and the viewer (`wo`, world, pointing away) is on
+/// the same side of it as of the geometric normal `ng`; `None` means `ng`.
 #[inline]
 fn shade(
     scene: &Scene,
@@ -100,14 +100,13 @@ fn shade(
     p: Vec3,
     ng: Vec3,
     wo: Vec3,
-) -> (Material, Vec3) {
+) -> (Material, Option<Vec3>) {
     let mut mat = scene.materials[prim.material as usize];
-    let attributes =
-        (prim.attributes != NO_ATTRIBUTES).then(|| &scene.attributes[prim.attributes as usize]);
+    let attributes = &scene.attributes[prim.attributes as usize];
     let b0 = 1.0 - hit.b1 - hit.b2;
     if let Some(texture) = scene.albedo_textures[prim.material as usize] {
         let uv = match prim.shape {
-            Shape::Triangle(_) => attributes.and_then(|a| a.uvs).map_or(Vec2::ZERO, |uv| {
+            Shape::Triangle(_) => attributes.uvs.map_or(Vec2::ZERO, |uv| {
                 b0 * uv[0] + hit.b1 * uv[1] + hit.b2 * uv[2]
             }),
             Shape::Sphere(s) => sphere_uv((p - s.center) / s.radius),
@@ -116,14 +115,11 @@ fn shade(
             d.albedo *= scene.textures[texture as usize].lookup(uv);
         }
     }
-    let mut n = ng;
-    if let Some(ns) = attributes.and_then(|a| a.normals) {
+    let shading_normal = attributes.normals.and_then(|ns| {
         let s = (b0 * ns[0] + hit.b1 * ns[1] + hit.b2 * ns[2]).normalize_or_zero();
-        if s.dot(wo) * ng.dot(wo) > 0.0 {
-            n = s;
-        }
-    }
-    (mat, n)
+        (s.dot(wo) * ng.dot(wo) > 0.0).then_some(s)
+    });
+    (mat, shading_normal)
 }
 
 /// One light-sampling estimate of direct light at a vertex (`wo` local).
@@ -135,7 +131,8 @@ fn sample_direct(
     choice: &LightDistribution,
     mat: &Material,
     frame: &Frame,
-    ng: Vec3,
+    // The geometric normal when the frame is about a shading normal.
+    ng: Option<Vec3>,
     p: Vec3,
     wo: Vec3,
     u: &VertexSamples,
@@ -155,7 +152,9 @@ fn sample_direct(
     // With a shading normal, the geometric normal still decides whether
     // light arrives from the side the BSDF lobe is on; otherwise light
     // would leak through the surface (Veach 1997, §5.3).
-    if frame.n != ng && ls.wi.dot(ng) * wi.z <= 0.0 {
+    if let Some(ng) = ng
+        && ls.wi.dot(ng) * wi.z <= 0.0
+    {
         return Vec3::ZERO;
     }
     let f = mat.eval(wo, wi);
@@ -167,7 +166,7 @@ fn sample_direct(
     // the ray hit the light itself just before the sampled point and light
     // near the emitter's plane is lost (a bias of several per cent seen on
     // the Cornell box's walls just below the light).
-    let origin = spawn_origin(p, ng, ls.wi);
+    let origin = spawn_origin(p, ng.unwrap_or(frame.n), ls.wi);
     let (shadow_dir, tmax) = if ls.dist.is_finite() {
         let target = p + ls.wi * ls.dist;
         let target = if ls.n == Vec3::ZERO {
@@ -265,16 +264,36 @@ pub(crate) fn radiance(
         if depth >= params.max_depth || last_segment {
             break;
         }
-        let (mat, ns) = shade(scene, prim, &hit, p, n, -dir);
-        let mat = &mat;
+        // Only primitives with attributes (or textured materials) need
+        // shading work; the rest use their material as it is.
+        let shaded;
+        let (mat, shading_normal) = if prim.attributes == NO_ATTRIBUTES {
+            (&scene.materials[prim.material as usize], None)
+        } else {
+            let (m, ns) = shade(scene, prim, &hit, p, n, -dir);
+            shaded = m;
+            (&shaded, ns)
+        };
         if mat.one_sided() && !front {
             break; // the back of a one-sided surface is a black absorber
         }
-        let frame = Frame::new(ns);
+        let frame = Frame::new(shading_normal.unwrap_or(n));
         let wo = frame.to_local(-dir);
         let u = VertexSamples::new(sampler, vertex);
         if !mat.is_delta() {
-            l += beta * sample_direct(scene, params, choice, mat, &frame, n, p, wo, &u, rays);
+            l += beta
+                * sample_direct(
+                    scene,
+                    params,
+                    choice,
+                    mat,
+                    &frame,
+                    shading_normal.map(|_| n),
+                    p,
+                    wo,
+                    &u,
+                    rays,
+                );
             last_segment = params.first_vertex_only;
         }
         let Some(bs) = mat.sample(wo, u.lobe, u.bsdf) else {
@@ -297,7 +316,7 @@ pub(crate) fn radiance(
             beta /= q;
         }
         let wi = frame.to_world(bs.wi);
-        if ns != n && wi.dot(n) * bs.wi.z <= 0.0 {
+        if shading_normal.is_some() && wi.dot(n) * bs.wi.z <= 0.0 {
             break; // sampled about the shading normal into the wrong geometric side
         }
         org = spawn_origin(p, n, wi);

@@ -193,7 +193,7 @@ impl Scene {
                 )),
             })
             .collect::<Result<Vec<_>, _>>()?;
-        let albedo_textures = desc
+        let albedo_textures: Vec<Option<u32>> = desc
             .materials
             .values()
             .map(|m| match m {
@@ -407,6 +407,18 @@ impl Scene {
                     }
                 }
             });
+        }
+        // A textured material needs shading work on every primitive it
+        // covers, which the integrator keys on the primitive's attributes.
+        for p in prims.iter_mut() {
+            let textured = albedo_textures[p.material as usize].is_some();
+            if textured && p.attributes == NO_ATTRIBUTES {
+                attributes.push(TriangleAttributes {
+                    normals: None,
+                    uvs: None,
+                });
+                p.attributes = attributes.len() as u32 - 1;
+            }
         }
         let triangle_count = prims
             .iter()
