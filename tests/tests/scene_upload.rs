@@ -1,6 +1,6 @@
 //! Scenes from real tools uploaded to a real coordinator over HTTP and
 //! rendered by a real worker over gRPC: USD, OBJ + MTL in a zip bundle and
-//! glTF render on the farm to the same bits as the core renders them
+//! glTF (and a textured, smooth-shaded OBJ) render on the farm to the same bits as the core renders them
 //! locally, and every malformed or oversized upload gets its own 4xx with
 //! a message naming the file, the element or the limit, while the
 //! coordinator keeps serving.
@@ -25,6 +25,28 @@ usemtl lamp
 f 2 3 7 6
 ";
 const CUBE_MTL: &str = "newmtl red\nKd 0.8 0.1 0.1\nnewmtl lamp\nKd 0.5 0.5 0.5\nKe 4 4 4\n";
+
+/// A floor with texture coordinates and smooth normals, textured by `map_Kd`.
+const TEXTURED_OBJ: &str = "mtllib m.mtl\nusemtl checker
+v -1 0 1\nv 1 0 1\nv 1 0 -1\nv -1 0 -1
+vt 0 0\nvt 2 0\nvt 2 2\nvt 0 2
+vn 0.2 1 0\nvn -0.2 1 0\nvn 0 1 0.3\nvn 0 1 -0.3
+f 1/1/1 2/2/2 3/3/3 4/4/4
+";
+
+/// A 2 × 2 checker PNG.
+fn checker_png() -> Vec<u8> {
+    let img = image::RgbImage::from_fn(2, 2, |x, y| {
+        image::Rgb(if (x + y) % 2 == 0 {
+            [230, 40, 40]
+        } else {
+            [40, 40, 230]
+        })
+    });
+    let mut out = Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
 
 fn zip_of(entries: &[(&str, &[u8])], method: zip::CompressionMethod) -> Vec<u8> {
     let mut w = zip::ZipWriter::new(Cursor::new(Vec::new()));
@@ -135,6 +157,20 @@ async fn scenes_in_every_format_render_on_the_farm_to_the_local_bits() -> Result
             zip_of(
                 &[("tri.bin", &tri), ("tri.gltf", gltf.as_bytes())],
                 zip::CompressionMethod::Stored,
+            ),
+        ),
+        (
+            "textured.zip",
+            zip_of(
+                &[
+                    ("floor.obj", TEXTURED_OBJ.as_bytes()),
+                    (
+                        "m.mtl",
+                        b"newmtl checker\nKd 1 1 1\nmap_Kd tex/checker.png\n",
+                    ),
+                    ("tex/checker.png", &checker_png()),
+                ],
+                zip::CompressionMethod::Deflated,
             ),
         ),
     ];
