@@ -201,9 +201,31 @@ async fn malformed_and_oversized_uploads_get_a_specific_4xx_and_the_farm_keeps_s
         c.scene_limits.max_uncompressed_bytes = 1 << 20;
         c.scene_limits.max_triangles = 1000;
         c.scene_limits.max_entries = 16;
+        c.scene_limits.max_texture_dimension = 64;
     })
     .await?;
     let api = farm.api();
+    let textured = |png: &[u8]| {
+        zip_of(
+            &[
+                ("floor.obj", TEXTURED_OBJ.as_bytes()),
+                ("m.mtl", b"newmtl checker\nmap_Kd tex/checker.png\n"),
+                ("tex/checker.png", png),
+            ],
+            zip::CompressionMethod::Stored,
+        )
+    };
+    let truncated_png = {
+        let png = checker_png();
+        png[..png.len() / 2].to_vec()
+    };
+    let wide_png = {
+        let mut out = Cursor::new(Vec::new());
+        image::RgbImage::new(65, 1)
+            .write_to(&mut out, image::ImageFormat::Png)
+            .unwrap();
+        out.into_inner()
+    };
     let usd_mesh = |counts: &str, indices: &str| {
         format!(
             "#usda 1.0\ndef Mesh \"wall\" {{\n int[] faceVertexCounts = [{counts}]\n int[] faceVertexIndices = [{indices}]\n point3f[] points = [(0,0,0), (1,0,0), (0,1,0)]\n}}\n"
@@ -278,6 +300,18 @@ async fn malformed_and_oversized_uploads_get_a_specific_4xx_and_the_farm_keeps_s
             "max_entries",
         ),
         ("noise.bin", vec![0xff, 0xfe, 0x00, 0x80], 422, "not a scene"),
+        ("badtex.zip", textured(&truncated_png), 422, "tex/checker.png"),
+        ("widetex.zip", textured(&wide_png), 422, "max_texture_dimension"),
+        (
+            "texels.json",
+            br#"{"format":1,"camera":{"position":[0,0,3],"look_at":[0,0,0],"fov_y_degrees":40},
+                "materials":{"m":{"type":"diffuse-texture","texture":"t"}},
+                "textures":{"t":{"type":"rgb8","width":2,"height":2,"data":"AAAA"}},
+                "shapes":[{"type":"sphere","center":[0,0,0],"radius":1,"material":"m"}]}"#
+                .to_vec(),
+            422,
+            "textures.t.data`: holds 3 bytes",
+        ),
     ];
     for (name, bytes, status, names_it) in cases {
         let (got, body) = upload(&api, name, bytes).await?;

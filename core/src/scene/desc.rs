@@ -261,8 +261,9 @@ impl SceneDesc {
             .validate()
             .map_err(|m| SceneError::invalid("camera", m))?;
         for (name, t) in &self.textures {
-            t.validate()
-                .map_err(|msg| SceneError::invalid(format!("textures.{name}"), msg))?;
+            t.validate().map_err(|(field, msg)| {
+                SceneError::invalid(format!("textures.{name}{field}"), msg)
+            })?;
         }
         for (name, m) in &self.materials {
             m.validate(&self.textures)
@@ -369,10 +370,10 @@ impl TextureDesc {
     /// texel offsets must fit comfortably in 32-bit arithmetic.
     pub const MAX_DIMENSION: u32 = 1 << 15;
 
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), (String, String)> {
         match self {
             TextureDesc::File { path } => crate::import::check_relative_reference(path)
-                .map_err(|reason| format!(".path `{path}` {reason}")),
+                .map_err(|reason| (".path".into(), format!("`{path}` {reason}"))),
             TextureDesc::Rgb8 {
                 width,
                 height,
@@ -380,15 +381,19 @@ impl TextureDesc {
             } => {
                 let max = Self::MAX_DIMENSION;
                 if *width == 0 || *height == 0 || *width > max || *height > max {
-                    return Err(format!(
-                        "is {width}×{height} texels; each side must be in 1..={max}"
+                    return Err((
+                        String::new(),
+                        format!("is {width}×{height} texels; each side must be in 1..={max}"),
                     ));
                 }
                 let expected = *width as u64 * *height as u64 * 3;
                 if data.len() as u64 != expected {
-                    return Err(format!(
-                        ".data holds {} bytes; {width}×{height} RGB texels need {expected}",
-                        data.len()
+                    return Err((
+                        ".data".into(),
+                        format!(
+                            "holds {} bytes; {width}×{height} RGB texels need {expected}",
+                            data.len()
+                        ),
                     ));
                 }
                 Ok(())
