@@ -21,6 +21,9 @@ pub(crate) struct Camera {
     height: f32,
     lens_radius: f32,
     focus_distance: f32,
+    /// Clipping distances along the viewing axis (0 and ∞ without clipping).
+    near: f32,
+    far: f32,
 }
 
 impl Camera {
@@ -41,13 +44,28 @@ impl Camera {
             height: height as f32,
             lens_radius: desc.aperture_radius,
             focus_distance: desc.focus_distance.unwrap_or((target - origin).length()),
+            near: desc.clip.map_or(0.0, |c| c[0]),
+            far: desc.clip.map_or(f32::INFINITY, |c| c[1]),
         }
     }
 
-    /// Primary ray (origin, unit direction) through `pixel + offset`; `lens`
-    /// is used only by a thin-lens camera.
+    /// Primary ray (origin, unit direction, farthest distance it may hit
+    /// at) through `pixel + offset`; `lens` is used only by a thin-lens camera.
     #[inline]
-    pub(crate) fn ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3) {
+    pub(crate) fn ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3, f32) {
+        let (org, dir) = self.unclipped_ray(px, py, offset, lens);
+        if self.near == 0.0 && self.far == f32::INFINITY {
+            return (org, dir, f32::INFINITY);
+        }
+        // Every ray starts on the lens plane (camera-space z = 0), so the
+        // clipping plane at depth z is z / cos θ along it.
+        let cos = -dir.dot(self.back);
+        let (t_near, t_far) = (self.near / cos, self.far / cos);
+        (org + dir * t_near, dir, t_far - t_near)
+    }
+
+    #[inline]
+    fn unclipped_ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3) {
         let u = (px as f32 + offset.x) / self.width;
         let v = (py as f32 + offset.y) / self.height;
         let local = Vec3::new(
@@ -85,12 +103,12 @@ mod tests {
             .unwrap()
             .camera;
         let cam = Camera::new(&desc, 256, 256);
-        let (o, d) = cam.ray(128, 128, Vec2::ZERO, Vec2::ZERO);
+        let (o, d, _) = cam.ray(128, 128, Vec2::ZERO, Vec2::ZERO);
         assert_eq!(o, Vec3::new(0.0, 0.0, 3.9));
         assert!((d - Vec3::new(0.0, 0.0, -1.0)).length() < 1e-6);
-        let (_, left) = cam.ray(0, 128, Vec2::ZERO, Vec2::ZERO);
+        let (_, left, _) = cam.ray(0, 128, Vec2::ZERO, Vec2::ZERO);
         assert!(left.x < 0.0, "column 0 must look towards −x (red wall)");
-        let (_, top) = cam.ray(128, 0, Vec2::ZERO, Vec2::ZERO);
+        let (_, top, _) = cam.ray(128, 0, Vec2::ZERO, Vec2::ZERO);
         assert!(top.y > 0.0, "row 0 must look up");
     }
 
@@ -104,7 +122,7 @@ mod tests {
         let cam = Camera::new(&desc, 64, 64);
         let offset = Vec2::new(0.3, 0.7);
         // Where the pinhole ray of this pixel position crosses the focus plane z = 3.9 − 2.5.
-        let (o, d) = Camera::new(
+        let (o, d, _) = Camera::new(
             &CameraDesc {
                 aperture_radius: 0.0,
                 ..desc.clone()
@@ -120,7 +138,7 @@ mod tests {
             Vec2::new(0.9, 0.5),
             Vec2::new(0.4, 0.95),
         ] {
-            let (o, d) = cam.ray(10, 50, offset, lens);
+            let (o, d, _) = cam.ray(10, 50, offset, lens);
             let hit = o + d * ((focus.z - o.z) / d.z);
             assert!((hit - focus).length() < 1e-5, "{hit} vs {focus}");
             assert!(
@@ -130,5 +148,21 @@ mod tests {
             origins.push(o);
         }
         assert!(origins[0] != origins[1], "a lens, not a pinhole");
+    }
+
+    #[test]
+    fn clipped_rays_span_exactly_the_slab_between_the_clipping_planes() {
+        let mut desc = crate::scene::SceneDesc::builtin("cornell-box")
+            .unwrap()
+            .camera;
+        desc.clip = Some([1.0, 3.0]);
+        let cam = Camera::new(&desc, 64, 64);
+        for (px, py) in [(0, 0), (32, 32), (63, 10)] {
+            let (o, d, tmax) = cam.ray(px, py, Vec2::splat(0.5), Vec2::ZERO);
+            // Depth along the viewing axis (−z from z = 3.9) of both ends.
+            let depth = |p: Vec3| 3.9 - p.z;
+            assert!((depth(o) - 1.0).abs() < 1e-5, "{o}");
+            assert!((depth(o + d * tmax) - 3.0).abs() < 1e-5, "{}", o + d * tmax);
+        }
     }
 }

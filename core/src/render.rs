@@ -72,8 +72,9 @@ pub fn render_tile_cancellable(
                 for index in samples.first()..samples.end() {
                     let sampler = Sampler::new(settings.seed, x, y, index);
                     let c = sampler.group(0);
-                    let (org, dir) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-                    let l = radiance(scene, &params, org, dir, &sampler, &mut row_rays);
+                    let (org, dir, tmax) =
+                        camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
+                    let l = radiance(scene, &params, org, dir, tmax, &sampler, &mut row_rays);
                     sums.add_sample(l.to_array());
                 }
             }
@@ -153,9 +154,9 @@ pub fn render_pixel_sample(
     let params = Params::new(settings);
     let sampler = Sampler::new(settings.seed, x, y, index);
     let c = sampler.group(0);
-    let (org, dir) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
+    let (org, dir, tmax) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
     let mut rays = 0;
-    radiance(scene, &params, org, dir, &sampler, &mut rays).to_array()
+    radiance(scene, &params, org, dir, tmax, &sampler, &mut rays).to_array()
 }
 
 // Workers share one compiled scene across threads.

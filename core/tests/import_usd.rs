@@ -79,6 +79,12 @@ fn the_usd_cornell_box_imports_its_walls_materials_light_and_camera() {
         "{:?}",
         desc.camera.up
     );
+    // The authored clippingRange (0.1, 100), in metres at metersPerUnit 1.
+    let [near, far] = desc.camera.clip.expect("clippingRange is authored");
+    assert!(
+        (near - 0.1).abs() < 1e-6 && (far - 100.0).abs() < 1e-4,
+        "{near} {far}"
+    );
 }
 
 #[test]

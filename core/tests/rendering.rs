@@ -239,6 +239,7 @@ fn no_camera_ray_escapes_a_closed_rotated_cube() {
             fov_y_degrees: 150.0,
             aperture_radius: 0.0,
             focus_distance: None,
+            clip: None,
         };
         let sums = render(&desc, &settings(160, 160, IntegratorKind::Path, 1), 4);
         let leaked = sums.pixels().iter().filter(|p| p.mean()[0] > 0.0).count();
@@ -645,4 +646,36 @@ fn shading_normals_make_a_faceted_sphere_shade_like_the_round_one() {
         smooth < 0.3 * flat,
         "RMSE against the analytic sphere: smooth {smooth:.4}, flat {flat:.4}"
     );
+}
+
+#[test]
+fn clipping_planes_hide_exactly_what_lies_outside_them() {
+    // The box spans depths 2.9 (its open front) to 4.9 (the back wall) from the camera.
+    let mut desc = SceneDesc::builtin("cornell-box").unwrap();
+    let s = settings(24, 24, IntegratorKind::Path, 8);
+    let unclipped = render(&desc, &s, 4);
+    desc.camera.clip = Some([0.0, 100.0]);
+    assert_eq!(
+        render(&desc, &s, 4),
+        unclipped,
+        "planes around the scene change nothing"
+    );
+    for clip in [[0.0, 2.8], [4.95, 10.0]] {
+        desc.camera.clip = Some(clip);
+        let img = render(&desc, &s, 4);
+        assert!(
+            img.pixels().iter().all(|p| p.mean() == [0.0; 3]),
+            "{clip:?}: all of the box is clipped away"
+        );
+    }
+    // Clipping the front half away shows the back wall through the boxes' cut.
+    desc.camera.clip = Some([4.0, 10.0]);
+    let img = render(&desc, &s, 4);
+    let lit = img.pixels().iter().filter(|p| p.mean()[0] > 0.0).count();
+    assert!(
+        lit > 24 * 24 / 4,
+        "the back of the box is still seen ({lit} pixels)"
+    );
+    desc.camera.clip = Some([3.0, 2.0]);
+    assert!(Scene::build(&desc).is_err(), "near must be below far");
 }

@@ -8,7 +8,8 @@
 //! roughness, as in our format. `emissiveFactor × emissive_strength` makes an
 //! emitter. `KHR_lights_punctual`: point → point light, directional →
 //! distant light, spot → spot light (glTF's cone falloff). The
-//! first camera in the scene is used; otherwise one frames the geometry.
+//! first camera in the scene is used, its znear/zfar as clipping planes;
+//! otherwise one frames the geometry.
 //! A base-colour texture (PNG or JPEG, embedded, in a buffer view or a file
 //! next to the scene) multiplies a diffuse base colour factor per texel,
 //! looked up with the texture's `TEXCOORD_n` (v flipped: glTF's v points
@@ -309,8 +310,14 @@ pub(crate) fn import_with_limits(
             && let gltf::camera::Projection::Perspective(p) = cam.projection()
         {
             let eye = world.transform_point3(Vec3::ZERO);
-            let forward = world.transform_vector3(Vec3::NEG_Z).normalize_or_zero();
+            let axis = world.transform_vector3(Vec3::NEG_Z);
+            let forward = axis.normalize_or_zero();
             let up = world.transform_vector3(Vec3::Y).normalize_or_zero();
+            // znear and zfar are in the camera node's units; no zfar is infinite.
+            let scale = axis.length();
+            let near = p.znear() * scale;
+            let far = p.zfar().map_or(f32::MAX, |f| f * scale);
+            let clip = (near >= 0.0 && near < far && far.is_finite()).then_some([near, far]);
             camera = Some(CameraDesc {
                 position: eye.to_array(),
                 look_at: (eye + forward).to_array(),
@@ -318,6 +325,7 @@ pub(crate) fn import_with_limits(
                 fov_y_degrees: p.yfov().to_degrees(),
                 aperture_radius: 0.0,
                 focus_distance: None,
+                clip,
             });
         }
         if let Some(light) = node.light() {

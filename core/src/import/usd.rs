@@ -33,8 +33,8 @@
 //!   angle unless `normalize`); `DomeLight` → constant environment (the core
 //!   has no environment maps, so `texture:file` is not used).
 //! - The first perspective `Camera`: focalLength and verticalAperture give
-//!   the field of view; fStop/focusDistance a thin lens. Clipping ranges do
-//!   not exist in the core and are ignored.
+//!   the field of view; fStop/focusDistance a thin lens; an authored
+//!   `clippingRange` clips camera rays.
 //!
 //! Every file the stage opens goes through [`BundleResolver`]: only plain
 //! relative paths inside the upload resolve.
@@ -910,6 +910,31 @@ impl Reader<'_> {
         } else {
             (0.0, None)
         };
+        // Honoured where authored (USD's fallback, 1 to 10⁶ units, would
+        // clip scenes that never meant to be clipped).
+        let clip = match self.value(prim, "clippingRange")? {
+            None => None,
+            Some(v) => {
+                let [near, far] = match v {
+                    Value::Vec2f(r) => [r.x as f64, r.y as f64],
+                    Value::Vec2d(r) => [r.x, r.y],
+                    other => {
+                        return Err(
+                            self.err(prim, format!("clippingRange {other:?} is not a float2"))
+                        );
+                    }
+                };
+                let scale = world.transform_vector3(DVec3::NEG_Z).length();
+                let clip = [(near * scale) as f32, (far * scale) as f32];
+                if !(clip[0] >= 0.0 && clip[0] < clip[1] && clip[1].is_finite()) {
+                    return Err(self.err(
+                        prim,
+                        format!("clippingRange ({near}, {far}) must have 0 ≤ near < far"),
+                    ));
+                }
+                Some(clip)
+            }
+        };
         self.camera = Some(CameraDesc {
             position: eye.as_vec3().to_array(),
             look_at: (eye + forward).as_vec3().to_array(),
@@ -917,6 +942,7 @@ impl Reader<'_> {
             fov_y_degrees: fov,
             aperture_radius,
             focus_distance,
+            clip,
         });
         Ok(())
     }

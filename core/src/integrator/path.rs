@@ -196,12 +196,14 @@ fn sample_direct(
     f * ls.li * (wi.z.abs() * weight / light_pdf)
 }
 
-/// Radiance arriving at the camera along `org + t·dir` for one sample.
+/// Radiance arriving at the camera along `org + t·dir`, t < `tmax` (the
+/// far clipping distance), for one sample.
 pub(crate) fn radiance(
     scene: &Scene,
     params: &Params,
     mut org: Vec3,
     mut dir: Vec3,
+    mut tmax: f32,
     sampler: &Sampler,
     rays: &mut u64,
 ) -> Vec3 {
@@ -240,7 +242,7 @@ pub(crate) fn radiance(
         };
     loop {
         *rays += 1;
-        let Some(hit) = scene.geometry.intersect(org, dir, f32::INFINITY) else {
+        let Some(hit) = scene.geometry.intersect(org, dir, tmax) else {
             if let Some(env) = scene.environment {
                 let light = &scene.lights[env as usize];
                 let w = emitter_weight(specular, prev_pdf, &|| {
@@ -321,6 +323,7 @@ pub(crate) fn radiance(
         }
         org = spawn_origin(p, n, wi);
         dir = wi.normalize();
+        tmax = f32::INFINITY;
         depth += 1;
     }
     // Every estimator above is guarded (zero pdfs, grazing angles, degenerate

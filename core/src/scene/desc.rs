@@ -87,6 +87,11 @@ pub struct CameraDesc {
     /// Distance of the plane in focus; defaults to |look_at − position|.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub focus_distance: Option<f32>,
+    /// `[near, far]` clipping planes, as distances along the viewing axis:
+    /// camera rays see no surface nearer than `near` or farther than `far`
+    /// (beyond `far` they see the environment). None: no clipping.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clip: Option<[f32; 2]>,
 }
 
 /// glTF's default outer cone angle, π/4.
@@ -322,6 +327,7 @@ impl CameraDesc {
             fov_y_degrees,
             aperture_radius: 0.0,
             focus_distance: None,
+            clip: None,
         }
     }
 
@@ -360,6 +366,13 @@ impl CameraDesc {
             && !(d > 0.0 && d.is_finite())
         {
             return Err(format!("focus_distance must be > 0 and finite, got {d}"));
+        }
+        if let Some([near, far]) = self.clip
+            && !(near >= 0.0 && near < far && far.is_finite())
+        {
+            return Err(format!(
+                "clip must be [near, far] with 0 ≤ near < far, both finite, got [{near}, {far}]"
+            ));
         }
         Ok(())
     }
