@@ -9,6 +9,7 @@ pub mod accum;
 mod bsdf;
 mod bvh;
 mod camera;
+mod envmap;
 pub mod import;
 mod integrator;
 mod light;

@@ -4,13 +4,17 @@
 
 use std::f32::consts::PI;
 
+use std::sync::Arc;
+
 use glam::{DVec3, Vec2, Vec3};
+
+use crate::envmap::EnvMap;
 
 use crate::accum::LUMINANCE;
 use crate::sampling::{Frame, uniform_cone, uniform_sphere, uniform_triangle};
 use crate::settings::RectLightSampling;
 
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Debug)]
 pub(crate) enum Light {
     /// Radiant intensity `intensity` from a point.
     Point { position: Vec3, intensity: Vec3 },
@@ -28,6 +32,8 @@ pub(crate) enum Light {
     },
     /// Uniform radiance from all directions.
     Environment { radiance: Vec3 },
+    /// Radiance `scale ×` an image from all directions, sampled ∝ its luminance.
+    EnvironmentMap { scale: Vec3, map: Arc<EnvMap> },
     /// One-sided rectangle `corner + s·ex + t·ey`, s,t ∈ [0,1], ex ⟂ ey, emitting along `normal`.
     Rect {
         corner: Vec3,
@@ -210,13 +216,17 @@ impl Light {
         )
     }
 
-    /// Radiance emitted towards a point that sees the emitting side.
-    pub(crate) fn radiance(&self) -> Vec3 {
+    /// Radiance emitted towards a point that sees the emitting side along
+    /// `dir` (from the point towards the light; only environment maps
+    /// depend on it).
+    #[inline]
+    pub(crate) fn radiance(&self, dir: Vec3) -> Vec3 {
         match *self {
             Light::Environment { radiance }
             | Light::Rect { radiance, .. }
             | Light::Triangle { radiance, .. }
             | Light::Sphere { radiance, .. } => radiance,
+            Light::EnvironmentMap { scale, ref map } => scale * map.radiance(dir),
             Light::Point { .. } | Light::Distant { .. } | Light::Spot { .. } => Vec3::ZERO,
         }
     }
@@ -236,6 +246,9 @@ impl Light {
             } => 2.0 * PI * (1.0 - 0.5 * (cos_inner + cos_outer)) * luminance(intensity),
             Light::Distant { irradiance, .. } => PI * r2 * luminance(irradiance),
             Light::Environment { radiance } => 4.0 * PI * PI * r2 * luminance(radiance),
+            Light::EnvironmentMap { scale, ref map } => {
+                4.0 * PI * PI * r2 * luminance(scale) * map.mean_luminance()
+            }
             Light::Rect {
                 ex, ey, radiance, ..
             } => PI * ex.cross(ey).length() * luminance(radiance),
@@ -313,6 +326,17 @@ impl Light {
                 delta: false,
                 n: Vec3::ZERO,
             }),
+            Light::EnvironmentMap { scale, ref map } => {
+                let (wi, pdf) = map.sample(u)?;
+                Some(LightSample {
+                    wi,
+                    dist: f32::INFINITY,
+                    li: scale * map.radiance(wi),
+                    pdf,
+                    delta: false,
+                    n: Vec3::ZERO,
+                })
+            }
             Light::Rect {
                 corner,
                 ex,
@@ -397,6 +421,7 @@ impl Light {
         match *self {
             Light::Point { .. } | Light::Distant { .. } | Light::Spot { .. } => 0.0,
             Light::Environment { .. } => 1.0 / (4.0 * PI),
+            Light::EnvironmentMap { ref map, .. } => map.pdf(wi),
             Light::Rect {
                 corner,
                 ex,

@@ -737,3 +737,81 @@ def SphereLight "lamp" (prepend apiSchemas = ["ShapingAPI"]) {
     let img = render(&desc, 2);
     assert!(img.mean_rgb().iter().all(|v| v.is_finite()));
 }
+
+#[test]
+fn a_usd_dome_light_with_a_latlong_exr_lights_from_its_image() {
+    let usda = r#"#usda 1.0
+(
+    upAxis = "Y"
+    metersPerUnit = 1
+)
+def Sphere "ball" { double radius = 1 }
+def DomeLight "sky" {
+    float inputs:intensity = 2
+    asset inputs:texture:file = @maps/sky.exr@
+    token inputs:texture:format = "latlong"
+}
+"#;
+    // Bright upper half, black lower half.
+    let sky = image::Rgb32FImage::from_fn(16, 8, |_, y| {
+        image::Rgb(if y < 4 { [1.0, 0.9, 0.8] } else { [0.0; 3] })
+    });
+    let mut exr = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb32F(sky)
+        .write_to(&mut exr, image::ImageFormat::OpenExr)
+        .unwrap();
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for (name, data) in [
+        ("dome.usda", usda.as_bytes()),
+        ("maps/sky.exr", exr.get_ref()),
+    ] {
+        w.start_file(name, zip::write::SimpleFileOptions::default())
+            .unwrap();
+        std::io::Write::write_all(&mut w, data).unwrap();
+    }
+    let bundle = w.finish().unwrap().into_inner();
+    let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
+    assert_eq!(
+        desc.lights,
+        [LightDesc::EnvironmentMap {
+            texture: "maps/sky.exr".into(),
+            scale: [2.0; 3],
+            transform: None
+        }]
+    );
+    let farm_core::scene::TextureDesc::RgbF32 { width, height, .. } = desc.textures["maps/sky.exr"]
+    else {
+        panic!("an EXR decodes to linear floats")
+    };
+    assert_eq!((width, height), (16, 8));
+    let scene = Scene::build(&desc).unwrap();
+    let img = render_tile(
+        &scene,
+        &RenderSettings::new(32, 32),
+        TileRect::full(32, 32).unwrap(),
+        SampleRange::new(0, 16).unwrap(),
+    );
+    assert!(
+        img.pixels()
+            .iter()
+            .all(|p| p.mean().iter().all(|v| v.is_finite()))
+    );
+    // Lit from above: the ball's top is bright, its bottom dark.
+    let (top, bottom) = (
+        img.pixel(16, 9).unwrap().mean(),
+        img.pixel(16, 23).unwrap().mean(),
+    );
+    assert!(
+        top[0] > 0.1 && top[0] > 5.0 * bottom[0],
+        "top {top:?}, bottom {bottom:?}"
+    );
+
+    let cube_map = usda.replace("\"latlong\"", "\"cubeMapVerticalCross\"");
+    let err = load(
+        Some("dome.usda"),
+        cube_map.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("cubeMapVerticalCross"), "{err}");
+}

@@ -679,3 +679,109 @@ fn clipping_planes_hide_exactly_what_lies_outside_them() {
     desc.camera.clip = Some([3.0, 2.0]);
     assert!(Scene::build(&desc).is_err(), "near must be below far");
 }
+
+/// A 32 × 16 sky: a gradient from a dim ground to a blue zenith, and a small
+/// sun of radiance 200 (a few texels) high in the +x, +z quadrant.
+fn sky() -> farm_core::scene::TextureDesc {
+    let (w, h) = (32u32, 16u32);
+    let mut data = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            let up = 1.0 - (y as f32 + 0.5) / h as f32;
+            let sun = (x == 11 || x == 12) && y == 4;
+            data.extend(if sun {
+                [200.0, 190.0, 170.0]
+            } else {
+                [0.1 + 0.3 * up, 0.1 + 0.4 * up, 0.1 + 0.8 * up]
+            });
+        }
+    }
+    farm_core::scene::TextureDesc::RgbF32 {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+#[test]
+fn estimators_agree_under_an_environment_map_and_a_constant_map_is_the_constant_environment() {
+    let mut desc = furnace(0.6);
+    desc.textures.insert("sky".into(), sky());
+    desc.lights = vec![LightDesc::EnvironmentMap {
+        texture: "sky".into(),
+        scale: [1.0; 3],
+        transform: Some(TransformDesc {
+            rotate: Some(RotateDesc {
+                axis: [0.0, 1.0, 0.0],
+                degrees: 30.0,
+            }),
+            ..TransformDesc::default()
+        }),
+    }];
+    assert_eq!(
+        SceneDesc::from_json(&desc.to_json()).unwrap(),
+        desc,
+        "float texels survive JSON"
+    );
+    // The sphere's pixels only: the sky behind it is seen directly by all.
+    let sphere = |sums: &TileSums| -> Vec<PixelSums> {
+        let mut out = Vec::new();
+        for y in 0..32u32 {
+            for x in 0..32u32 {
+                if (x as f32 - 15.5).hypot(y as f32 - 15.5) < 11.0 {
+                    out.push(*sums.pixel(x, y).unwrap());
+                }
+            }
+        }
+        out
+    };
+    let results: Vec<(IntegratorKind, f64, f64)> = [
+        IntegratorKind::PathBsdf,
+        IntegratorKind::PathNee,
+        IntegratorKind::Path,
+    ]
+    .into_iter()
+    .map(|k| {
+        let px = sphere(&render(&desc, &settings(32, 32, k, 6), 256));
+        let refs: Vec<&PixelSums> = px.iter().collect();
+        let (m, e) = mean_and_error(&refs, 0);
+        (k, m, e)
+    })
+    .collect();
+    for a in &results {
+        for b in &results {
+            let tol = 3.0 * (a.2 * a.2 + b.2 * b.2).sqrt();
+            assert!(
+                (a.1 - b.1).abs() <= tol,
+                "{} mean {} vs {} mean {} (3σ = {tol})",
+                a.0,
+                a.1,
+                b.0,
+                b.1
+            );
+        }
+    }
+    // Light sampling pays: next-event estimation ∝ the sky's luminance has
+    // a far smaller error than hoping BSDF samples find the sun.
+    assert!(results[1].2 < 0.5 * results[0].2, "{results:?}");
+
+    // A map of constant radiance 0.7 lights like the constant environment.
+    desc.textures.insert(
+        "sky".into(),
+        farm_core::scene::TextureDesc::RgbF32 {
+            width: 4,
+            height: 2,
+            data: vec![0.7; 24],
+        },
+    );
+    let map = render(&desc, &settings(32, 32, IntegratorKind::Path, 6), 64);
+    desc.lights = vec![LightDesc::Environment { radiance: [0.7; 3] }];
+    let constant = render(&desc, &settings(32, 32, IntegratorKind::Path, 6), 64);
+    let (a, b) = (sphere(&map), sphere(&constant));
+    let (ra, rb): (Vec<&PixelSums>, Vec<&PixelSums>) = (a.iter().collect(), b.iter().collect());
+    let ((ma, ea), (mb, eb)) = (mean_and_error(&ra, 1), mean_and_error(&rb, 1));
+    assert!(
+        (ma - mb).abs() <= 3.0 * (ea * ea + eb * eb).sqrt() + 1e-4,
+        "map {ma} ± {ea} vs constant {mb} ± {eb}"
+    );
+}

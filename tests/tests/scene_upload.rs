@@ -310,7 +310,7 @@ async fn malformed_and_oversized_uploads_get_a_specific_4xx_and_the_farm_keeps_s
                 "shapes":[{"type":"sphere","center":[0,0,0],"radius":1,"material":"m"}]}"#
                 .to_vec(),
             422,
-            "textures.t.data`: holds 3 bytes",
+            "textures.t.data`: holds 3 values",
         ),
     ];
     for (name, bytes, status, names_it) in cases {

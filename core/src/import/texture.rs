@@ -1,6 +1,8 @@
-//! Images referenced by imported materials, decoded (PNG or JPEG) into the
-//! scene description's 8-bit sRGB texels. Dimensions are checked against
-//! the limits from the header, before any pixel is decoded.
+//! Images referenced by imported materials and lights, decoded into the
+//! scene description's texels: 8-bit images (PNG, JPEG) stay 8-bit sRGB,
+//! high-dynamic-range ones (OpenEXR, Radiance HDR) become linear floats.
+//! Dimensions are checked against the limits from the header, before any
+//! pixel is decoded.
 
 use std::io::Cursor;
 
@@ -36,8 +38,28 @@ pub(crate) fn decode(
         .with_guessed_format()
         .map_err(|e| malformed(format!("texture: {e}")))?
         .decode()
-        .map_err(|e| malformed(format!("texture: {e}")))?
-        .into_rgb8();
+        .map_err(|e| malformed(format!("texture: {e}")))?;
+    if matches!(
+        image,
+        image::DynamicImage::ImageRgb32F(_) | image::DynamicImage::ImageRgba32F(_)
+    ) {
+        let image = image.into_rgb32f();
+        let (width, height) = image.dimensions();
+        let data = image.into_raw();
+        if let Some(i) = data.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+            return Err(malformed(format!(
+                "texel {} holds {}; radiance must be finite and ≥ 0",
+                i / 3,
+                data[i]
+            )));
+        }
+        return Ok(TextureDesc::RgbF32 {
+            width,
+            height,
+            data,
+        });
+    }
+    let image = image.into_rgb8();
     Ok(TextureDesc::Rgb8 {
         width: image.width(),
         height: image.height(),
@@ -48,8 +70,19 @@ pub(crate) fn decode(
 /// Mean linear RGB of decoded texels: what a material whose colour cannot
 /// vary over the surface (a conductor's reflectance) takes from a texture.
 pub(crate) fn mean_linear_rgb(texture: &TextureDesc) -> [f32; 3] {
-    let TextureDesc::Rgb8 { data, .. } = texture else {
-        return [1.0; 3];
+    let data = match texture {
+        TextureDesc::Rgb8 { data, .. } => data,
+        TextureDesc::RgbF32 { data, .. } => {
+            let n = (data.len() / 3).max(1) as f64;
+            let mut sum = [0f64; 3];
+            for p in data.chunks_exact(3) {
+                for (s, &v) in sum.iter_mut().zip(p) {
+                    *s += v as f64;
+                }
+            }
+            return sum.map(|s| (s / n) as f32);
+        }
+        TextureDesc::File { .. } => return [1.0; 3],
     };
     let n = (data.len() / 3).max(1) as f64;
     let mut sum = [0f64; 3];

@@ -30,8 +30,8 @@
 //!   a spot along −Z when `shaping:cone:angle` < 90° (inner angle
 //!   angle × (1 − softness));
 //!   `DistantLight` → distant light of irradiance L (× the cone's solid
-//!   angle unless `normalize`); `DomeLight` → constant environment (the core
-//!   has no environment maps, so `texture:file` is not used).
+//!   angle unless `normalize`); `DomeLight` → constant environment, or an
+//!   environment map from its latlong `texture:file`.
 //! - The first perspective `Camera`: focalLength and verticalAperture give
 //!   the field of view; fStop/focusDistance a thin lens; an authored
 //!   `clippingRange` clips camera rays.
@@ -389,7 +389,7 @@ impl Reader<'_> {
             "Cube" => self.cube(prim, &world, binding.as_deref())?,
             "Camera" => self.camera(prim, &world)?,
             "RectLight" | "DiskLight" | "SphereLight" | "DistantLight" | "DomeLight" => {
-                self.light(prim, &type_name, &world)?
+                self.light(prim, &type_name, &world, &root)?
             }
             _ => {}
         }
@@ -505,6 +505,66 @@ impl Reader<'_> {
         self.bound
             .insert(path.to_string(), (name.clone(), emission));
         Ok((name, emission))
+    }
+
+    /// A DomeLight of radiance `radiance`: constant, or its latlong
+    /// `texture:file` turned by `local` (its transform below the stage's
+    /// up-axis and unit conversion, so the pole follows the stage's up axis
+    /// as DomeLight_1's `poleAxis = "scene"` has it).
+    fn dome(
+        &mut self,
+        prim: &Prim,
+        radiance: DVec3,
+        local: &DMat4,
+    ) -> Result<LightDesc, ImportError> {
+        let file = match self
+            .value(prim, "inputs:texture:file")?
+            .or(self.value(prim, "texture:file")?)
+        {
+            Some(Value::AssetPath(a)) => a.authored_path,
+            Some(Value::String(s)) => s,
+            _ => String::new(),
+        };
+        if file.is_empty() {
+            return Ok(LightDesc::Environment {
+                radiance: radiance.as_vec3().to_array(),
+            });
+        }
+        let format = self
+            .token(prim, "inputs:texture:format")?
+            .or(self.token(prim, "texture:format")?);
+        if let Some(f) = format.filter(|f| f != "latlong" && f != "automatic") {
+            return Err(self.err(
+                prim,
+                format!("texture:format `{f}` is not supported; give the dome a latlong image"),
+            ));
+        }
+        let resolved = self.texture_path(prim, &file)?;
+        let bytes = self
+            .files
+            .read(&resolved)
+            .ok_or_else(|| ImportError::Reference {
+                file: self.file.to_string(),
+                reference: file.clone(),
+                reason: super::NOT_FOUND.into(),
+            })?;
+        let decoded = super::texture::decode(&resolved, &bytes, self.limits)?;
+        self.textures.insert(resolved.clone(), decoded);
+        // The rotation part only (Gram–Schmidt; scale and mirroring dropped).
+        let x = local.x_axis.truncate().normalize_or_zero();
+        let y = local.y_axis.truncate();
+        let y = (y - x * y.dot(x)).normalize_or_zero();
+        let z = x.cross(y);
+        let rotation = glam::DMat3::from_cols(x, y, z);
+        let transform = (rotation.is_finite()
+            && z != DVec3::ZERO
+            && !rotation.abs_diff_eq(glam::DMat3::IDENTITY, 1e-9))
+        .then(|| transform_desc(&Mat4::from_mat3(rotation.as_mat3())));
+        Ok(LightDesc::EnvironmentMap {
+            texture: resolved,
+            scale: radiance.as_vec3().to_array(),
+            transform,
+        })
     }
 
     /// A texture's authored asset path, relative to the root layer.
@@ -947,7 +1007,13 @@ impl Reader<'_> {
         Ok(())
     }
 
-    fn light(&mut self, prim: &Prim, kind: &str, world: &DMat4) -> Result<(), ImportError> {
+    fn light(
+        &mut self,
+        prim: &Prim,
+        kind: &str,
+        world: &DMat4,
+        root: &DMat4,
+    ) -> Result<(), ImportError> {
         let intensity = self.scalar(prim, &["inputs:intensity", "intensity"], 1.0)?;
         let exposure = self.scalar(prim, &["inputs:exposure", "exposure"], 0.0)?;
         let color = self.vec3(prim, &["inputs:color", "color"], DVec3::ONE)?;
@@ -1081,9 +1147,10 @@ impl Reader<'_> {
                     irradiance: irradiance.as_vec3().to_array(),
                 });
             }
-            _ => self.lights.push(LightDesc::Environment {
-                radiance: radiance.as_vec3().to_array(),
-            }),
+            _ => {
+                let light = self.dome(prim, radiance, &(root.inverse() * *world))?;
+                self.lights.push(light)
+            }
         }
         Ok(())
     }

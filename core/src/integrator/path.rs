@@ -249,7 +249,7 @@ pub(crate) fn radiance(
                     scene.light_choice.pmf(env)
                         * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
                 });
-                l += beta * light.radiance() * w;
+                l += beta * light.radiance(dir) * w;
             }
             break;
         };
@@ -261,7 +261,7 @@ pub(crate) fn radiance(
             let w = emitter_weight(specular, prev_pdf, &|| {
                 scene.light_choice.pmf(prim.light) * light.pdf(prev_p, dir, hit.t, n, params.rect)
             });
-            l += beta * light.radiance() * w;
+            l += beta * light.radiance(dir) * w;
         }
         if depth >= params.max_depth || last_segment {
             break;

@@ -51,6 +51,38 @@ pub enum TextureDesc {
         #[serde(with = "base64_bytes")]
         data: Vec<u8>,
     },
+    /// Decoded linear texels (high-dynamic-range images: EXR, Radiance
+    /// HDR): RGB triples of little-endian f32, rows from the top; base64.
+    RgbF32 {
+        width: u32,
+        height: u32,
+        #[serde(with = "base64_f32")]
+        data: Vec<f32>,
+    },
+}
+
+/// f32s as one base64 string of their little-endian bytes in JSON.
+mod base64_f32 {
+    use serde::{Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(values: &[f32], s: S) -> Result<S::Ok, S::Error> {
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        super::base64_bytes::serialize(&bytes, s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f32>, D::Error> {
+        let bytes = super::base64_bytes::deserialize(d)?;
+        if bytes.len() % 4 != 0 {
+            return Err(serde::de::Error::custom(format!(
+                "{} bytes is not a whole number of f32s",
+                bytes.len()
+            )));
+        }
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
+    }
 }
 
 /// Bytes as one base64 string (RFC 4648, with padding) in JSON.
@@ -233,6 +265,19 @@ pub enum LightDesc {
     },
     /// Uniform radiance from every direction (a constant dome).
     Environment { radiance: Vec3Desc },
+    /// Radiance from every direction given by a latitude–longitude image,
+    /// times `scale`, turned by the rotation `transform`. The OpenEXR
+    /// convention USD's DomeLight uses: the top row looks along +y, the
+    /// bottom row along −y, the centre column along +z, a quarter in from
+    /// the left along +x, the left and right edges along −z.
+    /// Importance-sampled by the image's luminance.
+    EnvironmentMap {
+        texture: String,
+        #[serde(default = "unit_scale")]
+        scale: Vec3Desc,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        transform: Option<TransformDesc>,
+    },
 }
 
 impl SceneDesc {
@@ -278,8 +323,24 @@ impl SceneDesc {
             s.validate(&self.materials)
                 .map_err(|(field, msg)| SceneError::invalid(format!("shapes[{i}]{field}"), msg))?;
         }
+        let environments = self
+            .lights
+            .iter()
+            .filter(|l| {
+                matches!(
+                    l,
+                    LightDesc::Environment { .. } | LightDesc::EnvironmentMap { .. }
+                )
+            })
+            .count();
+        if environments > 1 {
+            return Err(SceneError::invalid(
+                "lights",
+                format!("{environments} environment lights; a scene has at most one"),
+            ));
+        }
         for (i, l) in self.lights.iter().enumerate() {
-            l.validate()
+            l.validate(&self.textures)
                 .map_err(|(field, msg)| SceneError::invalid(format!("lights[{i}]{field}"), msg))?;
         }
         Ok(())
@@ -387,31 +448,45 @@ impl TextureDesc {
         match self {
             TextureDesc::File { path } => crate::import::check_relative_reference(path)
                 .map_err(|reason| (".path".into(), format!("`{path}` {reason}"))),
-            TextureDesc::Rgb8 {
+            TextureDesc::RgbF32 {
                 width,
                 height,
                 data,
             } => {
-                let max = Self::MAX_DIMENSION;
-                if *width == 0 || *height == 0 || *width > max || *height > max {
-                    return Err((
-                        String::new(),
-                        format!("is {width}×{height} texels; each side must be in 1..={max}"),
-                    ));
-                }
-                let expected = *width as u64 * *height as u64 * 3;
-                if data.len() as u64 != expected {
+                Self::check_size(*width, *height, data.len())?;
+                if let Some(i) = data.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
                     return Err((
                         ".data".into(),
-                        format!(
-                            "holds {} bytes; {width}×{height} RGB texels need {expected}",
-                            data.len()
-                        ),
+                        format!("value {i} is {}; texels must be finite and ≥ 0", data[i]),
                     ));
                 }
                 Ok(())
             }
+            TextureDesc::Rgb8 {
+                width,
+                height,
+                data,
+            } => Self::check_size(*width, *height, data.len()),
         }
+    }
+
+    /// The dimensions are in range and `len` values fill them with RGB triples.
+    fn check_size(width: u32, height: u32, len: usize) -> Result<(), (String, String)> {
+        let max = Self::MAX_DIMENSION;
+        if width == 0 || height == 0 || width > max || height > max {
+            return Err((
+                String::new(),
+                format!("is {width}×{height} texels; each side must be in 1..={max}"),
+            ));
+        }
+        let expected = width as u64 * height as u64 * 3;
+        if len as u64 != expected {
+            return Err((
+                ".data".into(),
+                format!("holds {len} values; {width}×{height} RGB texels need {expected}"),
+            ));
+        }
+        Ok(())
     }
 }
 
@@ -607,7 +682,7 @@ impl TransformDesc {
 }
 
 impl LightDesc {
-    fn validate(&self) -> Result<(), (String, String)> {
+    fn validate(&self, textures: &BTreeMap<String, TextureDesc>) -> Result<(), (String, String)> {
         match self {
             LightDesc::Point {
                 position,
@@ -653,6 +728,37 @@ impl LightDesc {
                 check_color("intensity", intensity, None)
             }
             LightDesc::Environment { radiance } => check_color("radiance", radiance, None),
+            LightDesc::EnvironmentMap {
+                texture,
+                scale,
+                transform,
+            } => {
+                if !textures.contains_key(texture) {
+                    return Err((
+                        ".texture".into(),
+                        format!(
+                            "unknown texture `{texture}` (defined: {})",
+                            textures.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
+                }
+                if let Some(t) = transform {
+                    t.validate().map_err(|m| (".transform".to_string(), m))?;
+                    let m = glam::Mat3::from_mat4(t.to_mat4());
+                    let off = (m.transpose() * m - glam::Mat3::IDENTITY)
+                        .to_cols_array()
+                        .iter()
+                        .fold(0.0f32, |a, x| a.max(x.abs()));
+                    if off > 1e-4 || m.determinant() <= 0.0 {
+                        return Err((
+                            ".transform".into(),
+                            "must be a rotation (an environment cannot be scaled, sheared or mirrored)"
+                                .into(),
+                        ));
+                    }
+                }
+                check_color("scale", scale, None)
+            }
         }
     }
 }

@@ -13,6 +13,7 @@ pub use desc::*;
 
 use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
 use crate::bvh::Geometry;
+use crate::envmap::EnvMap;
 use crate::light::{Light, LightDistribution};
 use crate::shape::{
     NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape, Sphere, Triangle, TriangleAttributes,
@@ -177,21 +178,7 @@ impl Scene {
         let textures = desc
             .textures
             .iter()
-            .map(|(name, t)| match t {
-                TextureDesc::Rgb8 {
-                    width,
-                    height,
-                    data,
-                } => Ok(Texture::new(*width, *height, data.clone())),
-                TextureDesc::File { path } => Err(SceneError::invalid(
-                    format!("textures.{name}"),
-                    format!(
-                        "refers to the file `{path}`, which was not loaded: load scenes that \
-                         reference files with `farm_core::import::load` (as `render --scene` \
-                         and the farm do), which decodes it"
-                    ),
-                )),
-            })
+            .map(|(name, t)| texture_of(name, t))
             .collect::<Result<Vec<_>, _>>()?;
         let albedo_textures: Vec<Option<u32>> = desc
             .materials
@@ -406,6 +393,23 @@ impl Scene {
                         radiance: radiance.into(),
                     }
                 }
+                LightDesc::EnvironmentMap {
+                    ref texture,
+                    scale,
+                    ref transform,
+                } => {
+                    environment = Some(lights.len() as u32);
+                    let rotation = transform
+                        .as_ref()
+                        .map_or(glam::Mat3::IDENTITY, |t| glam::Mat3::from_mat4(t.to_mat4()));
+                    Light::EnvironmentMap {
+                        scale: scale.into(),
+                        map: std::sync::Arc::new(EnvMap::new(
+                            texture_of(texture, &desc.textures[texture])?,
+                            rotation,
+                        )),
+                    }
+                }
             });
         }
         // A textured material needs shading work on every primitive it
@@ -477,6 +481,30 @@ impl Scene {
             return false;
         }
         self.geometry.occluded(org.into(), d / len, tmax)
+    }
+}
+
+/// The renderer's form of a texture description.
+fn texture_of(name: &str, t: &TextureDesc) -> Result<Texture, SceneError> {
+    match t {
+        TextureDesc::Rgb8 {
+            width,
+            height,
+            data,
+        } => Ok(Texture::srgb8(*width, *height, data.clone())),
+        TextureDesc::RgbF32 {
+            width,
+            height,
+            data,
+        } => Ok(Texture::linear(*width, *height, data.clone())),
+        TextureDesc::File { path } => Err(SceneError::invalid(
+            format!("textures.{name}"),
+            format!(
+                "refers to the file `{path}`, which was not loaded: load scenes that \
+                 reference files with `farm_core::import::load` (as `render --scene` and \
+                 the farm do), which decodes it"
+            ),
+        )),
     }
 }
 
