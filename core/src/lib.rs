@@ -12,6 +12,9 @@ mod camera;
 mod envmap;
 pub mod import;
 mod integrator;
+#[cfg(feature = "kernels")]
+#[doc(hidden)]
+pub mod kernels;
 mod light;
 pub mod output;
 pub mod render;

@@ -1,0 +1,156 @@
+//! `cargo bench -p farm-core --bench kernels --features kernels`: the hot
+//! kernels one at a time, as nanoseconds per call on one thread — the
+//! sampler, the triangle test, BVH closest-hit and shadow queries on the
+//! Cornell box (coherent camera-like and incoherent random rays), BSDF
+//! sampling and next-event light sampling. Each runs the renderer's own
+//! code (`farm_core::kernels` wraps it); inputs are precomputed so only the
+//! kernel is timed. Figures are printed, not asserted.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use farm_core::kernels::{self, BsdfKind, PreparedTriangle};
+use farm_core::{Scene, SceneDesc};
+
+/// splitmix64 in [0, 1): benchmark inputs, not render samples.
+struct Rng(u64);
+
+impl Rng {
+    fn f32(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn unit_vector(&mut self) -> [f32; 3] {
+        let z = 1.0 - 2.0 * self.f32();
+        let r = (1.0 - z * z).max(0.0).sqrt();
+        let phi = std::f32::consts::TAU * self.f32();
+        [r * phi.cos(), r * phi.sin(), z]
+    }
+}
+
+/// Times `f` over `inputs` (several rounds, best kept) and prints ns/call.
+fn time<T>(name: &str, inputs: &[T], mut f: impl FnMut(&T) -> bool) {
+    let mut best = f64::INFINITY;
+    let mut hits = 0usize;
+    for _ in 0..5 {
+        hits = 0;
+        let start = Instant::now();
+        for x in inputs {
+            hits += black_box(f(black_box(x))) as usize;
+        }
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    println!(
+        "{name:<44} {:>8.1} ns/call   ({:.1} M/s, {:.0} % true)",
+        best * 1e9 / inputs.len() as f64,
+        inputs.len() as f64 / best / 1e6,
+        100.0 * hits as f64 / inputs.len() as f64
+    );
+}
+
+fn main() {
+    let quick = std::env::var_os("BENCH_QUICK").is_some();
+    let n = if quick { 100_000 } else { 1_000_000 };
+    let mut rng = Rng(42);
+    let scene = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
+
+    let samples: Vec<(u32, u32, u32, u32)> = (0..n as u32)
+        .map(|i| (i % 512, (i / 512) % 512, i % 64, i % 17))
+        .collect();
+    time(
+        "sampler: one group (4 Sobol dimensions)",
+        &samples,
+        |&(x, y, i, g)| kernels::sampler_group(7, x, y, i, g)[0] < 0.5,
+    );
+
+    let tri = PreparedTriangle::new([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.0, 0.0]]);
+    let tri_rays: Vec<([f32; 3], [f32; 3])> = (0..n)
+        .map(|_| {
+            let target = [2.4 * rng.f32() - 1.2, 2.4 * rng.f32() - 1.2, 0.0];
+            let org = [0.3, -0.2, 3.0];
+            let d = [target[0] - org[0], target[1] - org[1], -3.0];
+            (org, d)
+        })
+        .collect();
+    time(
+        "triangle: watertight test + shear set-up",
+        &tri_rays,
+        |(o, d)| kernels::triangle_hit(&tri, *o, *d).is_some(),
+    );
+
+    // Camera-like rays (one origin, a fan of directions) and incoherent
+    // rays (random points inside the box, random directions).
+    let coherent: Vec<([f32; 3], [f32; 3])> = (0..n)
+        .map(|i| {
+            let (x, y) = (
+                (i % 1024) as f32 / 1024.0,
+                (i / 1024 % 1024) as f32 / 1024.0,
+            );
+            ([0.0, 0.0, 3.9], [(x - 0.5) * 0.7, (0.5 - y) * 0.7, -1.0])
+        })
+        .collect();
+    let incoherent: Vec<([f32; 3], [f32; 3])> = (0..n)
+        .map(|_| {
+            let p = [
+                1.8 * rng.f32() - 0.9,
+                1.8 * rng.f32() - 0.9,
+                1.8 * rng.f32() - 0.9,
+            ];
+            (p, rng.unit_vector())
+        })
+        .collect();
+    time(
+        "BVH closest hit, cornell-box, coherent",
+        &coherent,
+        |(o, d)| scene.intersect(*o, *d).is_some(),
+    );
+    time(
+        "BVH closest hit, cornell-box, incoherent",
+        &incoherent,
+        |(o, d)| scene.intersect(*o, *d).is_some(),
+    );
+    time(
+        "BVH shadow ray (t < 1), cornell-box, incoherent",
+        &incoherent,
+        |(o, d)| scene.occluded(*o, *d, 1.0),
+    );
+
+    let bsdf_inputs: Vec<([f32; 3], f32, [f32; 2])> = (0..n)
+        .map(|_| {
+            let mut w = rng.unit_vector();
+            w[2] = w[2].abs().max(1e-3);
+            (w, rng.f32(), [rng.f32(), rng.f32()])
+        })
+        .collect();
+    for (name, kind) in [
+        ("BSDF sample: diffuse", BsdfKind::Diffuse),
+        (
+            "BSDF sample: GGX conductor, roughness 0.3",
+            BsdfKind::RoughConductor,
+        ),
+        ("BSDF sample: smooth glass", BsdfKind::Glass),
+    ] {
+        time(name, &bsdf_inputs, |(wo, uc, u)| {
+            kernels::bsdf_sample(kind, *wo, *uc, *u).is_some()
+        });
+    }
+
+    let light_inputs: Vec<([f32; 3], f32, [f32; 2])> = (0..n)
+        .map(|_| {
+            let p = [
+                1.8 * rng.f32() - 0.9,
+                1.8 * rng.f32() - 0.9,
+                1.8 * rng.f32() - 0.9,
+            ];
+            (p, rng.f32(), [rng.f32(), rng.f32()])
+        })
+        .collect();
+    time(
+        "light sample (choice + point), cornell-box",
+        &light_inputs,
+        |(p, uc, u)| kernels::light_sample(&scene, *p, *uc, *u).is_some(),
+    );
+}

@@ -1,0 +1,73 @@
+//! The renderer's hot kernels behind a small public face, for
+//! `cargo bench -p farm-core --bench kernels --features kernels` only: each
+//! wraps one internal routine exactly as the integrator calls it, so the
+//! benchmark times the real code. Not part of the supported API (compiled
+//! only with the `kernels` feature).
+
+use glam::{Vec2, Vec3};
+
+use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
+use crate::sampler::Sampler;
+use crate::scene::Scene;
+use crate::shape::{RayShear, Triangle, intersect_triangle};
+
+/// Four Sobol dimensions (one group) of sample `index` of pixel (x, y).
+pub fn sampler_group(seed: u64, x: u32, y: u32, index: u32, group: u32) -> [f32; 4] {
+    Sampler::new(seed, x, y, index).group(group)
+}
+
+/// A triangle prepared for [`triangle_hit`] (its geometric normal precomputed).
+pub struct PreparedTriangle(Triangle);
+
+impl PreparedTriangle {
+    pub fn new(p: [[f32; 3]; 3]) -> PreparedTriangle {
+        let p = p.map(Vec3::from);
+        let n = (p[1] - p[0]).cross(p[2] - p[0]).normalize();
+        PreparedTriangle(Triangle { p, n })
+    }
+}
+
+/// The watertight ray/triangle test, including the per-ray shear set-up.
+pub fn triangle_hit(t: &PreparedTriangle, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+    let ray = RayShear::new(org.into(), dir.into());
+    intersect_triangle(&t.0, &ray, 0.0, f32::INFINITY).map(|h| h.0)
+}
+
+/// Which BSDF [`bsdf_sample`] draws from.
+#[derive(Clone, Copy, Debug)]
+pub enum BsdfKind {
+    Diffuse,
+    /// Gold-like GGX conductor of roughness 0.3.
+    RoughConductor,
+    /// Smooth glass of index 1.5.
+    Glass,
+}
+
+/// One BSDF sample for outgoing direction `wo` (local frame, z = normal);
+/// returns the sample's pdf.
+pub fn bsdf_sample(kind: BsdfKind, wo: [f32; 3], uc: f32, u: [f32; 2]) -> Option<f32> {
+    let m = match kind {
+        BsdfKind::Diffuse => Material::Diffuse(Diffuse {
+            albedo: Vec3::splat(0.8),
+        }),
+        BsdfKind::RoughConductor => Material::Conductor(Conductor {
+            eta: Vec3::new(0.143, 0.374, 1.442),
+            k: Vec3::new(3.983, 2.385, 1.603),
+            ggx: Ggx::from_roughness(0.3),
+        }),
+        BsdfKind::Glass => Material::Dielectric(Dielectric {
+            eta: 1.5,
+            ggx: Ggx::from_roughness(0.0),
+        }),
+    };
+    m.sample(Vec3::from(wo), uc, Vec2::from(u)).map(|s| s.pdf)
+}
+
+/// One next-event light sample from `p` as the path tracer draws it:
+/// light choice ∝ power, then a point on that light. Returns the product
+/// of the choice's probability and the sample's solid-angle pdf.
+pub fn light_sample(scene: &Scene, p: [f32; 3], u_choice: f32, u: [f32; 2]) -> Option<f32> {
+    let (index, pmf) = scene.light_choice.sample(u_choice)?;
+    let s = scene.lights[index as usize].sample(p.into(), Vec2::from(u), Default::default())?;
+    Some(pmf * s.pdf)
+}
