@@ -4,7 +4,8 @@
 
 use std::time::Duration;
 
-use glam::Vec3;
+use glam::{UVec2, Vec3};
+use obvhs::faststack::{FastStack, StackStack};
 use obvhs::{BvhBuildParams, cwbvh::CwBvh, ray::Ray, ray::RayHit};
 
 use crate::shape::{Primitive, RayShear, Shape, intersect_sphere, intersect_triangle, to_a};
@@ -18,6 +19,50 @@ pub(crate) struct Hit {
     /// Barycentrics of p1 and p2 (triangles only).
     pub b1: f32,
     pub b2: f32,
+}
+
+/// Depth of obvhs' traversal stack (its `TRAVERSAL_STACK_SIZE`).
+const STACK_SIZE: usize = 32;
+
+/// The traversal's node stack, kept by the caller across rays: obvhs' own
+/// entry points build and zero a fresh 256-byte stack for every ray, which
+/// was 2.8 % of a cornell-box sample's instructions.
+pub(crate) struct Scratch(StackStack<UVec2, STACK_SIZE>);
+
+/// The ray's octant as obvhs' node test expects it (its private
+/// `ray_get_octant_inv4`): per byte, 4/2/1 where x/y/z are non-negative.
+#[inline(always)]
+fn octant_inv4(dir: glam::Vec3A) -> u32 {
+    (if dir.x < 0.0 { 0 } else { 0x0404_0404 })
+        | (if dir.y < 0.0 { 0 } else { 0x0202_0202 })
+        | (if dir.z < 0.0 { 0 } else { 0x0101_0101 })
+}
+
+/// State for obvhs' `traverse!` macro (the fields of its `Traversal`) with
+/// the stack borrowed from a [`Scratch`]; the scalars stay locals, so the
+/// optimiser keeps them in registers.
+struct TraversalState<'a> {
+    stack: &'a mut StackStack<UVec2, STACK_SIZE>,
+    current_group: UVec2,
+    primitive_group: UVec2,
+    oct_inv4: u32,
+    primitive_id: u32,
+    hitmask: u32,
+}
+
+impl<'a> TraversalState<'a> {
+    #[inline(always)]
+    fn new(scratch: &'a mut Scratch, dir: glam::Vec3A) -> Self {
+        scratch.0.clear();
+        TraversalState {
+            stack: &mut scratch.0,
+            current_group: UVec2::new(0, 0x8000_0000),
+            primitive_group: UVec2::ZERO,
+            oct_inv4: octant_inv4(dir),
+            primitive_id: 0,
+            hitmask: 0,
+        }
+    }
 }
 
 /// Up to this many primitives, the BVH is built with obvhs' slow preset.
@@ -65,35 +110,59 @@ impl Geometry {
         &self.primitives
     }
 
+    /// Traversal state to reuse across the rays one thread traces.
+    pub(crate) fn scratch(&self) -> Scratch {
+        Scratch(StackStack::default())
+    }
+
     /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit length.
     #[inline]
-    pub(crate) fn intersect(&self, org: Vec3, dir: Vec3, tmax: f32) -> Option<Hit> {
+    pub(crate) fn intersect(
+        &self,
+        org: Vec3,
+        dir: Vec3,
+        tmax: f32,
+        scratch: &mut Scratch,
+    ) -> Option<Hit> {
         let bvh = self.bvh.as_ref()?;
         let shear = RayShear::new(org, dir);
-        let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
+        let mut ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut hit = RayHit::none();
-        // A hit the closure reports is always nearer than the current tmax,
-        // so obvhs accepts it: the last barycentrics written are the closest's.
+        // A hit reported here is always nearer than the current tmax, so the
+        // last barycentrics written are the closest's.
         let mut bary = (0.0f32, 0.0f32);
-        bvh.ray_traverse(ray, &mut hit, |r, id| {
-            let prim = &self.primitives[id];
-            match &prim.shape {
-                Shape::Triangle(t) => match intersect_triangle(t, &shear, r.tmin, r.tmax) {
-                    Some((tt, b1, b2)) => {
-                        bary = (b1, b2);
-                        tt
-                    }
-                    None => f32::INFINITY,
-                },
-                Shape::Sphere(s) => match intersect_sphere(s, org, dir, r.tmin, r.tmax) {
-                    Some(tt) => {
-                        bary = (0.0, 0.0);
-                        tt
-                    }
-                    None => f32::INFINITY,
-                },
+        let mut state = TraversalState::new(scratch, ray.direction);
+        let mut node;
+        obvhs::traverse!(
+            bvh,
+            node,
+            state,
+            node.intersect_ray(&ray, state.oct_inv4),
+            {
+                let id = state.primitive_id;
+                let t = match &self.primitives[id as usize].shape {
+                    Shape::Triangle(t) => match intersect_triangle(t, &shear, ray.tmin, ray.tmax) {
+                        Some((tt, b1, b2)) => {
+                            bary = (b1, b2);
+                            tt
+                        }
+                        None => f32::INFINITY,
+                    },
+                    Shape::Sphere(s) => match intersect_sphere(s, org, dir, ray.tmin, ray.tmax) {
+                        Some(tt) => {
+                            bary = (0.0, 0.0);
+                            tt
+                        }
+                        None => f32::INFINITY,
+                    },
+                };
+                if t < ray.tmax {
+                    hit.primitive_id = id;
+                    hit.t = t;
+                    ray.tmax = t;
+                }
             }
-        });
+        );
         (hit.t < tmax).then_some(Hit {
             t: hit.t,
             prim: hit.primitive_id,
@@ -104,19 +173,35 @@ impl Geometry {
 
     /// Whether anything blocks `org + t·dir` for t in (0, tmax).
     #[inline]
-    pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32) -> bool {
+    pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
         let Some(bvh) = self.bvh.as_ref() else {
             return false;
         };
         let shear = RayShear::new(org, dir);
         let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
-        !bvh.ray_traverse_miss(ray, |r, id| match &self.primitives[id].shape {
-            Shape::Triangle(t) => {
-                intersect_triangle(t, &shear, r.tmin, r.tmax).map_or(f32::INFINITY, |h| h.0)
-            }
-            Shape::Sphere(s) => {
-                intersect_sphere(s, org, dir, r.tmin, r.tmax).unwrap_or(f32::INFINITY)
-            }
-        })
+        let mut state = TraversalState::new(scratch, ray.direction);
+        let mut node;
+        let mut blocked = false;
+        'traversal: {
+            obvhs::traverse!(
+                bvh,
+                node,
+                state,
+                node.intersect_ray(&ray, state.oct_inv4),
+                {
+                    let t = match &self.primitives[state.primitive_id as usize].shape {
+                        Shape::Triangle(t) => intersect_triangle(t, &shear, ray.tmin, ray.tmax)
+                            .map_or(f32::INFINITY, |h| h.0),
+                        Shape::Sphere(s) => intersect_sphere(s, org, dir, ray.tmin, ray.tmax)
+                            .unwrap_or(f32::INFINITY),
+                    };
+                    if t < ray.tmax {
+                        blocked = true;
+                        break 'traversal;
+                    }
+                }
+            );
+        }
+        blocked
     }
 }

@@ -67,6 +67,7 @@ pub fn render_tile_cancellable(
             }
             let y = tile.y() + row as u32;
             let mut row_rays = 0u64;
+            let mut scratch = scene.geometry.scratch();
             for (col, sums) in out.iter_mut().enumerate() {
                 let x = tile.x() + col as u32;
                 for index in samples.first()..samples.end() {
@@ -74,7 +75,16 @@ pub fn render_tile_cancellable(
                     let c = sampler.group(0);
                     let (org, dir, tmax) =
                         camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-                    let l = radiance(scene, &params, org, dir, tmax, &sampler, &mut row_rays);
+                    let l = radiance(
+                        scene,
+                        &params,
+                        org,
+                        dir,
+                        tmax,
+                        &sampler,
+                        &mut row_rays,
+                        &mut scratch,
+                    );
                     sums.add_sample(l.to_array());
                 }
             }
@@ -156,7 +166,18 @@ pub fn render_pixel_sample(
     let c = sampler.group(0);
     let (org, dir, tmax) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
     let mut rays = 0;
-    radiance(scene, &params, org, dir, tmax, &sampler, &mut rays).to_array()
+    let mut scratch = scene.geometry.scratch();
+    radiance(
+        scene,
+        &params,
+        org,
+        dir,
+        tmax,
+        &sampler,
+        &mut rays,
+        &mut scratch,
+    )
+    .to_array()
 }
 
 // Workers share one compiled scene across threads.

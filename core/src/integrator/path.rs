@@ -16,7 +16,7 @@ use glam::{Vec2, Vec3};
 
 use super::{Params, Strategy};
 use crate::bsdf::Material;
-use crate::bvh::Hit;
+use crate::bvh::{Hit, Scratch};
 use crate::light::LightDistribution;
 use crate::sampler::Sampler;
 use crate::sampling::{Frame, power_heuristic};
@@ -137,6 +137,7 @@ fn sample_direct(
     wo: Vec3,
     u: &VertexSamples,
     rays: &mut u64,
+    scratch: &mut Scratch,
 ) -> Vec3 {
     let Some((index, pmf)) = choice.sample(u.light_choice) else {
         return Vec3::ZERO;
@@ -184,7 +185,7 @@ fn sample_direct(
         (ls.wi, f32::INFINITY)
     };
     *rays += 1;
-    if scene.geometry.occluded(origin, shadow_dir, tmax) {
+    if scene.geometry.occluded(origin, shadow_dir, tmax, scratch) {
         return Vec3::ZERO;
     }
     let light_pdf = pmf * ls.pdf;
@@ -197,7 +198,9 @@ fn sample_direct(
 }
 
 /// Radiance arriving at the camera along `org + t·dir`, t < `tmax` (the
-/// far clipping distance), for one sample.
+/// far clipping distance), for one sample. `rays` counts the rays traced
+/// and `scratch` is the thread's traversal stack.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn radiance(
     scene: &Scene,
     params: &Params,
@@ -206,6 +209,7 @@ pub(crate) fn radiance(
     mut tmax: f32,
     sampler: &Sampler,
     rays: &mut u64,
+    scratch: &mut Scratch,
 ) -> Vec3 {
     let mut l = Vec3::ZERO;
     let mut beta = Vec3::ONE;
@@ -242,7 +246,7 @@ pub(crate) fn radiance(
         };
     loop {
         *rays += 1;
-        let Some(hit) = scene.geometry.intersect(org, dir, tmax) else {
+        let Some(hit) = scene.geometry.intersect(org, dir, tmax, scratch) else {
             if let Some(env) = scene.environment {
                 let light = &scene.lights[env as usize];
                 let w = emitter_weight(specular, prev_pdf, &|| {
@@ -295,6 +299,7 @@ pub(crate) fn radiance(
                     wo,
                     &u,
                     rays,
+                    scratch,
                 );
             last_segment = params.first_vertex_only;
         }

@@ -468,7 +468,12 @@ impl Scene {
             return None;
         }
         self.geometry
-            .intersect(org.into(), d / len, f32::INFINITY)
+            .intersect(
+                org.into(),
+                d / len,
+                f32::INFINITY,
+                &mut self.geometry.scratch(),
+            )
             .map(|h| h.t)
     }
 
@@ -480,7 +485,8 @@ impl Scene {
         if !(len > 0.0 && len.is_finite()) {
             return false;
         }
-        self.geometry.occluded(org.into(), d / len, tmax)
+        self.geometry
+            .occluded(org.into(), d / len, tmax, &mut self.geometry.scratch())
     }
 }
 
