@@ -317,6 +317,11 @@ async fn create_job(
     tenant: Tenant,
     ApiJson(request): ApiJson<CreateJobRequest>,
 ) -> Result<(StatusCode, Json<JobView>), Response> {
+    // Validation first: a request that is refused anyway (400/422) must not
+    // spend the tenant's submission budget.
+    let spec = request
+        .validate(tenant.clone(), &app.scheduler.config().limits)
+        .map_err(|e| ApiError::from(e).into_response())?;
     if let Err(wait) = app.submissions.check(&tenant, Instant::now()) {
         metrics::counter!("farm_http_refused_total", "reason" => "submit_rate").increment(1);
         return Err(limits::too_many(
@@ -329,9 +334,6 @@ async fn create_job(
             wait,
         ));
     }
-    let spec = request
-        .validate(tenant, &app.scheduler.config().limits)
-        .map_err(|e| ApiError::from(e).into_response())?;
     let view = app
         .scheduler
         .create_job(spec)

@@ -47,6 +47,16 @@ async fn submissions_over_a_tenants_rate_are_429_and_other_tenants_are_unaffecte
     let alice = Api::with_token(&farm.http, alice_token);
     let bob = Api::with_token(&farm.http, bob_token);
     let body = Render::small().job_body();
+    // A submission refused as invalid spends none of the budget.
+    let mut invalid = body.clone();
+    invalid["width"] = json!(0);
+    let r = alice
+        .client()
+        .post(alice.url("/api/v1/jobs"))
+        .json(&invalid)
+        .send()
+        .await?;
+    assert!(r.status().is_client_error() && r.status() != StatusCode::TOO_MANY_REQUESTS);
     alice.submit(&body).await?;
     alice.submit(&body).await?;
     let r = alice
