@@ -815,3 +815,42 @@ def DomeLight "sky" {
     .unwrap_err();
     assert!(err.to_string().contains("cubeMapVerticalCross"), "{err}");
 }
+
+#[test]
+fn several_constant_domes_add_up_and_a_textured_one_must_be_alone() {
+    let stage = |second: &str| {
+        format!(
+            "#usda 1.0\n(\n    upAxis = \"Y\"\n    metersPerUnit = 1\n)\ndef Sphere \"ball\" {{ double radius = 1 }}\ndef DomeLight \"a\" {{ float inputs:intensity = 0.5 }}\n{second}\n"
+        )
+    };
+    let desc = load(
+        Some("two.usda"),
+        stage("def DomeLight \"b\" { float inputs:intensity = 0.25 }").as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap();
+    assert_eq!(
+        desc.lights,
+        [LightDesc::Environment {
+            radiance: [0.75; 3]
+        }]
+    );
+    let mixed = stage("def DomeLight \"b\" { asset inputs:texture:file = @sky.exr@ }");
+    let mut exr = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb32F(image::Rgb32FImage::new(4, 2))
+        .write_to(&mut exr, image::ImageFormat::OpenExr)
+        .unwrap();
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for (name, data) in [("mixed.usda", mixed.as_bytes()), ("sky.exr", exr.get_ref())] {
+        w.start_file(name, zip::write::SimpleFileOptions::default())
+            .unwrap();
+        std::io::Write::write_all(&mut w, data).unwrap();
+    }
+    let bundle = w.finish().unwrap().into_inner();
+    let err = load(None, &bundle, &ImportLimits::default()).unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("2 DomeLights, one of them textured"),
+        "{err}"
+    );
+}

@@ -1208,6 +1208,39 @@ impl<T: Copy> FaceData<T> {
     }
 }
 
+/// A stage may hold several DomeLights; the core renders one environment.
+/// Constant domes add up exactly into one; a textured dome must be alone.
+fn merge_domes(file: &str, lights: Vec<LightDesc>) -> Result<Vec<LightDesc>, ImportError> {
+    let (domes, mut rest): (Vec<LightDesc>, Vec<LightDesc>) = lights.into_iter().partition(|l| {
+        matches!(
+            l,
+            LightDesc::Environment { .. } | LightDesc::EnvironmentMap { .. }
+        )
+    });
+    if domes.len() > 1 {
+        let mut sum = [0f32; 3];
+        for d in &domes {
+            let LightDesc::Environment { radiance } = d else {
+                return Err(malformed(
+                    file,
+                    format!(
+                        "{} DomeLights, one of them textured: the renderer takes one environment \
+                         map, so keep one textured dome (or only untextured ones, which add up)",
+                        domes.len()
+                    ),
+                ));
+            };
+            for c in 0..3 {
+                sum[c] += radiance[c];
+            }
+        }
+        rest.push(LightDesc::Environment { radiance: sum });
+    } else {
+        rest.extend(domes);
+    }
+    Ok(rest)
+}
+
 /// The scale of a similarity transform, `None` when the axes scale differently.
 fn uniform_scale(m: &DMat4) -> Option<f64> {
     let s = [m.x_axis, m.y_axis, m.z_axis].map(|c| c.truncate().length());
@@ -1319,6 +1352,7 @@ fn import_stage(
         textures,
         ..
     } = reader;
+    let lights = merge_domes(name, lights)?;
     finish(
         name,
         camera,
