@@ -102,20 +102,21 @@ fn main() {
             (p, rng.unit_vector())
         })
         .collect();
+    let mut q = scene.ray_query();
     time(
         "BVH closest hit, cornell-box, coherent",
         &coherent,
-        |(o, d)| scene.intersect(*o, *d).is_some(),
+        |(o, d)| q.intersect(*o, *d).is_some(),
     );
     time(
         "BVH closest hit, cornell-box, incoherent",
         &incoherent,
-        |(o, d)| scene.intersect(*o, *d).is_some(),
+        |(o, d)| q.intersect(*o, *d).is_some(),
     );
     time(
         "BVH shadow ray (t < 1), cornell-box, incoherent",
         &incoherent,
-        |(o, d)| scene.occluded(*o, *d, 1.0),
+        |(o, d)| q.occluded(*o, *d, 1.0),
     );
 
     let bsdf_inputs: Vec<([f32; 3], f32, [f32; 2])> = (0..n)

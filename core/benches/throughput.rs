@@ -154,14 +154,18 @@ fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
                 let hits: usize = pool.install(|| {
                     (0..rays)
                         .into_par_iter()
-                        .filter(|&i| {
-                            let (o, d) = make_ray(i, rays);
-                            if query == "shadow" {
-                                scene.occluded(o, d, f32::INFINITY)
-                            } else {
-                                scene.intersect(o, d).is_some()
-                            }
-                        })
+                        .map_init(
+                            || scene.ray_query(),
+                            |q, i| {
+                                let (o, d) = make_ray(i, rays);
+                                if query == "shadow" {
+                                    q.occluded(o, d, f32::INFINITY)
+                                } else {
+                                    q.intersect(o, d).is_some()
+                                }
+                            },
+                        )
+                        .filter(|&hit| hit)
                         .count()
                 });
                 let rate = rays as f64 / start.elapsed().as_secs_f64() / 1e6;

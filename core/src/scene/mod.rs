@@ -460,33 +460,59 @@ impl Scene {
     }
 
     /// Distance to the closest surface along a ray (`dir` need not be unit
-    /// length), `None` if it escapes: for tools and the ray-throughput benchmark.
+    /// length), `None` if it escapes. One-off queries; use
+    /// [`ray_query`](Self::ray_query) for many.
     pub fn intersect(&self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+        self.ray_query().intersect(org, dir)
+    }
+
+    /// Whether anything lies along `org + t·dir` for t in (0, tmax): the
+    /// shadow-ray query. One-off queries; use [`ray_query`](Self::ray_query) for many.
+    pub fn occluded(&self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+        self.ray_query().occluded(org, dir, tmax)
+    }
+
+    /// A ray caster for many queries from one thread (tools, benchmarks):
+    /// it keeps the traversal's stack between rays, as the renderer does.
+    pub fn ray_query(&self) -> RayQuery<'_> {
+        RayQuery {
+            scene: self,
+            scratch: self.geometry.scratch(),
+        }
+    }
+}
+
+/// Closest-hit and shadow queries against one scene, reusing their
+/// traversal state (see [`Scene::ray_query`]).
+pub struct RayQuery<'s> {
+    scene: &'s Scene,
+    scratch: crate::bvh::Scratch,
+}
+
+impl RayQuery<'_> {
+    /// As [`Scene::intersect`].
+    pub fn intersect(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
         let d = Vec3::from(dir);
         let len = d.length();
         if !(len > 0.0 && len.is_finite()) {
             return None;
         }
-        self.geometry
-            .intersect(
-                org.into(),
-                d / len,
-                f32::INFINITY,
-                &mut self.geometry.scratch(),
-            )
+        self.scene
+            .geometry
+            .intersect(org.into(), d / len, f32::INFINITY, &mut self.scratch)
             .map(|h| h.t)
     }
 
-    /// Whether anything lies along `org + t·dir` for t in (0, tmax): the
-    /// shadow-ray query, public for benchmarks.
-    pub fn occluded(&self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+    /// As [`Scene::occluded`].
+    pub fn occluded(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
         let d = Vec3::from(dir);
         let len = d.length();
         if !(len > 0.0 && len.is_finite()) {
             return false;
         }
-        self.geometry
-            .occluded(org.into(), d / len, tmax, &mut self.geometry.scratch())
+        self.scene
+            .geometry
+            .occluded(org.into(), d / len, tmax, &mut self.scratch)
     }
 }
 
