@@ -7,6 +7,17 @@ use farm_core::scene::{CameraDesc, LightDesc, MaterialDesc, ShapeDesc};
 use farm_core::{RenderSettings, SampleRange, Scene, SceneDesc, TileRect, TileSums, render_tile};
 
 const CORNELL: &[u8] = include_bytes!("fixtures/usd/cornell-box.usda");
+
+/// A zip bundle of `(name, bytes)` entries, in order (the first is the root).
+fn bundle(entries: &[(&str, &[u8])]) -> Vec<u8> {
+    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for (name, data) in entries {
+        w.start_file(*name, zip::write::SimpleFileOptions::default())
+            .unwrap();
+        std::io::Write::write_all(&mut w, data).unwrap();
+    }
+    w.finish().unwrap().into_inner()
+}
 const SIZE: u32 = 48;
 
 fn cornell() -> SceneDesc {
@@ -644,16 +655,10 @@ def Mesh "board" (prepend apiSchemas = ["MaterialBindingAPI"]) {
     })
     .write_to(&mut png, image::ImageFormat::Png)
     .unwrap();
-    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    for (name, data) in [
+    let bundle = bundle(&[
         ("board.usda", usda.as_bytes()),
         ("textures/wood.png", png.get_ref()),
-    ] {
-        w.start_file(name, zip::write::SimpleFileOptions::default())
-            .unwrap();
-        std::io::Write::write_all(&mut w, data).unwrap();
-    }
-    let bundle = w.finish().unwrap().into_inner();
+    ]);
     let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
     assert_eq!(
         desc.materials["usd:/wood"],
@@ -760,16 +765,10 @@ def DomeLight "sky" {
     image::DynamicImage::ImageRgb32F(sky)
         .write_to(&mut exr, image::ImageFormat::OpenExr)
         .unwrap();
-    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    for (name, data) in [
+    let bundle = bundle(&[
         ("dome.usda", usda.as_bytes()),
         ("maps/sky.exr", exr.get_ref()),
-    ] {
-        w.start_file(name, zip::write::SimpleFileOptions::default())
-            .unwrap();
-        std::io::Write::write_all(&mut w, data).unwrap();
-    }
-    let bundle = w.finish().unwrap().into_inner();
+    ]);
     let desc = load(None, &bundle, &ImportLimits::default()).unwrap();
     assert_eq!(
         desc.lights,
@@ -840,13 +839,7 @@ fn several_constant_domes_add_up_and_a_textured_one_must_be_alone() {
     image::DynamicImage::ImageRgb32F(image::Rgb32FImage::new(4, 2))
         .write_to(&mut exr, image::ImageFormat::OpenExr)
         .unwrap();
-    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    for (name, data) in [("mixed.usda", mixed.as_bytes()), ("sky.exr", exr.get_ref())] {
-        w.start_file(name, zip::write::SimpleFileOptions::default())
-            .unwrap();
-        std::io::Write::write_all(&mut w, data).unwrap();
-    }
-    let bundle = w.finish().unwrap().into_inner();
+    let bundle = bundle(&[("mixed.usda", mixed.as_bytes()), ("sky.exr", exr.get_ref())]);
     let err = load(None, &bundle, &ImportLimits::default()).unwrap_err();
     assert!(
         err.to_string()

@@ -35,6 +35,23 @@ fn mean_and_error(pixels: &[&PixelSums], channel: usize) -> (f64, f64) {
     (mean, var.sqrt())
 }
 
+/// Every pair of (integrator, mean, standard error) agrees within 3σ.
+fn agree_within_three_standard_errors(results: &[(IntegratorKind, f64, f64)]) {
+    for a in results {
+        for b in results {
+            let tol = 3.0 * (a.2 * a.2 + b.2 * b.2).sqrt();
+            assert!(
+                (a.1 - b.1).abs() <= tol,
+                "{} mean {} vs {} mean {} (3σ = {tol})",
+                a.0,
+                a.1,
+                b.0,
+                b.1
+            );
+        }
+    }
+}
+
 fn furnace(albedo: f32) -> SceneDesc {
     let mut desc = SceneDesc::builtin("furnace").unwrap();
     desc.materials.insert(
@@ -181,19 +198,7 @@ fn path_integrators_agree_on_the_cornell_box_within_three_standard_errors() {
         (k, m, e)
     })
     .collect();
-    for a in &results {
-        for b in &results {
-            let tol = 3.0 * (a.2 * a.2 + b.2 * b.2).sqrt();
-            assert!(
-                (a.1 - b.1).abs() <= tol,
-                "{} mean {} vs {} mean {} (3σ = {tol})",
-                a.0,
-                a.1,
-                b.0,
-                b.1
-            );
-        }
-    }
+    agree_within_three_standard_errors(&results);
 }
 
 #[test]
@@ -748,19 +753,7 @@ fn estimators_agree_under_an_environment_map_and_a_constant_map_is_the_constant_
         (k, m, e)
     })
     .collect();
-    for a in &results {
-        for b in &results {
-            let tol = 3.0 * (a.2 * a.2 + b.2 * b.2).sqrt();
-            assert!(
-                (a.1 - b.1).abs() <= tol,
-                "{} mean {} vs {} mean {} (3σ = {tol})",
-                a.0,
-                a.1,
-                b.0,
-                b.1
-            );
-        }
-    }
+    agree_within_three_standard_errors(&results);
     // Light sampling pays: next-event estimation ∝ the sky's luminance has
     // a far smaller error than hoping BSDF samples find the sun.
     assert!(results[1].2 < 0.5 * results[0].2, "{results:?}");

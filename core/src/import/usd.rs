@@ -227,6 +227,15 @@ fn vec2_array_of(v: &Value) -> Option<Vec<glam::DVec2>> {
     })
 }
 
+/// The first index (position and value) outside `0..len`.
+fn out_of_range(indices: &[i64], len: usize) -> Option<(usize, i64)> {
+    indices
+        .iter()
+        .copied()
+        .enumerate()
+        .find(|&(_, x)| x < 0 || x as usize >= len)
+}
+
 fn int_array_of(v: &Value) -> Option<Vec<i64>> {
     Some(match v {
         Value::IntVec(a) => a.iter().map(|&i| i as i64).collect(),
@@ -616,11 +625,7 @@ impl Reader<'_> {
                 ),
             ));
         }
-        if let Some((i, &bad)) = indices
-            .iter()
-            .enumerate()
-            .find(|&(_, &v)| v < 0 || v as usize >= points.len())
-        {
+        if let Some((i, bad)) = out_of_range(&indices, points.len()) {
             return Err(self.err(
                 prim,
                 format!(
@@ -855,11 +860,7 @@ impl Reader<'_> {
                     let raw = int_array_of(&v).ok_or_else(|| {
                         self.err(prim, format!("`{attr}:indices` is not an int array"))
                     })?;
-                    if let Some((i, &bad)) = raw
-                        .iter()
-                        .enumerate()
-                        .find(|&(_, &x)| x < 0 || x as usize >= values.len())
-                    {
+                    if let Some((i, bad)) = out_of_range(&raw, values.len()) {
                         return Err(self.err(
                             prim,
                             format!(
