@@ -2,7 +2,10 @@
 //! importers map onto the one scene model, nothing renders differently
 //! because of the format it came from.
 
+mod common;
+
 use base64::Engine;
+use common::bundle;
 use farm_core::import::{ImportLimits, gltf, load, obj};
 use farm_core::scene::{LightDesc, MaterialDesc, ShapeDesc, TextureDesc};
 use farm_core::{RenderSettings, SampleRange, Scene, SceneDesc, TileRect, TileSums, render_tile};
@@ -93,44 +96,6 @@ fn as_gltf() -> String {
     )
 }
 
-fn as_usda() -> String {
-    let list = |items: Vec<String>| items.join(", ");
-    let points = list(
-        POSITIONS
-            .iter()
-            .map(|p| format!("({}, {}, {})", p[0], p[1], p[2]))
-            .collect(),
-    );
-    let indices = list(TRIANGLES.iter().flatten().map(|i| i.to_string()).collect());
-    let counts = list(TRIANGLES.iter().map(|_| "3".to_string()).collect());
-    format!(
-        r#"#usda 1.0
-(
-    upAxis = "Y"
-    metersPerUnit = 1
-)
-def Mesh "spike" (prepend apiSchemas = ["MaterialBindingAPI"])
-{{
-    int[] faceVertexCounts = [{counts}]
-    int[] faceVertexIndices = [{indices}]
-    point3f[] points = [{points}]
-    rel material:binding = </m>
-}}
-def Material "m"
-{{
-    token outputs:surface.connect = </m/s.outputs:surface>
-    def Shader "s"
-    {{
-        uniform token info:id = "UsdPreviewSurface"
-        color3f inputs:diffuseColor = (0.7, 0.6, 0.3)
-        token outputs:surface
-    }}
-}}
-def DomeLight "sky" {{ float inputs:intensity = 1 }}
-"#
-    )
-}
-
 #[test]
 fn the_same_mesh_as_json_obj_gltf_and_usd_renders_the_same_bits() {
     let want = render(&reference());
@@ -141,7 +106,7 @@ fn the_same_mesh_as_json_obj_gltf_and_usd_renders_the_same_bits() {
     let mut from_gltf = gltf::import("s.gltf", as_gltf().as_bytes(), &|_| None).unwrap();
     let mut from_usd = load(
         Some("s.usda"),
-        as_usda().as_bytes(),
+        spike_usda(false).as_bytes(),
         &ImportLimits::default(),
     )
     .unwrap();
@@ -335,18 +300,43 @@ fn textured_gltf() -> String {
     )
 }
 
-fn textured_usda() -> String {
+/// The spike scene as a USD stage: flat with the constant diffuse colour,
+/// or with `NORMALS`, `UVS` and the `t.png` texture when `textured`.
+fn spike_usda(textured: bool) -> String {
     let list = |items: Vec<String>| items.join(", ");
     let triple = |v: &[f32; 3]| format!("({}, {}, {})", v[0], v[1], v[2]);
     let points = list(POSITIONS.iter().map(triple).collect());
-    let normals = list(NORMALS.iter().map(triple).collect());
-    let st = list(
-        UVS.iter()
-            .map(|t| format!("({}, {})", t[0], t[1]))
-            .collect(),
-    );
     let indices = list(TRIANGLES.iter().flatten().map(|i| i.to_string()).collect());
     let counts = list(TRIANGLES.iter().map(|_| "3".to_string()).collect());
+    let (attributes, diffuse) = if textured {
+        let normals = list(NORMALS.iter().map(triple).collect());
+        let st = list(
+            UVS.iter()
+                .map(|t| format!("({}, {})", t[0], t[1]))
+                .collect(),
+        );
+        (
+            format!(
+                "normal3f[] normals = [{normals}] (interpolation = \"vertex\")\n    texCoord2f[] primvars:st = [{st}] (interpolation = \"vertex\")"
+            ),
+            r#"color3f inputs:diffuseColor.connect = </m/tex.outputs:rgb>
+        token outputs:surface
+    }
+    def Shader "tex"
+    {
+        uniform token info:id = "UsdUVTexture"
+        asset inputs:file = @t.png@
+        float3 outputs:rgb
+    }"#,
+        )
+    } else {
+        (
+            String::new(),
+            r#"color3f inputs:diffuseColor = (0.7, 0.6, 0.3)
+        token outputs:surface
+    }"#,
+        )
+    };
     format!(
         r#"#usda 1.0
 (
@@ -358,8 +348,7 @@ def Mesh "spike" (prepend apiSchemas = ["MaterialBindingAPI"])
     int[] faceVertexCounts = [{counts}]
     int[] faceVertexIndices = [{indices}]
     point3f[] points = [{points}]
-    normal3f[] normals = [{normals}] (interpolation = "vertex")
-    texCoord2f[] primvars:st = [{st}] (interpolation = "vertex")
+    {attributes}
     rel material:binding = </m>
 }}
 def Material "m"
@@ -368,29 +357,11 @@ def Material "m"
     def Shader "s"
     {{
         uniform token info:id = "UsdPreviewSurface"
-        color3f inputs:diffuseColor.connect = </m/tex.outputs:rgb>
-        token outputs:surface
-    }}
-    def Shader "tex"
-    {{
-        uniform token info:id = "UsdUVTexture"
-        asset inputs:file = @t.png@
-        float3 outputs:rgb
-    }}
+        {diffuse}
 }}
 def DomeLight "sky" {{ float inputs:intensity = 1 }}
 "#
     )
-}
-
-fn bundle(entries: &[(&str, &[u8])]) -> Vec<u8> {
-    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    for (name, data) in entries {
-        w.start_file(*name, zip::write::SimpleFileOptions::default())
-            .unwrap();
-        std::io::Write::write_all(&mut w, data).unwrap();
-    }
-    w.finish().unwrap().into_inner()
 }
 
 #[test]
@@ -431,7 +402,7 @@ fn a_textured_smooth_mesh_as_json_obj_gltf_and_usd_renders_the_same_bits() {
     let gltf = load(Some("s.gltf"), textured_gltf().as_bytes(), &limits).unwrap();
     let usd = load(
         None,
-        &bundle(&[("s.usda", textured_usda().as_bytes()), ("t.png", &png)]),
+        &bundle(&[("s.usda", spike_usda(true).as_bytes()), ("t.png", &png)]),
         &limits,
     )
     .unwrap();

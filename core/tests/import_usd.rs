@@ -2,22 +2,15 @@
 //! the course framework renders as a Cornell box, and the same box built by
 //! hand in our JSON format renders to the same image within noise.
 
+mod common;
+
+use common::bundle;
 use farm_core::import::{ImportError, ImportLimits, load};
 use farm_core::scene::{CameraDesc, LightDesc, MaterialDesc, ShapeDesc};
 use farm_core::{RenderSettings, SampleRange, Scene, SceneDesc, TileRect, TileSums, render_tile};
 
 const CORNELL: &[u8] = include_bytes!("fixtures/usd/cornell-box.usda");
 
-/// A zip bundle of `(name, bytes)` entries, in order (the first is the root).
-fn bundle(entries: &[(&str, &[u8])]) -> Vec<u8> {
-    let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    for (name, data) in entries {
-        w.start_file(*name, zip::write::SimpleFileOptions::default())
-            .unwrap();
-        std::io::Write::write_all(&mut w, data).unwrap();
-    }
-    w.finish().unwrap().into_inner()
-}
 const SIZE: u32 = 48;
 
 fn cornell() -> SceneDesc {

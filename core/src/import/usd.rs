@@ -466,16 +466,7 @@ impl Reader<'_> {
                 let mut texture = None;
                 let diffuse = match &s.diffuse_color {
                     Channel::Texture(file) => {
-                        let resolved = self.texture_path(prim, file)?;
-                        let bytes =
-                            self.files
-                                .read(&resolved)
-                                .ok_or_else(|| ImportError::Reference {
-                                    file: self.file.to_string(),
-                                    reference: file.clone(),
-                                    reason: super::NOT_FOUND.into(),
-                                })?;
-                        let decoded = super::texture::decode(&resolved, &bytes, self.limits)?;
+                        let (resolved, decoded) = self.read_texture(prim, file)?;
                         let mean = super::texture::mean_linear_rgb(&decoded);
                         texture = Some((resolved, decoded));
                         mean
@@ -548,16 +539,7 @@ impl Reader<'_> {
                 format!("texture:format `{f}` is not supported; give the dome a latlong image"),
             ));
         }
-        let resolved = self.texture_path(prim, &file)?;
-        let bytes = self
-            .files
-            .read(&resolved)
-            .ok_or_else(|| ImportError::Reference {
-                file: self.file.to_string(),
-                reference: file.clone(),
-                reason: super::NOT_FOUND.into(),
-            })?;
-        let decoded = super::texture::decode(&resolved, &bytes, self.limits)?;
+        let (resolved, decoded) = self.read_texture(prim, &file)?;
         self.textures.insert(resolved.clone(), decoded);
         // The rotation part only (Gram–Schmidt; scale and mirroring dropped).
         let x = local.x_axis.truncate().normalize_or_zero();
@@ -574,6 +556,26 @@ impl Reader<'_> {
             scale: radiance.as_vec3().to_array(),
             transform,
         })
+    }
+
+    /// The texture an asset path names: its path inside the upload and
+    /// its decoded texels.
+    fn read_texture(
+        &self,
+        prim: &Prim,
+        file: &str,
+    ) -> Result<(String, crate::scene::TextureDesc), ImportError> {
+        let resolved = self.texture_path(prim, file)?;
+        let bytes = self
+            .files
+            .read(&resolved)
+            .ok_or_else(|| ImportError::Reference {
+                file: self.file.to_string(),
+                reference: file.to_string(),
+                reason: super::NOT_FOUND.into(),
+            })?;
+        let decoded = super::texture::decode(&resolved, &bytes, self.limits)?;
+        Ok((resolved, decoded))
     }
 
     /// A texture's authored asset path, relative to the root layer.
