@@ -8,7 +8,9 @@ use glam::{UVec2, Vec3};
 use obvhs::faststack::{FastStack, StackStack};
 use obvhs::{BvhBuildParams, cwbvh::CwBvh, ray::Ray, ray::RayHit};
 
-use crate::shape::{Primitive, RayShear, Shape, intersect_sphere, intersect_triangle, to_a};
+use crate::shape::{
+    Primitive, RayShear, Shape, intersect_parallelogram, intersect_sphere, intersect_triangle, to_a,
+};
 
 /// The closest hit of a ray.
 #[derive(Clone, Copy, Debug)]
@@ -16,7 +18,7 @@ pub(crate) struct Hit {
     pub t: f32,
     /// Index into [`Geometry::primitives`].
     pub prim: u32,
-    /// Barycentrics of p1 and p2 (triangles only).
+    /// Barycentrics of p1 and p2 (triangles), (u, v) (parallelograms).
     pub b1: f32,
     pub b2: f32,
 }
@@ -148,6 +150,15 @@ impl Geometry {
                         }
                         None => f32::INFINITY,
                     },
+                    Shape::Parallelogram(q) => {
+                        match intersect_parallelogram(q, org, dir, ray.tmin, ray.tmax) {
+                            Some((tt, u, v)) => {
+                                bary = (u, v);
+                                tt
+                            }
+                            None => f32::INFINITY,
+                        }
+                    }
                     Shape::Sphere(s) => match intersect_sphere(s, org, dir, ray.tmin, ray.tmax) {
                         Some(tt) => {
                             bary = (0.0, 0.0);
@@ -192,6 +203,10 @@ impl Geometry {
                     let t = match &self.primitives[state.primitive_id as usize].shape {
                         Shape::Triangle(t) => intersect_triangle(t, &shear, ray.tmin, ray.tmax)
                             .map_or(f32::INFINITY, |h| h.0),
+                        Shape::Parallelogram(q) => {
+                            intersect_parallelogram(q, org, dir, ray.tmin, ray.tmax)
+                                .map_or(f32::INFINITY, |h| h.0)
+                        }
                         Shape::Sphere(s) => intersect_sphere(s, org, dir, ray.tmin, ray.tmax)
                             .unwrap_or(f32::INFINITY),
                     };

@@ -255,6 +255,83 @@ fn no_camera_ray_escapes_a_closed_rotated_cube() {
     }
 }
 
+#[test]
+fn rays_aimed_at_a_boxs_edges_and_corners_from_outside_never_slip_inside() {
+    // Cube faces are parallelograms, whose plane test is not exact along
+    // shared edges the way the watertight triangle test is: this is the
+    // guard that their edge slack closes every crack.
+    let transform = TransformDesc {
+        matrix: None,
+        translate: Some([0.01, -0.02, 0.03]),
+        rotate: Some(RotateDesc {
+            axis: [1.0, 2.0, 3.0],
+            degrees: 37.0,
+        }),
+        scale: Some([1.0, 0.7, 1.3]),
+    };
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.shapes = vec![ShapeDesc::Cube {
+        material: "white".into(),
+        emission: None,
+        transform: Some(transform.clone()),
+    }];
+    let scene = Scene::build(&desc).unwrap();
+    let m = transform.to_mat4();
+    let normal_matrix = glam::Mat3::from_mat4(m).inverse().transpose();
+    let mut query = scene.ray_query();
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut uniform = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let (mut rays, mut slipped) = (0, Vec::new());
+    // An edge runs along local axis `along` at the signs (sa, sb) of the
+    // other two; a corner is an edge point at s = ±1.
+    for along in 0..3 {
+        let (a, b) = ((along + 1) % 3, (along + 2) % 3);
+        for (sa, sb) in [(-1.0f32, -1.0f32), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)] {
+            for k in 0..400 {
+                let mut local = glam::Vec3::ZERO;
+                local[along] = if k < 8 {
+                    [-1.0, 1.0][k % 2]
+                } else {
+                    2.0 * uniform() - 1.0
+                };
+                local[a] = sa;
+                local[b] = sb;
+                let target = m.transform_point3(local);
+                // Come from outside, inside the cone of the two faces'
+                // normals, so the ray enters the box right at the edge.
+                let (mut na, mut nb) = (glam::Vec3::ZERO, glam::Vec3::ZERO);
+                na[a] = sa;
+                nb[b] = sb;
+                let (na, nb) = (
+                    (normal_matrix * na).normalize(),
+                    (normal_matrix * nb).normalize(),
+                );
+                let w = 0.05 + 0.9 * uniform();
+                let out = (w * na + (1.0 - w) * nb).normalize();
+                let org = target + 3.0 * out;
+                let dir = target - org;
+                let dist = dir.length();
+                rays += 1;
+                match query.intersect(org.into(), (dir / dist).into()) {
+                    Some(t) if t <= dist * (1.0 + 1e-4) => {}
+                    other => slipped.push((target, out, other)),
+                }
+            }
+        }
+    }
+    assert!(
+        slipped.is_empty(),
+        "{} of {rays} rays slipped through an edge, e.g. {:?}",
+        slipped.len(),
+        &slipped[..slipped.len().min(3)]
+    );
+}
+
 fn cornell() -> (Scene, RenderSettings) {
     (
         Scene::build(&SceneDesc::builtin("cornell-seed").unwrap()).unwrap(),

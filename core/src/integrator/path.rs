@@ -68,6 +68,11 @@ fn surface(prim: &Primitive, t: f32, b1: f32, b2: f32, org: Vec3, dir: Vec3) -> 
             let p = (1.0 - b1 - b2) * tri.p[0] + b1 * tri.p[1] + b2 * tri.p[2];
             (p, tri.n)
         }
+        Shape::Parallelogram(q) => {
+            // Back onto the plane: the hit distance carries rounding error.
+            let p = org + t * dir;
+            (p - q.n * q.n.dot(p - q.corner), q.n)
+        }
         Shape::Sphere(s) => {
             let n = (org + t * dir - s.center).normalize();
             // Re-project onto the surface: the hit distance carries rounding error.
@@ -109,6 +114,8 @@ fn shade(
             Shape::Triangle(_) => attributes.uvs.map_or(Vec2::ZERO, |uv| {
                 b0 * uv[0] + hit.b1 * uv[1] + hit.b2 * uv[2]
             }),
+            // Quads carry no texture coordinates, as their triangles did not.
+            Shape::Parallelogram(_) => Vec2::ZERO,
             Shape::Sphere(s) => sphere_uv((p - s.center) / s.radius),
         };
         if let Material::Diffuse(d) = &mut mat {

@@ -16,7 +16,7 @@ use crate::bvh::Geometry;
 use crate::envmap::EnvMap;
 use crate::light::{Light, LightDistribution};
 use crate::shape::{
-    NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape, Sphere, Triangle, TriangleAttributes,
+    NO_ATTRIBUTES, NO_LIGHT, Parallelogram, Primitive, Shape, Sphere, Triangle, TriangleAttributes,
 };
 use crate::texture::Texture;
 
@@ -77,6 +77,19 @@ fn as_rectangle(c: &[Vec3; 4]) -> Option<(Vec3, Vec3, Vec3)> {
     (closes && orthogonal && scale > 0.0).then_some((c[0], ex, ey))
 }
 
+/// A quad whose corner 2 closes the parallelogram from corner 0 (to
+/// rounding): one primitive instead of two triangles.
+fn as_parallelogram(c: &[Vec3; 4]) -> Option<Parallelogram> {
+    let (e1, e2) = (c[1] - c[0], c[3] - c[0]);
+    let scale = e1.length().max(e2.length());
+    let closes = (c[0] + e1 + e2 - c[2]).length() <= 1e-6 * scale;
+    if closes {
+        Parallelogram::new(c[0], e1, e2)
+    } else {
+        None
+    }
+}
+
 fn triangle(p0: Vec3, p1: Vec3, p2: Vec3) -> Option<Triangle> {
     let n = (p1 - p0).cross(p2 - p0);
     let len = n.length();
@@ -98,12 +111,36 @@ const CUBE_FACES: [[usize; 4]; 6] = [
     [1, 5, 7, 3],
 ];
 
-fn cube_triangles(m: &Mat4) -> Vec<Triangle> {
+/// The cube's corners under `m`, and its centre.
+fn cube_corners(m: &Mat4) -> ([Vec3; 8], Vec3) {
     let corner = |i: usize| {
         let s = |bit: usize| if i & bit != 0 { 1.0 } else { -1.0 };
         m.transform_point3(Vec3::new(s(4), s(2), s(1)))
     };
-    let center = m.transform_point3(Vec3::ZERO);
+    (std::array::from_fn(corner), m.transform_point3(Vec3::ZERO))
+}
+
+/// The cube's six faces as parallelograms (an affine image of a square is
+/// one), normals pointing away from the centre whatever the transform's
+/// determinant; degenerate faces are dropped.
+fn cube_parallelograms(m: &Mat4) -> Vec<Parallelogram> {
+    let (corners, center) = cube_corners(m);
+    CUBE_FACES
+        .iter()
+        .filter_map(|f| {
+            let q = f.map(|i| corners[i]);
+            let (mut e1, mut e2) = (q[1] - q[0], q[3] - q[0]);
+            if e1.cross(e2).dot(0.5 * (q[0] + q[2]) - center) < 0.0 {
+                std::mem::swap(&mut e1, &mut e2);
+            }
+            Parallelogram::new(q[0], e1, e2)
+        })
+        .collect()
+}
+
+fn cube_triangles(m: &Mat4) -> Vec<Triangle> {
+    let (corners, center) = cube_corners(m);
+    let corner = |i: usize| corners[i];
     let mut out = Vec::new();
     for f in CUBE_FACES {
         let q = f.map(corner);
@@ -133,6 +170,21 @@ impl From<Option<Vec3>> for Emitter {
     fn from(e: Option<Vec3>) -> Self {
         e.map_or(Emitter::None, Emitter::PerTriangle)
     }
+}
+
+/// Non-emissive parallelograms (emissive quads and cubes stay triangles or
+/// rectangle lights, which the light sampling knows).
+fn push_parallelograms(
+    prims: &mut Vec<Primitive>,
+    faces: impl IntoIterator<Item = Parallelogram>,
+    material: u32,
+) {
+    prims.extend(faces.into_iter().map(|q| Primitive {
+        shape: Shape::Parallelogram(q),
+        material,
+        light: NO_LIGHT,
+        attributes: NO_ATTRIBUTES,
+    }));
 }
 
 fn push_triangles(
@@ -226,6 +278,12 @@ impl Scene {
             match shape {
                 ShapeDesc::Quad { corners, .. } => {
                     let c = corners.map(Vec3::from);
+                    if emission.is_none()
+                        && let Some(q) = as_parallelogram(&c)
+                    {
+                        push_parallelograms(&mut prims, [q], material);
+                        continue;
+                    }
                     let tris: Vec<(Triangle, u32)> =
                         [triangle(c[0], c[1], c[2]), triangle(c[0], c[2], c[3])]
                             .into_iter()
@@ -319,6 +377,11 @@ impl Scene {
                     let m = transform
                         .as_ref()
                         .map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
+                    if emission.is_none() {
+                        push_parallelograms(&mut prims, cube_parallelograms(&m), material);
+                        continue;
+                    }
+                    // Emissive cubes stay triangles: each is a triangle light.
                     push_triangles(
                         &mut prims,
                         &mut lights,
@@ -426,8 +489,12 @@ impl Scene {
         }
         let triangle_count = prims
             .iter()
-            .filter(|p| matches!(p.shape, Shape::Triangle(_)))
-            .count();
+            .map(|p| match p.shape {
+                Shape::Triangle(_) => 1,
+                Shape::Parallelogram(_) => 2,
+                Shape::Sphere(_) => 0,
+            })
+            .sum();
         let radius = scene_radius(&prims);
         let light_choice = LightDistribution::new(&lights, radius, |_| true);
         let delta_light_choice = LightDistribution::new(&lights, radius, Light::is_delta);
