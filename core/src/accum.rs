@@ -257,7 +257,23 @@ pub struct PixelSums {
 fn to_fixed(v: f32) -> i128 {
     // `as` saturates and maps NaN to 0; callers never pass NaN (the
     // integrators guard their estimators), the clamp bounds the sum.
-    (v.clamp(0.0, MAX_SAMPLE_VALUE) as f64 * SCALE).round() as i128
+    round_non_negative(v.clamp(0.0, MAX_SAMPLE_VALUE) as f64 * SCALE)
+}
+
+/// `x.round() as i128` for x ≥ 0, without the library calls (`round` and
+/// the f64 → i128 conversion were 1.7 % of a cornell-box render's time):
+/// values below 2⁶² — every sample under 16,384 — are truncated through
+/// i64 and rounded half away from zero by their exact fraction.
+#[inline]
+fn round_non_negative(x: f64) -> i128 {
+    if x < (1u64 << 62) as f64 {
+        let t = x as i64;
+        // Exact: below 2⁵³ both are exact, above it x is an integer.
+        let fraction = x - t as f64;
+        (t + (fraction >= 0.5) as i64) as i128
+    } else {
+        x.round() as i128
+    }
 }
 
 #[inline]
@@ -277,7 +293,7 @@ impl PixelSums {
             self.rgb[c] += to_fixed(v);
             lum += LUMINANCE[c] as f64 * v as f64;
         }
-        self.lum2 += (lum * lum * SCALE).round() as i128;
+        self.lum2 += round_non_negative(lum * lum * SCALE);
         self.count += 1;
     }
 
@@ -546,6 +562,30 @@ impl TileSums {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_rounding_is_the_library_rounding() {
+        let mut cases = vec![0.0, 0.5, 1.5, 2.5, 0.49999999999999994, 4503599627370495.5];
+        cases.extend([
+            (1u64 << 53) as f64,
+            (1u64 << 62) as f64,
+            1e20 * SCALE,
+            1e40 * SCALE,
+        ]);
+        let mut bits = 0x3ff0_0000_0000_0000u64;
+        for _ in 0..200_000 {
+            bits = bits
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            // Non-negative, 2^-10 ≤ x < 2^70, every mantissa.
+            let exponent = 1013 + (bits >> 56) % 80;
+            let x = f64::from_bits(exponent << 52 | (bits & ((1 << 52) - 1)));
+            cases.extend([x, x.floor() + 0.5]);
+        }
+        for x in cases {
+            assert_eq!(round_non_negative(x), x.round() as i128, "{x:e}");
+        }
+    }
 
     fn sums_of(
         rect: TileRect,
