@@ -118,7 +118,7 @@ impl Geometry {
     }
 
     /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit length.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn intersect(
         &self,
         org: Vec3,
@@ -183,7 +183,7 @@ impl Geometry {
     }
 
     /// Whether anything blocks `org + t·dir` for t in (0, tmax).
-    #[inline]
+    #[inline(always)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
         let Some(bvh) = self.bvh.as_ref() else {
             return false;

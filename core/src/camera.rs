@@ -51,7 +51,7 @@ impl Camera {
 
     /// Primary ray (origin, unit direction, farthest distance it may hit
     /// at) through `pixel + offset`; `lens` is used only by a thin-lens camera.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3, f32) {
         let (org, dir) = self.unclipped_ray(px, py, offset, lens);
         if self.near == 0.0 && self.far == f32::INFINITY {

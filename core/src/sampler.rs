@@ -162,7 +162,7 @@ impl Sampler {
     }
 
     /// Dimensions `4·group .. 4·group + 4` of this sample, in [0, 1).
-    #[inline]
+    #[inline(always)]
     pub(crate) fn group(&self, group: u32) -> [f32; 4] {
         let key = mix64(self.pixel_key ^ (group as u64).wrapping_mul(0xd1b54a32d192ed03));
         // Nested uniform scramble of the index (the shuffle), kept reversed…

@@ -79,7 +79,7 @@ impl Material {
     }
 
     /// `uc` picks a lobe, `u` the direction within it.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn sample(&self, wo: Vec3, uc: f32, u: Vec2) -> Option<BsdfSample> {
         let s = match self {
             Material::Diffuse(m) => m.sample(wo, u),

@@ -131,7 +131,7 @@ fn shade(
 
 /// One light-sampling estimate of direct light at a vertex (`wo` local).
 #[allow(clippy::too_many_arguments)]
-#[inline]
+#[inline(always)]
 fn sample_direct(
     scene: &Scene,
     params: &Params,
@@ -208,6 +208,8 @@ fn sample_direct(
 /// far clipping distance), for one sample. `rays` counts the rays traced
 /// and `scratch` is the thread's traversal stack.
 #[allow(clippy::too_many_arguments)]
+// Inlined into each compiled copy of the render loop (see `render::Row`).
+#[inline(always)]
 pub(crate) fn radiance(
     scene: &Scene,
     params: &Params,

@@ -557,8 +557,26 @@ pub struct RayQuery<'s> {
 }
 
 impl RayQuery<'_> {
-    /// As [`Scene::intersect`].
+    /// As [`Scene::intersect`]. Like the render loop, it runs a copy
+    /// compiled for x86-64-v2 where the CPU has it (`render::Row::render`),
+    /// so benchmarks time what renders run.
     pub fn intersect(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+        #[cfg(target_arch = "x86_64")]
+        if crate::render::cpu_is_x86_64_v2() {
+            // SAFETY: the CPU has the features the copy is compiled for.
+            return unsafe { self.intersect_x86_64_v2(org, dir) };
+        }
+        self.intersect_portable(org, dir)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
+    fn intersect_x86_64_v2(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+        self.intersect_portable(org, dir)
+    }
+
+    #[inline(always)]
+    fn intersect_portable(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
         let d = Vec3::from(dir);
         let len = d.length();
         if !(len > 0.0 && len.is_finite()) {
@@ -570,8 +588,24 @@ impl RayQuery<'_> {
             .map(|h| h.t)
     }
 
-    /// As [`Scene::occluded`].
+    /// As [`Scene::occluded`], with the same dispatch as [`intersect`](Self::intersect).
     pub fn occluded(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if crate::render::cpu_is_x86_64_v2() {
+            // SAFETY: the CPU has the features the copy is compiled for.
+            return unsafe { self.occluded_x86_64_v2(org, dir, tmax) };
+        }
+        self.occluded_portable(org, dir, tmax)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
+    fn occluded_x86_64_v2(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+        self.occluded_portable(org, dir, tmax)
+    }
+
+    #[inline(always)]
+    fn occluded_portable(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
         let d = Vec3::from(dir);
         let len = d.length();
         if !(len > 0.0 && len.is_finite()) {
