@@ -553,10 +553,21 @@ impl LightDistribution {
 
     /// A light index and its probability; `None` when there is nothing to sample.
     #[inline]
+    #[cfg(any(test, feature = "kernels"))]
     pub(crate) fn sample(&self, u: f32) -> Option<(u32, f32)> {
-        if self.lights.is_empty() {
-            return None;
+        self.sample_with(|| u)
+    }
+
+    /// [`sample`](Self::sample) that draws `u` only when there is a choice
+    /// to make (with one light, every u picks it).
+    #[inline]
+    pub(crate) fn sample_with(&self, u: impl FnOnce() -> f32) -> Option<(u32, f32)> {
+        match self.lights.len() {
+            0 => return None,
+            1 => return Some((self.lights[0], self.pmf[self.lights[0] as usize])),
+            _ => {}
         }
+        let u = u();
         let i = self
             .cdf
             .partition_point(|&c| c <= u)

@@ -79,12 +79,26 @@ impl Material {
     }
 
     /// `uc` picks a lobe, `u` the direction within it.
+    #[cfg(any(test, feature = "kernels"))]
     #[inline(always)]
     pub(crate) fn sample(&self, wo: Vec3, uc: f32, u: Vec2) -> Option<BsdfSample> {
+        self.sample_with(wo, || uc, u)
+    }
+
+    /// [`sample`](Self::sample) that draws the lobe choice only from
+    /// materials with more than one lobe: the integrator then skips
+    /// computing a sample group nothing reads.
+    #[inline(always)]
+    pub(crate) fn sample_with(
+        &self,
+        wo: Vec3,
+        uc: impl FnOnce() -> f32,
+        u: Vec2,
+    ) -> Option<BsdfSample> {
         let s = match self {
             Material::Diffuse(m) => m.sample(wo, u),
             Material::Conductor(m) => m.sample(wo, u),
-            Material::Dielectric(m) => m.sample(wo, uc, u),
+            Material::Dielectric(m) => m.sample(wo, uc(), u),
         }?;
         // Guard every estimator downstream: no zero or non-finite pdfs or values leave here.
         (s.pdf > 0.0 && s.pdf.is_finite() && s.f.is_finite() && s.wi.is_finite() && s.wi.z != 0.0)

@@ -23,28 +23,53 @@ use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
 use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape};
 
-/// The random numbers one path vertex consumes.
-#[derive(Clone, Copy)]
-struct VertexSamples {
+/// The random numbers one path vertex consumes: group 1 + 2v (light
+/// position, BSDF direction) at once, group 2 + 2v (light choice, BSDF
+/// lobe, roulette) only when something reads it. With one light, a
+/// single-lobe material and no roulette yet — most of a Cornell-box path —
+/// nothing does, and that group was ~10 % of a sample's time. A group's
+/// values are a pure function of (seed, pixel, sample, group), so computing
+/// it or not changes no number that is read.
+struct VertexSamples<'s> {
+    sampler: &'s Sampler,
+    vertex: u32,
     light: Vec2,
     bsdf: Vec2,
-    light_choice: f32,
-    lobe: f32,
-    roulette: f32,
+    second: std::cell::OnceCell<[f32; 4]>,
 }
 
-impl VertexSamples {
+impl<'s> VertexSamples<'s> {
     #[inline]
-    fn new(sampler: &Sampler, vertex: u32) -> VertexSamples {
+    fn new(sampler: &'s Sampler, vertex: u32) -> VertexSamples<'s> {
         let a = sampler.group(1 + 2 * vertex);
-        let b = sampler.group(2 + 2 * vertex);
         VertexSamples {
+            sampler,
+            vertex,
             light: Vec2::new(a[0], a[1]),
             bsdf: Vec2::new(a[2], a[3]),
-            light_choice: b[0],
-            lobe: b[1],
-            roulette: b[2],
+            second: std::cell::OnceCell::new(),
         }
+    }
+
+    #[inline]
+    fn second(&self) -> &[f32; 4] {
+        self.second
+            .get_or_init(|| self.sampler.group(2 + 2 * self.vertex))
+    }
+
+    #[inline]
+    fn light_choice(&self) -> f32 {
+        self.second()[0]
+    }
+
+    #[inline]
+    fn lobe(&self) -> f32 {
+        self.second()[1]
+    }
+
+    #[inline]
+    fn roulette(&self) -> f32 {
+        self.second()[2]
     }
 }
 
@@ -146,7 +171,7 @@ fn sample_direct(
     rays: &mut u64,
     scratch: &mut Scratch,
 ) -> Vec3 {
-    let Some((index, pmf)) = choice.sample(u.light_choice) else {
+    let Some((index, pmf)) = choice.sample_with(|| u.light_choice()) else {
         return Vec3::ZERO;
     };
     let light = &scene.lights[index as usize];
@@ -312,7 +337,7 @@ pub(crate) fn radiance(
                 );
             last_segment = params.first_vertex_only;
         }
-        let Some(bs) = mat.sample(wo, u.lobe, u.bsdf) else {
+        let Some(bs) = mat.sample_with(wo, || u.lobe(), u.bsdf) else {
             break;
         };
         beta *= bs.weight();
@@ -326,7 +351,7 @@ pub(crate) fn radiance(
         vertex += 1;
         if vertex >= params.rr_depth {
             let q = (beta.max_element() * eta_scale).min(0.95);
-            if u.roulette >= q {
+            if u.roulette() >= q {
                 break;
             }
             beta /= q;
