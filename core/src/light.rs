@@ -40,6 +40,8 @@ pub(crate) enum Light {
         ex: Vec3,
         ey: Vec3,
         normal: Vec3,
+        /// |ex × ey|, kept: every light sample needs it. Build with [`Light::rect`].
+        area: f32,
         radiance: Vec3,
     },
     /// One-sided triangle emitting along `normal`.
@@ -123,10 +125,9 @@ struct SphericalRect {
 /// sample with area sampling everywhere, −16 % instructions per sample).
 /// Sampling and [`Light::pdf`] decide alike from `p`, so MIS stays exact.
 #[inline]
-fn spherical_pays(corner: Vec3, ex: Vec3, ey: Vec3, normal: Vec3, p: Vec3) -> bool {
+fn spherical_pays(corner: Vec3, ex: Vec3, ey: Vec3, normal: Vec3, area: f32, p: Vec3) -> bool {
     let v = corner + 0.5 * (ex + ey) - p;
     let d2 = v.length_squared();
-    let area = ex.cross(ey).length();
     // A·cos θ'/d² = A·|n·v|/d³.
     area * v.dot(normal).abs() > SPHERICAL_MIN_SOLID_ANGLE * d2 * d2.sqrt()
 }
@@ -209,6 +210,20 @@ impl SphericalRect {
 }
 
 impl Light {
+    /// The one-sided rectangle `corner + s·ex + t·ey`, s, t ∈ [0, 1]
+    /// (ex ⟂ ey), emitting `radiance` along ex × ey.
+    pub(crate) fn rect(corner: Vec3, ex: Vec3, ey: Vec3, radiance: Vec3) -> Light {
+        let n = ex.cross(ey);
+        Light::Rect {
+            corner,
+            ex,
+            ey,
+            normal: n.normalize(),
+            area: n.length(),
+            radiance,
+        }
+    }
+
     pub(crate) fn is_delta(&self) -> bool {
         matches!(
             self,
@@ -249,9 +264,7 @@ impl Light {
             Light::EnvironmentMap { scale, ref map } => {
                 4.0 * PI * PI * r2 * luminance(scale) * map.mean_luminance()
             }
-            Light::Rect {
-                ex, ey, radiance, ..
-            } => PI * ex.cross(ey).length() * luminance(radiance),
+            Light::Rect { area, radiance, .. } => PI * area * luminance(radiance),
             Light::Triangle { p, radiance, .. } => {
                 PI * 0.5 * (p[1] - p[0]).cross(p[2] - p[0]).length() * luminance(radiance)
             }
@@ -342,13 +355,14 @@ impl Light {
                 ex,
                 ey,
                 normal,
+                area,
                 radiance,
             } => {
                 if (p - corner).dot(normal) <= 0.0 {
                     return None; // behind a one-sided emitter
                 }
                 let sph = (rect == RectLightSampling::SolidAngle
-                    && spherical_pays(corner, ex, ey, normal, p))
+                    && spherical_pays(corner, ex, ey, normal, area, p))
                 .then(|| SphericalRect::new(corner, ex, ey, p))
                 .filter(|s| s.s > MIN_SOLID_ANGLE);
                 match sph {
@@ -360,7 +374,7 @@ impl Light {
                         corner + u.x * ex + u.y * ey,
                         normal,
                         radiance,
-                        |dist, cos_l| area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, cos_l),
+                        |dist, cos_l| area_to_solid_angle(1.0 / area, dist, cos_l),
                     ),
                 }
             }
@@ -427,20 +441,21 @@ impl Light {
                 ex,
                 ey,
                 normal,
+                area,
                 ..
             } => {
                 if (p - corner).dot(normal) <= 0.0 {
                     return 0.0;
                 }
                 if rect == RectLightSampling::SolidAngle
-                    && spherical_pays(corner, ex, ey, normal, p)
+                    && spherical_pays(corner, ex, ey, normal, area, p)
                 {
                     let s = SphericalRect::new(corner, ex, ey, p);
                     if s.s > MIN_SOLID_ANGLE {
                         return (1.0 / s.s) as f32;
                     }
                 }
-                area_to_solid_angle(1.0 / ex.cross(ey).length(), dist, -wi.dot(normal))
+                area_to_solid_angle(1.0 / area, dist, -wi.dot(normal))
             }
             Light::Triangle { p: tri, .. } => {
                 let area = 0.5 * (tri[1] - tri[0]).cross(tri[2] - tri[0]).length();
@@ -613,13 +628,7 @@ mod tests {
             Vec3::new(0.46, 0.0, 0.0),
             Vec3::new(0.0, 0.0, 0.38),
         );
-        let light = Light::Rect {
-            corner,
-            ex,
-            ey,
-            normal: ex.cross(ey).normalize(),
-            radiance: Vec3::ONE,
-        };
+        let light = Light::rect(corner, ex, ey, Vec3::ONE);
         for mode in [RectLightSampling::Area, RectLightSampling::SolidAngle] {
             for p in [
                 Vec3::new(0.0, 0.5, 0.0),

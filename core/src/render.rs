@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
 use crate::camera::Camera;
 use crate::integrator::{Params, radiance};
-use crate::sampler::Sampler;
+use crate::sampler::{PixelSampler, Sampler};
 use crate::scene::Scene;
 use crate::settings::RenderSettings;
 
@@ -140,8 +140,9 @@ impl Row<'_> {
         let mut scratch = self.scene.geometry.scratch();
         for (col, sums) in out.iter_mut().enumerate() {
             let x = self.x + col as u32;
+            let pixel = PixelSampler::new(self.seed, x, self.y);
             for index in self.samples.first()..self.samples.end() {
-                let sampler = Sampler::new(self.seed, x, self.y, index);
+                let sampler = pixel.sample(index);
                 let c = sampler.group(0);
                 let (org, dir, tmax) =
                     self.camera

@@ -151,14 +151,36 @@ pub(crate) struct Sampler {
     rev_index: u32,
 }
 
+/// What all samples of one pixel share: hashed once per pixel, not once
+/// per sample.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PixelSampler {
+    pixel_key: u64,
+}
+
+impl PixelSampler {
+    #[inline]
+    pub(crate) fn new(seed: u64, x: u32, y: u32) -> PixelSampler {
+        let pixel = ((x as u64) << 32) | y as u64;
+        PixelSampler {
+            pixel_key: mix64(mix64(seed ^ 0x9e3779b97f4a7c15).wrapping_add(pixel)),
+        }
+    }
+
+    /// Sample `index` of the pixel.
+    #[inline]
+    pub(crate) fn sample(self, index: u32) -> Sampler {
+        Sampler {
+            pixel_key: self.pixel_key,
+            rev_index: index.reverse_bits(),
+        }
+    }
+}
+
 impl Sampler {
     #[inline]
     pub(crate) fn new(seed: u64, x: u32, y: u32, index: u32) -> Sampler {
-        let pixel = ((x as u64) << 32) | y as u64;
-        Sampler {
-            pixel_key: mix64(mix64(seed ^ 0x9e3779b97f4a7c15).wrapping_add(pixel)),
-            rev_index: index.reverse_bits(),
-        }
+        PixelSampler::new(seed, x, y).sample(index)
     }
 
     /// Dimensions `4·group .. 4·group + 4` of this sample, in [0, 1).

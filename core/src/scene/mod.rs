@@ -292,13 +292,7 @@ impl Scene {
                             .collect();
                     match (emission, as_rectangle(&c)) {
                         (Some(radiance), Some((corner, ex, ey))) => {
-                            lights.push(Light::Rect {
-                                corner,
-                                ex,
-                                ey,
-                                normal: ex.cross(ey).normalize(),
-                                radiance,
-                            });
+                            lights.push(Light::rect(corner, ex, ey, radiance));
                             // Both halves of the rectangle are the one rectangle light.
                             let light = Emitter::Shared(lights.len() as u32 - 1);
                             push_triangles(&mut prims, &mut lights, tris, material, light);
