@@ -332,6 +332,59 @@ fn rays_aimed_at_a_boxs_edges_and_corners_from_outside_never_slip_inside() {
     );
 }
 
+#[test]
+fn a_textured_quad_spans_its_texture_from_corner_0_parallelogram_or_not() {
+    // Left texel red, right texel blue; the quad is seen from above under
+    // the furnace's white sky, u (corner 0 → 1) running to the image's right.
+    let mut desc = furnace(0.8);
+    desc.textures.insert(
+        "halves".into(),
+        farm_core::scene::TextureDesc::Rgb8 {
+            width: 2,
+            height: 1,
+            data: vec![255, 0, 0, 0, 0, 255],
+        },
+    );
+    desc.materials.insert(
+        "board".into(),
+        MaterialDesc::DiffuseTexture {
+            texture: "halves".into(),
+            scale: [1.0; 3],
+        },
+    );
+    desc.camera = CameraDesc {
+        position: [0.0, 3.0, 0.0],
+        look_at: [0.0, 0.0, 0.0],
+        up: [0.0, 0.0, -1.0],
+        fov_y_degrees: 30.0,
+        aperture_radius: 0.0,
+        focus_distance: None,
+        clip: None,
+    };
+    let parallelogram = [
+        [-1.0, 0.0, 1.0],
+        [1.0, 0.0, 1.0],
+        [1.0, 0.0, -1.0],
+        [-1.0, 0.0, -1.0],
+    ];
+    let mut trapezoid = parallelogram;
+    trapezoid[3] = [-1.3, 0.0, -1.0];
+    for (name, corners) in [("parallelogram", parallelogram), ("trapezoid", trapezoid)] {
+        desc.shapes = vec![ShapeDesc::Quad {
+            corners,
+            material: "board".into(),
+            emission: None,
+        }];
+        let sums = render(&desc, &settings(40, 40, IntegratorKind::Path, 2), 16);
+        let colour = |x: u32| sums.pixel(x, 20).unwrap().mean();
+        let (left, right) = (colour(8), colour(31));
+        assert!(
+            left[0] > 4.0 * left[2] && right[2] > 4.0 * right[0],
+            "{name}: left {left:?}, right {right:?}"
+        );
+    }
+}
+
 fn cornell() -> (Scene, RenderSettings) {
     (
         Scene::build(&SceneDesc::builtin("cornell-seed").unwrap()).unwrap(),

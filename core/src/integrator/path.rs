@@ -139,8 +139,8 @@ fn shade(
             Shape::Triangle(_) => attributes.uvs.map_or(Vec2::ZERO, |uv| {
                 b0 * uv[0] + hit.b1 * uv[1] + hit.b2 * uv[2]
             }),
-            // Quads carry no texture coordinates, as their triangles did not.
-            Shape::Parallelogram(_) => Vec2::ZERO,
+            // (u, v) across the quad: corner 0 → 1 is u, corner 0 → 3 is v.
+            Shape::Parallelogram(_) => Vec2::new(hit.b1, hit.b2),
             Shape::Sphere(s) => sphere_uv((p - s.center) / s.radius),
         };
         if let Material::Diffuse(d) = &mut mat {

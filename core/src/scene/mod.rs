@@ -77,6 +77,9 @@ fn as_rectangle(c: &[Vec3; 4]) -> Option<(Vec3, Vec3, Vec3)> {
     (closes && orthogonal && scale > 0.0).then_some((c[0], ex, ey))
 }
 
+/// Texture coordinates of a quad's corners.
+const QUAD_UVS: [[f32; 2]; 4] = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]];
+
 /// A quad whose corner 2 closes the parallelogram from corner 0 (to
 /// rounding): one primitive instead of two triangles.
 fn as_parallelogram(c: &[Vec3; 4]) -> Option<Parallelogram> {
@@ -284,12 +287,24 @@ impl Scene {
                         push_parallelograms(&mut prims, [q], material);
                         continue;
                     }
-                    let tris: Vec<(Triangle, u32)> =
-                        [triangle(c[0], c[1], c[2]), triangle(c[0], c[2], c[3])]
-                            .into_iter()
-                            .flatten()
-                            .map(plain)
-                            .collect();
+                    // Texture coordinates as a parallelogram would have them
+                    // (corner 0 → 1 is u, 0 → 3 is v), for textured materials.
+                    let textured = albedo_textures[material as usize].is_some();
+                    let uv = |i: usize| glam::Vec2::from(QUAD_UVS[i]);
+                    let tris: Vec<(Triangle, u32)> = [[0, 1, 2], [0, 2, 3]]
+                        .into_iter()
+                        .filter_map(|[a, b, d]| {
+                            let t = triangle(c[a], c[b], c[d])?;
+                            if !textured {
+                                return Some(plain(t));
+                            }
+                            attributes.push(TriangleAttributes {
+                                normals: None,
+                                uvs: Some([uv(a), uv(b), uv(d)]),
+                            });
+                            Some((t, attributes.len() as u32 - 1))
+                        })
+                        .collect();
                     match (emission, as_rectangle(&c)) {
                         (Some(radiance), Some((corner, ex, ey))) => {
                             lights.push(Light::rect(corner, ex, ey, radiance));
