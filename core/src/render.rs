@@ -114,7 +114,7 @@ impl Row<'_> {
     /// the rays traced. On x86-64 CPUs with SSE4.2 and POPCNT (x86-64-v2:
     /// every one since 2009–2011) it runs a copy of the whole loop compiled
     /// for them: `popcnt` and SSE4.1's rounding and blends replace multi-instruction
-    /// sequences in the traversal and shading (+5 % samples/s on the
+    /// sequences in the traversal and shading (+8–10 % samples/s on the
     /// Cornell box here). The baseline build stays for older CPUs. Both
     /// compute the same IEEE operations in the same order — Rust contracts
     /// no multiply-add into an FMA — so they give the same bits (tested).
