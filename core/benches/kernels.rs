@@ -1,6 +1,6 @@
 //! `cargo bench -p farm-core --bench kernels --features kernels`: the hot
 //! kernels one at a time, as nanoseconds per call on one thread — the
-//! sampler, the triangle test, BVH closest-hit and shadow queries on the
+//! sampler, the triangle and parallelogram tests, BVH closest-hit and shadow queries on the
 //! Cornell box (coherent camera-like and incoherent random rays), BSDF
 //! sampling and next-event light sampling. Each runs the renderer's own
 //! code (`farm_core::kernels` wraps it); inputs are precomputed so only the
@@ -9,7 +9,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use farm_core::kernels::{self, BsdfKind, PreparedTriangle};
+use farm_core::kernels::{self, BsdfKind, PreparedParallelogram, PreparedTriangle};
 use farm_core::{Scene, SceneDesc};
 
 /// splitmix64 in [0, 1): benchmark inputs, not render samples.
@@ -79,6 +79,14 @@ fn main() {
         "triangle: watertight test + shear set-up",
         &tri_rays,
         |(o, d)| kernels::triangle_hit(&tri, *o, *d).is_some(),
+    );
+    // The same rays at a parallelogram over the triangle's bounding square
+    // (quads and cube faces are one such primitive each).
+    let quad = PreparedParallelogram::new([-1.0, -1.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]);
+    time(
+        "parallelogram: plane test + dual basis",
+        &tri_rays,
+        |(o, d)| kernels::parallelogram_hit(&quad, *o, *d).is_some(),
     );
 
     // Camera-like rays (one origin, a fan of directions) and incoherent

@@ -9,7 +9,9 @@ use glam::{Vec2, Vec3};
 use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
 use crate::sampler::Sampler;
 use crate::scene::Scene;
-use crate::shape::{RayShear, Triangle, intersect_triangle};
+use crate::shape::{
+    Parallelogram, RayShear, Triangle, intersect_parallelogram, intersect_triangle,
+};
 
 /// Four Sobol dimensions (one group) of sample `index` of pixel (x, y).
 pub fn sampler_group(seed: u64, x: u32, y: u32, index: u32, group: u32) -> [f32; 4] {
@@ -31,6 +33,23 @@ impl PreparedTriangle {
 pub fn triangle_hit(t: &PreparedTriangle, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
     let ray = RayShear::new(org.into(), dir.into());
     intersect_triangle(&t.0, &ray, 0.0, f32::INFINITY).map(|h| h.0)
+}
+
+/// A parallelogram prepared for [`parallelogram_hit`] (normal and dual basis precomputed).
+pub struct PreparedParallelogram(Parallelogram);
+
+impl PreparedParallelogram {
+    /// `corner + u·e1 + v·e2`, u, v ∈ [0, 1]; panics if degenerate.
+    pub fn new(corner: [f32; 3], e1: [f32; 3], e2: [f32; 3]) -> PreparedParallelogram {
+        PreparedParallelogram(
+            Parallelogram::new(corner.into(), e1.into(), e2.into()).expect("not degenerate"),
+        )
+    }
+}
+
+/// The parallelogram test as the traversal calls it (`dir` need not be unit length).
+pub fn parallelogram_hit(q: &PreparedParallelogram, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+    intersect_parallelogram(&q.0, org.into(), dir.into(), 0.0, f32::INFINITY).map(|h| h.0)
 }
 
 /// Which BSDF [`bsdf_sample`] draws from.
