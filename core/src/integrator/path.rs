@@ -280,6 +280,12 @@ pub(crate) fn radiance(
         };
     loop {
         *rays += 1;
+        // The next vertex's samples, drawn before the ray is traced although
+        // the path may end there: they depend on nothing the traversal
+        // computes, so the CPU overlaps them with its long dependency chain
+        // (+4 % samples/s on the Cornell box for +1.8 % instructions, the
+        // groups of paths that end).
+        let u = VertexSamples::new(sampler, vertex);
         let Some(hit) = scene.geometry.intersect(org, dir, tmax, scratch) else {
             if let Some(env) = scene.environment {
                 let light = &scene.lights[env as usize];
@@ -319,7 +325,6 @@ pub(crate) fn radiance(
         }
         let frame = Frame::new(shading_normal.unwrap_or(n));
         let wo = frame.to_local(-dir);
-        let u = VertexSamples::new(sampler, vertex);
         if !mat.is_delta() {
             l += beta
                 * sample_direct(
