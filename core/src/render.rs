@@ -4,10 +4,11 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
-use glam::Vec2;
+use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
+use crate::bvh::Scratch;
 use crate::camera::Camera;
 use crate::integrator::{Params, radiance};
 use crate::sampler::{PixelSampler, Sampler};
@@ -143,16 +144,11 @@ impl Row<'_> {
             let pixel = PixelSampler::new(self.seed, x, self.y);
             for index in self.samples.first()..self.samples.end() {
                 let sampler = pixel.sample(index);
-                let c = sampler.group(0);
-                let (org, dir, tmax) =
-                    self.camera
-                        .ray(x, self.y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-                let l = radiance(
+                let l = trace_sample(
                     self.scene,
                     self.params,
-                    org,
-                    dir,
-                    tmax,
+                    self.camera,
+                    (x, self.y),
                     &sampler,
                     &mut rays,
                     &mut scratch,
@@ -222,23 +218,34 @@ pub fn render_pixel_sample(
         settings.width,
         settings.height,
     );
-    let params = Params::new(settings);
     let sampler = Sampler::new(settings.seed, x, y, index);
-    let c = sampler.group(0);
-    let (org, dir, tmax) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-    let mut rays = 0;
-    let mut scratch = scene.geometry.scratch();
-    radiance(
+    trace_sample(
         scene,
-        &params,
-        org,
-        dir,
-        tmax,
+        &Params::new(settings),
+        &camera,
+        (x, y),
         &sampler,
-        &mut rays,
-        &mut scratch,
+        &mut 0,
+        &mut scene.geometry.scratch(),
     )
     .to_array()
+}
+
+/// One sample of pixel `(x, y)`: its camera ray (sample group 0) and the
+/// radiance along it.
+#[inline(always)]
+fn trace_sample(
+    scene: &Scene,
+    params: &Params,
+    camera: &Camera,
+    (x, y): (u32, u32),
+    sampler: &Sampler,
+    rays: &mut u64,
+    scratch: &mut Scratch,
+) -> Vec3 {
+    let c = sampler.group(0);
+    let (org, dir, tmax) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
+    radiance(scene, params, org, dir, tmax, sampler, rays, scratch)
 }
 
 // Workers share one compiled scene across threads.

@@ -211,6 +211,19 @@ fn direct_equals_path_with_max_depth_2_bit_for_bit_on_diffuse_scenes() {
     }
 }
 
+/// A rotated, non-uniformly scaled, off-centre cube transform.
+fn skewed_box() -> TransformDesc {
+    TransformDesc {
+        matrix: None,
+        translate: Some([0.01, -0.02, 0.03]),
+        rotate: Some(RotateDesc {
+            axis: [1.0, 2.0, 3.0],
+            degrees: 37.0,
+        }),
+        scale: Some([1.0, 0.7, 1.3]),
+    }
+}
+
 #[test]
 fn no_camera_ray_escapes_a_closed_rotated_cube() {
     let mut desc = SceneDesc::builtin("furnace").unwrap();
@@ -219,15 +232,7 @@ fn no_camera_ray_escapes_a_closed_rotated_cube() {
     desc.shapes = vec![ShapeDesc::Cube {
         material: "white".into(),
         emission: None,
-        transform: Some(TransformDesc {
-            matrix: None,
-            translate: Some([0.01, -0.02, 0.03]),
-            rotate: Some(RotateDesc {
-                axis: [1.0, 2.0, 3.0],
-                degrees: 37.0,
-            }),
-            scale: Some([1.0, 0.7, 1.3]),
-        }),
+        transform: Some(skewed_box()),
     }];
     // Look from inside towards corners and edges with a wide lens.
     let targets = [
@@ -260,15 +265,7 @@ fn rays_aimed_at_a_boxs_edges_and_corners_from_outside_never_slip_inside() {
     // Cube faces are parallelograms, whose plane test is not exact along
     // shared edges the way the watertight triangle test is: this is the
     // guard that their edge slack closes every crack.
-    let transform = TransformDesc {
-        matrix: None,
-        translate: Some([0.01, -0.02, 0.03]),
-        rotate: Some(RotateDesc {
-            axis: [1.0, 2.0, 3.0],
-            degrees: 37.0,
-        }),
-        scale: Some([1.0, 0.7, 1.3]),
-    };
+    let transform = skewed_box();
     let mut desc = SceneDesc::builtin("furnace").unwrap();
     desc.shapes = vec![ShapeDesc::Cube {
         material: "white".into(),
