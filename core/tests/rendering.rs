@@ -182,22 +182,25 @@ fn small_rect_light_over_a_plane_matches_the_form_factor() {
     }
 }
 
+/// The three estimators of the same path-traced image, which must agree.
+const PATH_INTEGRATORS: [IntegratorKind; 3] = [
+    IntegratorKind::PathBsdf,
+    IntegratorKind::PathNee,
+    IntegratorKind::Path,
+];
+
 #[test]
 fn path_integrators_agree_on_the_cornell_box_within_three_standard_errors() {
     let desc = SceneDesc::builtin("cornell-box").unwrap();
-    let results: Vec<(IntegratorKind, f64, f64)> = [
-        IntegratorKind::PathBsdf,
-        IntegratorKind::PathNee,
-        IntegratorKind::Path,
-    ]
-    .into_iter()
-    .map(|k| {
-        let sums = render(&desc, &settings(48, 48, k, 8), 192);
-        let all: Vec<&PixelSums> = sums.pixels().iter().collect();
-        let (m, e) = mean_and_error(&all, 0);
-        (k, m, e)
-    })
-    .collect();
+    let results: Vec<(IntegratorKind, f64, f64)> = PATH_INTEGRATORS
+        .into_iter()
+        .map(|k| {
+            let sums = render(&desc, &settings(48, 48, k, 8), 192);
+            let all: Vec<&PixelSums> = sums.pixels().iter().collect();
+            let (m, e) = mean_and_error(&all, 0);
+            (k, m, e)
+        })
+        .collect();
     agree_within_three_standard_errors(&results);
 }
 
@@ -867,19 +870,15 @@ fn estimators_agree_under_an_environment_map_and_a_constant_map_is_the_constant_
         }
         out
     };
-    let results: Vec<(IntegratorKind, f64, f64)> = [
-        IntegratorKind::PathBsdf,
-        IntegratorKind::PathNee,
-        IntegratorKind::Path,
-    ]
-    .into_iter()
-    .map(|k| {
-        let px = sphere(&render(&desc, &settings(32, 32, k, 6), 256));
-        let refs: Vec<&PixelSums> = px.iter().collect();
-        let (m, e) = mean_and_error(&refs, 0);
-        (k, m, e)
-    })
-    .collect();
+    let results: Vec<(IntegratorKind, f64, f64)> = PATH_INTEGRATORS
+        .into_iter()
+        .map(|k| {
+            let px = sphere(&render(&desc, &settings(32, 32, k, 6), 256));
+            let refs: Vec<&PixelSums> = px.iter().collect();
+            let (m, e) = mean_and_error(&refs, 0);
+            (k, m, e)
+        })
+        .collect();
     agree_within_three_standard_errors(&results);
     // Light sampling pays: next-event estimation ∝ the sky's luminance has
     // a far smaller error than hoping BSDF samples find the sun.
