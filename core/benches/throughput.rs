@@ -202,13 +202,21 @@ fn main() {
     cornell(quick);
     let all = rayon::current_num_threads();
     let threads: Vec<usize> = if all > 1 { vec![1, all] } else { vec![1] };
-    // Grid sizes n give 2n² triangles: ~1k, 100k, 1M, 5M.
-    let sizes: &[usize] = if quick {
-        &[22, 224]
-    } else {
-        &[22, 224, 708, 1581]
+    // Grid sizes n give 2n² triangles: ~1k, 100k, 1M, 5M; BENCH_SIZES
+    // (comma-separated n) picks others, e.g. `BENCH_SIZES=708` for 1M only.
+    let sizes: Vec<usize> = match std::env::var("BENCH_SIZES") {
+        Ok(list) => list
+            .split(',')
+            .map(|n| {
+                n.trim()
+                    .parse()
+                    .expect("BENCH_SIZES: comma-separated grid sizes")
+            })
+            .collect(),
+        Err(_) if quick => vec![22, 224],
+        Err(_) => vec![22, 224, 708, 1581],
     };
-    for &n in sizes {
+    for n in sizes {
         let rays = if quick { 200_000 } else { 1_000_000 };
         mesh(n, rays, &threads, true);
     }
