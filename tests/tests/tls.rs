@@ -25,7 +25,8 @@ const TENANT: &str = "studio-token-0123456789";
 const WORKERS: &str = "worker-token-0123456789";
 
 /// A CA, a server certificate for 127.0.0.1, a worker certificate from the
-/// same CA and one from a CA the coordinator does not trust; as PEM files.
+/// same CA and one from a CA the coordinator does not trust (that CA too);
+/// as PEM files.
 struct Pki {
     dir: tempfile::TempDir,
 }
@@ -41,6 +42,7 @@ impl Pki {
         let rogue = authority("somebody else's CA")?;
         let write = |name: &str, text: &str| std::fs::write(dir.path().join(name), text);
         write("ca.pem", &ca.pem())?;
+        write("rogue-ca.pem", &rogue.pem())?;
         let (cert, key) = leaf(&ca, "127.0.0.1", ExtendedKeyUsagePurpose::ServerAuth)?;
         write("server.pem", &cert)?;
         write("server.key", &key)?;
@@ -251,6 +253,47 @@ async fn a_job_renders_over_tls_with_worker_client_certificates_and_the_same_bit
     ensure!(status == 200);
     assert_same_image(&exr, &render.local_exr().await?)?;
     worker.stop().await?;
+    farm.stop().await
+}
+
+/// Runs a worker until it stops by itself; its error.
+async fn worker_error(farm: &TlsFarm, tls: WorkerTls) -> Result<String> {
+    let mut config = farm_worker::WorkerConfig::new(format!("https://{}", farm.grpc));
+    config.token = Some(WORKERS.into());
+    config.threads = 1;
+    config.tls = Some(tls);
+    let outcome = tokio::time::timeout(
+        Duration::from_secs(60),
+        farm_worker::run(config, std::future::pending()),
+    )
+    .await
+    .context("the worker kept retrying instead of stopping")?;
+    match outcome {
+        Ok(()) => bail!("the worker stopped without an error"),
+        Err(e) => Ok(e.to_string()),
+    }
+}
+
+#[tokio::test]
+async fn a_worker_whose_certificates_cannot_work_stops_with_what_to_fix() -> Result<()> {
+    let pki = Pki::new()?;
+    let farm = TlsFarm::start(&pki, true).await?;
+    // It trusts the wrong CA: the coordinator's certificate is refused.
+    let mut wrong_ca = worker_tls(&pki, Some("worker"));
+    wrong_ca.ca = pki.path("rogue-ca.pem");
+    let error = worker_error(&farm, wrong_ca).await?;
+    ensure!(error.contains("--tls-ca"), "{error}");
+    // The certificate is for another name than the one it dials.
+    let mut wrong_name = worker_tls(&pki, Some("worker"));
+    wrong_name.domain = Some("coordinator.example".into());
+    let error = worker_error(&farm, wrong_name).await?;
+    ensure!(error.contains("--tls-domain"), "{error}");
+    // Its own certificate is from a CA the coordinator does not trust.
+    let error = worker_error(&farm, worker_tls(&pki, Some("rogue"))).await?;
+    ensure!(error.contains("client certificate"), "{error}");
+    // Nobody got registered.
+    let (_, workers) = json(&farm, &pki, "GET", "/api/v1/workers", None).await?;
+    assert_eq!(workers, serde_json::json!([]));
     farm.stop().await
 }
 

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use farm_proto::FarmClient;
+use tonic::Status;
 use tonic::metadata::{AsciiMetadataValue, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
@@ -98,3 +99,55 @@ pub fn client(config: &WorkerConfig) -> Result<Client, WorkerError> {
             .max_encoding_message_size(config.max_message_bytes),
     )
 }
+
+/// What is wrong with the certificates, when `status` failed on them: the
+/// coordinator's certificate is not trusted by `--tls-ca` (or not valid for
+/// its name, or expired), or the coordinator refused this worker's client
+/// certificate. `None` for every other failure, which may pass.
+pub fn certificate_problem(status: &Status) -> Option<String> {
+    let mut next: Option<&(dyn std::error::Error + 'static)> = Some(status);
+    while let Some(e) = next {
+        // An io::Error hands out its inner error only through `get_ref`.
+        let inner = e
+            .downcast_ref::<std::io::Error>()
+            .and_then(|io| io.get_ref());
+        if let Some(why) = inner.and_then(|i| i.downcast_ref::<rustls::Error>()) {
+            if let rustls::Error::InvalidCertificate(why) = why {
+                return Some(format!(
+                    "the coordinator's certificate is not accepted ({why:?}): check that \
+                     --tls-ca holds the CA that signed it and that --tls-domain (or the \
+                     address's host) is a name it was issued for"
+                ));
+            }
+        } else if let Some(alert) = inner
+            .map(|i| i.to_string())
+            .and_then(|m| m.strip_prefix(ALERT).map(str::to_owned))
+        {
+            // The peer's alert reaches us as text: tokio-rustls turns a
+            // received alert into an io::Error carrying its message only.
+            if CERTIFICATE_ALERTS.contains(&alert.as_str()) {
+                return Some(format!(
+                    "the coordinator refused this worker's client certificate ({alert}): \
+                     give --tls-cert/--tls-key a certificate signed by the CA it trusts"
+                ));
+            }
+        }
+        next = e.source();
+    }
+    None
+}
+
+/// How rustls words an alert it received (`rustls::Error::AlertReceived`).
+const ALERT: &str = "received fatal alert: ";
+
+/// The alerts a TLS server sends for a client certificate it rejects
+/// (RFC 8446 §6.2), as rustls names them.
+const CERTIFICATE_ALERTS: [&str; 7] = [
+    "BadCertificate",
+    "UnknownCA",
+    "CertificateRequired",
+    "CertificateExpired",
+    "CertificateRevoked",
+    "CertificateUnknown",
+    "UnsupportedCertificate",
+];

@@ -98,7 +98,12 @@ enum StepError {
 
 impl From<Status> for StepError {
     fn from(s: Status) -> Self {
-        if s.code() == Code::PermissionDenied {
+        if let Some(problem) = connection::certificate_problem(&s) {
+            // The same certificates fail the same way on every attempt:
+            // stop with the reason (a supervisor shows it) instead of
+            // retrying unseen.
+            StepError::Fatal(WorkerError::Tls(problem))
+        } else if s.code() == Code::PermissionDenied {
             StepError::Fatal(WorkerError::Quarantined(s.message().to_string()))
         } else if s.code() == Code::Unauthenticated {
             // Retrying with the same credentials cannot succeed.
