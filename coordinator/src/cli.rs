@@ -40,6 +40,10 @@ pub struct Args {
     /// Lease lifetime without a heartbeat, in milliseconds.
     #[arg(long, env = "FARM_LEASE_TIMEOUT_MS", default_value_t = 30_000)]
     pub lease_timeout_ms: u64,
+    /// Seconds of silence (and no lease) after which a worker is forgotten:
+    /// dropped from the workers list and its metric series.
+    #[arg(long, env = "FARM_FORGET_WORKERS_AFTER_S", default_value_t = 600)]
+    pub forget_workers_after_s: u64,
     /// Malformed results after which a worker is quarantined.
     #[arg(long, env = "FARM_STRIKE_LIMIT", default_value_t = 3)]
     pub strike_limit: u32,
@@ -159,6 +163,7 @@ impl Args {
             max_texture_dimension: self.max_texture_dimension.max(1),
         };
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
+        c.scheduler.forget_workers_after = Duration::from_secs(self.forget_workers_after_s.max(1));
         c.scheduler.strike_limit = self.strike_limit.max(1);
         c.scheduler.retry_budget = self.retry_budget.max(1);
         c.scheduler.audit_fraction = self.audit_fraction.clamp(0.0, 1.0);

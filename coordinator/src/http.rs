@@ -35,7 +35,7 @@ use crate::auth::{self, Access, Tenant};
 use crate::error::{ApiError, FarmError};
 use crate::job::JobId;
 use crate::limits::{self, ServiceLimits, SubmitLimiter};
-use crate::scheduler::{ExtendTo, Scheduler};
+use crate::scheduler::{ExtendTo, FarmStats, Scheduler};
 
 #[derive(Clone)]
 pub struct AppState {
@@ -552,31 +552,74 @@ async fn openapi() -> Json<utoipa::openapi::OpenApi> {
 }
 
 async fn metrics(State(app): State<AppState>) -> Response {
-    publish_stats(&app.scheduler);
-    (
-        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
-        app.metrics.render(),
-    )
-        .into_response()
+    let stats = app.scheduler.stats();
+    publish_stats(&stats);
+    let mut text = app.metrics.render();
+    if !text.is_empty() && !text.ends_with('\n') {
+        text.push('\n');
+    }
+    write_worker_rates(&mut text, &stats.workers);
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
+}
+
+/// `farm_worker_samples_per_second{worker}`, written from the scheduler's
+/// workers at each scrape rather than kept in the recorder: a recorder
+/// series would outlive its worker (autoscaled workers come and go, each
+/// with a new name). Workers sharing a name are summed.
+fn write_worker_rates(text: &mut String, workers: &[(String, f64)]) {
+    use std::fmt::Write;
+    let mut by_name = std::collections::BTreeMap::<&str, f64>::new();
+    for (name, rate) in workers {
+        *by_name.entry(name).or_default() += rate;
+    }
+    text.push_str("# TYPE farm_worker_samples_per_second gauge\n");
+    for (name, rate) in by_name {
+        // The exposition format's label escapes: backslash, quote, newline.
+        let label = name
+            .replace('\\', "\\\\")
+            .replace('"', "\\\"")
+            .replace('\n', "\\n");
+        let _ = writeln!(
+            text,
+            "farm_worker_samples_per_second{{worker=\"{label}\"}} {rate}"
+        );
+    }
 }
 
 /// Sets the gauges that are read from the scheduler rather than counted, so
 /// a scrape sees the farm as it is now.
-fn publish_stats(scheduler: &Scheduler) {
-    let stats = scheduler.stats();
+fn publish_stats(stats: &FarmStats) {
     metrics::gauge!("farm_queue_depth").set(stats.queued_tasks as f64);
     metrics::gauge!("farm_queue_samples").set(stats.queued_samples as f64);
     metrics::gauge!("farm_tasks_leased").set(stats.leased_tasks as f64);
-    for (state, n) in stats.jobs_by_state {
+    for (state, n) in stats.jobs_by_state.iter().copied() {
         metrics::gauge!("farm_jobs", "state" => state.name()).set(n as f64);
     }
     metrics::gauge!("farm_results_merged_per_second").set(stats.results_per_second);
     metrics::gauge!("farm_workers").set(stats.workers.len() as f64);
-    let mut total = 0.0;
-    for (name, rate) in &stats.workers {
-        total += rate;
-        metrics::gauge!("farm_worker_samples_per_second", "worker" => name.clone()).set(*rate);
-    }
+    let total: f64 = stats.workers.iter().map(|(_, rate)| rate).sum();
     metrics::gauge!("farm_samples_per_second").set(total);
     metrics::gauge!("farm_store_bytes").set(stats.store_bytes as f64);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::write_worker_rates;
+
+    #[test]
+    fn worker_rates_escape_their_names_and_sum_workers_sharing_one() {
+        let mut text = String::new();
+        let workers = [
+            ("a\"b\\c\nd".to_string(), 1.5),
+            ("pod-1".to_string(), 2.0),
+            ("pod-1".to_string(), 0.25),
+        ];
+        write_worker_rates(&mut text, &workers);
+        assert_eq!(
+            text,
+            "# TYPE farm_worker_samples_per_second gauge\n\
+             farm_worker_samples_per_second{worker=\"a\\\"b\\\\c\\nd\"} 1.5\n\
+             farm_worker_samples_per_second{worker=\"pod-1\"} 2.25\n"
+        );
+    }
 }

@@ -147,7 +147,10 @@ pub async fn run(
             tokio::pin!(stop);
             loop {
                 tokio::select! {
-                    _ = tick.tick() => scheduler.expire_leases(),
+                    _ = tick.tick() => {
+                        scheduler.expire_leases();
+                        scheduler.forget_lost_workers();
+                    }
                     _ = &mut stop => break,
                 }
             }

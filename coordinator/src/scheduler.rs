@@ -49,6 +49,11 @@ pub struct SchedulerConfig {
     pub audit_fraction: f64,
     /// What a job may ask for (sizes, spp, tasks).
     pub limits: JobLimits,
+    /// A worker silent this long and holding no lease is forgotten: gone
+    /// from `GET /workers` and `/metrics` (workers come and go with
+    /// autoscaling; a returning one registers again). Quarantined workers
+    /// are kept, so their record stays visible.
+    pub forget_workers_after: Duration,
 }
 
 impl Default for SchedulerConfig {
@@ -60,6 +65,7 @@ impl Default for SchedulerConfig {
             retry_budget: 3,
             audit_fraction: 0.01,
             limits: JobLimits::default(),
+            forget_workers_after: Duration::from_secs(600),
         }
     }
 }
@@ -943,6 +949,26 @@ impl Scheduler {
         drop(guard);
         if requeued {
             self.inner.work_available.notify_waiters();
+        }
+    }
+
+    /// Forgets the workers silent for longer than
+    /// [`SchedulerConfig::forget_workers_after`] (see there).
+    pub fn forget_lost_workers(&self) {
+        let now = Instant::now();
+        let after = self.inner.config.forget_workers_after;
+        let mut st = lock(&self.inner.state);
+        let before = st.workers.len();
+        st.workers.retain(|id, w| {
+            let keep =
+                w.quarantined || !w.leases.is_empty() || now.duration_since(w.last_seen) <= after;
+            if !keep {
+                tracing::info!(worker = %id, name = %w.name, "forgot a worker silent for {after:?}");
+            }
+            keep
+        });
+        if st.workers.len() != before {
+            metrics::gauge!("farm_workers").set(st.workers.len() as f64);
         }
     }
 

@@ -70,6 +70,76 @@ async fn metrics_follow_a_job_from_queued_to_done() -> Result<()> {
 }
 
 #[tokio::test]
+async fn a_silent_worker_is_forgotten_with_its_metric_series() -> Result<()> {
+    let _one = ONE_FARM.lock().await;
+    let farm = InProcessCoordinator::start(|c| {
+        c.scheduler.lease_timeout = Duration::from_millis(200);
+        c.scheduler.forget_workers_after = Duration::from_millis(600);
+    })
+    .await?;
+    let api = farm.api();
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let register = |name: &str| v1::RegisterRequest {
+        name: name.into(),
+        threads: 1,
+        version: "test".into(),
+    };
+    let gone = client
+        .register(register("autoscaled-7"))
+        .await?
+        .into_inner()
+        .worker_id;
+    let series = r#"farm_worker_samples_per_second{worker="autoscaled-7"}"#;
+    let text = api.metrics_text().await?;
+    assert_eq!(metric_value(&text, series), Some(0.0), "{text}");
+    assert_eq!(value(&text, "farm_workers"), 1.0);
+    // A worker that keeps calling is kept meanwhile.
+    let stays = client
+        .register(register("steady"))
+        .await?
+        .into_inner()
+        .worker_id;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        client
+            .heartbeat(v1::HeartbeatRequest {
+                worker_id: stays.clone(),
+                lease_ids: vec![],
+            })
+            .await?;
+        let workers = api.workers().await?;
+        let names: Vec<&str> = workers
+            .as_array()
+            .context("a list")?
+            .iter()
+            .filter_map(|w| w["name"].as_str())
+            .collect();
+        if names == ["steady"] {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("the silent worker was not forgotten: {workers}");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let text = api.metrics_text().await?;
+    assert_eq!(metric_value(&text, series), None, "{text}");
+    assert!(text.contains(r#"farm_worker_samples_per_second{worker="steady"} 0"#));
+    assert_eq!(value(&text, "farm_workers"), 1.0);
+    // Calling with the forgotten id is answered NotFound, which sends a
+    // worker to register again.
+    let status = client
+        .lease(v1::LeaseRequest {
+            worker_id: gone,
+            wait_ms: 0,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(status.code(), tonic::Code::NotFound);
+    farm.stop().await
+}
+
+#[tokio::test]
 async fn expired_leases_and_refused_results_are_counted() -> Result<()> {
     let _one = ONE_FARM.lock().await;
     let farm = InProcessCoordinator::start(|c| {
