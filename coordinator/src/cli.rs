@@ -44,6 +44,10 @@ pub struct Args {
     /// dropped from the workers list and its metric series.
     #[arg(long, env = "FARM_FORGET_WORKERS_AFTER_S", default_value_t = 600)]
     pub forget_workers_after_s: u64,
+    /// Scene uploads imported at once; an upload waits up to 30 s for a
+    /// slot, then gets 503.
+    #[arg(long, env = "FARM_MAX_CONCURRENT_IMPORTS", default_value_t = 2)]
+    pub max_concurrent_imports: usize,
     /// Malformed results after which a worker is quarantined.
     #[arg(long, env = "FARM_STRIKE_LIMIT", default_value_t = 3)]
     pub strike_limit: u32,
@@ -164,6 +168,7 @@ impl Args {
         };
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
         c.scheduler.forget_workers_after = Duration::from_secs(self.forget_workers_after_s.max(1));
+        c.scheduler.max_concurrent_imports = self.max_concurrent_imports.max(1);
         c.scheduler.strike_limit = self.strike_limit.max(1);
         c.scheduler.retry_budget = self.retry_budget.max(1);
         c.scheduler.audit_fraction = self.audit_fraction.clamp(0.0, 1.0);

@@ -44,6 +44,10 @@ pub enum FarmError {
     Store(#[from] StoreError),
     #[error("the coordinator is shutting down; retry shortly")]
     ShuttingDown,
+    /// Too much of a bounded resource is in use right now (the message
+    /// says which): retry later. HTTP 503.
+    #[error("{0}")]
+    Busy(String),
 }
 
 impl From<FarmError> for tonic::Status {
@@ -63,7 +67,7 @@ impl From<FarmError> for tonic::Status {
             FarmError::Quarantined { .. } => tonic::Status::permission_denied(msg),
             FarmError::TooLarge(_) => tonic::Status::resource_exhausted(msg),
             FarmError::Store(_) => tonic::Status::internal(msg),
-            FarmError::ShuttingDown => tonic::Status::unavailable(msg),
+            FarmError::ShuttingDown | FarmError::Busy(_) => tonic::Status::unavailable(msg),
         }
     }
 }
@@ -96,7 +100,7 @@ impl IntoResponse for ApiError {
                 FarmError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
                 FarmError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
                 FarmError::Conflict(_) => StatusCode::CONFLICT,
-                FarmError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+                FarmError::ShuttingDown | FarmError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
                 FarmError::UnknownWorker(_)
                 | FarmError::UnknownLease(_)
                 | FarmError::StaleLease(_)

@@ -15,7 +15,7 @@ use farm_core::import::{self, ImportLimits};
 use farm_core::scene::{Scene, SceneDesc, content_hash};
 use farm_core::{SampleRange, TileGrid, TileRect, TileSums};
 use farm_proto::v1;
-use tokio::sync::{Notify, broadcast, mpsc, oneshot};
+use tokio::sync::{Notify, Semaphore, broadcast, mpsc, oneshot};
 
 use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView, tasks_of};
 use crate::auth::Tenant;
@@ -27,6 +27,22 @@ use crate::store::{Store, StoreError};
 /// refused: a scene within the default limits builds in seconds, and a
 /// hostile file must not hold a request open (its thread finishes alone).
 const SCENE_CHECK_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// `farm_scene_imports_running` while an import thread runs.
+struct ImportGauge;
+
+impl ImportGauge {
+    fn start() -> ImportGauge {
+        metrics::gauge!("farm_scene_imports_running").increment(1.0);
+        ImportGauge
+    }
+}
+
+impl Drop for ImportGauge {
+    fn drop(&mut self) {
+        metrics::gauge!("farm_scene_imports_running").decrement(1.0);
+    }
+}
 
 /// Built-in scene names a job may use instead of a hash.
 pub const BUILTIN_SCENES: [&str; 3] = ["cornell-box", "cornell-seed", "furnace"];
@@ -49,6 +65,13 @@ pub struct SchedulerConfig {
     pub audit_fraction: f64,
     /// What a job may ask for (sizes, spp, tasks).
     pub limits: JobLimits,
+    /// Scene uploads imported and built at once. An import that outlives
+    /// its request's timeout keeps its slot until its thread ends, so
+    /// hostile uploads cannot pile up threads and memory.
+    pub max_concurrent_imports: usize,
+    /// How long an upload waits for an import slot before it is refused
+    /// with 503.
+    pub import_wait: Duration,
     /// A worker silent this long and holding no lease is forgotten: gone
     /// from `GET /workers` and `/metrics` (workers come and go with
     /// autoscaling; a returning one registers again). Quarantined workers
@@ -66,6 +89,8 @@ impl Default for SchedulerConfig {
             audit_fraction: 0.01,
             limits: JobLimits::default(),
             forget_workers_after: Duration::from_secs(600),
+            max_concurrent_imports: 2,
+            import_wait: Duration::from_secs(30),
         }
     }
 }
@@ -139,6 +164,8 @@ struct Inner {
     /// Prefix of this run's lease ids, so leases of an earlier run are told
     /// apart from forged ones.
     epoch: String,
+    /// Slots for scene imports ([`SchedulerConfig::max_concurrent_imports`]).
+    imports: Arc<Semaphore>,
 }
 
 enum Command {
@@ -655,7 +682,9 @@ impl Scheduler {
         let (commands, rx) = mpsc::channel(4096);
         let (events, _) = broadcast::channel(1024);
         let epoch = format!("{:08x}", rand::random::<u32>());
+        let imports = Arc::new(Semaphore::new(config.max_concurrent_imports.max(1)));
         let inner = Arc::new(Inner {
+            imports,
             config,
             store,
             state: Mutex::new(State {
@@ -1215,7 +1244,23 @@ impl Scheduler {
         name: Option<String>,
         limits: ImportLimits,
     ) -> Result<String, FarmError> {
+        let slots = self.inner.config.max_concurrent_imports.max(1);
+        let slot = tokio::time::timeout(
+            self.inner.config.import_wait,
+            self.inner.imports.clone().acquire_owned(),
+        )
+        .await
+        .map_err(|_| {
+            FarmError::Busy(format!(
+                "{slots} scene import(s) are already running on this coordinator; retry shortly"
+            ))
+        })?
+        .map_err(|_| FarmError::ShuttingDown)?;
         let check = tokio::task::spawn_blocking(move || {
+            // Held by the thread, not the request: released when the import
+            // really ends, even after the request has timed out.
+            let _slot = slot;
+            let _running = ImportGauge::start();
             let desc = import::load(name.as_deref(), &bytes, &limits).map_err(|e| match &e {
                 import::ImportError::Limit { limit, .. } if limit.is_size() => {
                     FarmError::TooLarge(e.to_string())

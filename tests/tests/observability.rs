@@ -5,7 +5,7 @@
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result, bail, ensure};
 use farm_proto::{FarmClient, v1};
 use farm_tests::{InProcessCoordinator, InProcessWorker, Render, metric_value};
 use serde_json::Value;
@@ -136,6 +136,60 @@ async fn a_silent_worker_is_forgotten_with_its_metric_series() -> Result<()> {
         .await
         .unwrap_err();
     assert_eq!(status.code(), tonic::Code::NotFound);
+    farm.stop().await
+}
+
+#[tokio::test]
+async fn uploads_beyond_the_import_slots_get_503_and_the_running_import_is_counted() -> Result<()>
+{
+    let _one = ONE_FARM.lock().await;
+    let farm = InProcessCoordinator::start(|c| {
+        c.scheduler.max_concurrent_imports = 1;
+        c.scheduler.import_wait = Duration::from_millis(300);
+    })
+    .await?;
+    let api = farm.api();
+    let upload = |name: &str, bytes: Vec<u8>| {
+        let request = api
+            .client()
+            .post(api.url(&format!("/api/v1/scenes?name={name}")))
+            .body(bytes);
+        async move {
+            let r = request.send().await?;
+            Ok::<_, anyhow::Error>((r.status().as_u16(), r.json::<Value>().await?))
+        }
+    };
+    // A million triangles (a 708 × 708 vertex grid): an import that takes a while.
+    let n = 708;
+    let mut heavy = String::new();
+    for y in 0..n {
+        for x in 0..n {
+            heavy += &format!("v {x} 0 {y}\n");
+        }
+    }
+    for y in 0..n - 1 {
+        for x in 0..n - 1 {
+            let v = y * n + x + 1;
+            heavy += &format!("f {v} {} {}\nf {} {} {}\n", v + 1, v + n, v + 1, v + n + 1, v + n);
+        }
+    }
+    let small = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n".to_vec();
+    let first = tokio::spawn(upload("heavy.obj", heavy.into_bytes()));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while value(&api.metrics_text().await?, "farm_scene_imports_running") < 1.0 {
+        ensure!(!first.is_finished(), "the heavy import ended before it was seen running");
+        ensure!(Instant::now() < deadline, "the heavy import never started");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let (status, body) = upload("small.obj", small.clone()).await?;
+    assert_eq!(status, 503, "{body}");
+    let message = body["error"].as_str().unwrap_or_default();
+    assert!(message.contains("scene import"), "{message}");
+    let (status, body) = first.await??;
+    assert_eq!(status, 201, "{body}");
+    assert_eq!(value(&api.metrics_text().await?, "farm_scene_imports_running"), 0.0);
+    let (status, body) = upload("small.obj", small).await?;
+    assert_eq!(status, 201, "{body}");
     farm.stop().await
 }
 
