@@ -23,8 +23,11 @@ pub(crate) struct Hit {
     pub b2: f32,
 }
 
-/// Depth of obvhs' traversal stack (its `TRAVERSAL_STACK_SIZE`).
-const STACK_SIZE: usize = 32;
+/// Depth of the traversal stack: obvhs' `TRAVERSAL_STACK_SIZE` is 32, but
+/// its stack overwrites its top when full (dropping a subtree), and
+/// degenerate input (thousands of coincident copies) builds trees deeper
+/// than that; 1 KiB per thread, reused across rays, costs nothing measurable.
+const STACK_SIZE: usize = 128;
 
 /// The traversal's node stack, kept by the caller across rays: obvhs' own
 /// entry points build and zero a fresh 256-byte stack for every ray, which
@@ -67,6 +70,53 @@ impl<'a> TraversalState<'a> {
     }
 }
 
+/// Makes exactly repeated boxes distinct: every copy after the first has
+/// its max corner moved out by a deterministic amount below 10⁻⁶ of its
+/// size and distance from the origin, different for each primitive index.
+///
+/// obvhs' PLOC pairs a node with the *last* of equally good neighbours, so
+/// where merge costs tie (primitives with the same bounds: duplicated
+/// geometry) no two nodes choose each other and one pair merges per pass: a
+/// quadratic build (50,000 copies of two triangles took 48 s, 100,000 took
+/// 110 s) and a chain-shaped tree deeper than the traversal stack. Distinct
+/// sizes break the ties; a box only grows, so hits are unchanged. Boxes
+/// that are not repeated are left alone: perturbing every box changed the
+/// Cornell box's tree for +13 % instructions per sample.
+fn break_ties(aabbs: &mut [obvhs::aabb::Aabb]) {
+    use rayon::prelude::*;
+    let key = |b: &obvhs::aabb::Aabb| {
+        let bits = [b.min.x, b.min.y, b.min.z, b.max.x, b.max.y, b.max.z].map(f32::to_bits);
+        bits.iter().fold(0u64, |h, &x| {
+            (h.rotate_left(23) ^ x as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        })
+    };
+    let mut keys: Vec<(u64, u32)> = aabbs
+        .par_iter()
+        .enumerate()
+        .map(|(i, b)| (key(b), i as u32))
+        .collect();
+    keys.par_sort_unstable();
+    // Equal keys are equal boxes but for hash collisions, which are
+    // perturbed harmlessly.
+    for run in keys.chunk_by(|a, b| a.0 == b.0) {
+        for &(_, i) in &run[1..] {
+            aabbs[i as usize] = tie_broken(aabbs[i as usize], i as usize);
+        }
+    }
+}
+
+/// `aabb` grown as [`break_ties`] describes.
+fn tie_broken(aabb: obvhs::aabb::Aabb, index: usize) -> obvhs::aabb::Aabb {
+    let scale = (aabb.max - aabb.min)
+        .max(aabb.min.abs())
+        .max(aabb.max.abs())
+        .max_element();
+    // A Weyl sequence: well spread over [0, 1) for consecutive indices.
+    let u = ((index as u32).wrapping_mul(0x9e37_79b9) >> 8) as f32 / (1u32 << 24) as f32;
+    let grow = 1e-6 * scale * (0.5 + 0.5 * u);
+    obvhs::aabb::Aabb::new(aabb.min, aabb.max + glam::Vec3A::splat(grow))
+}
+
 /// Up to this many primitives, the BVH is built with obvhs' slow preset.
 const THOROUGH_BUILD_MAX_PRIMS: usize = 65_536;
 
@@ -84,7 +134,8 @@ impl Geometry {
                 primitives,
             };
         }
-        let aabbs: Vec<_> = primitives.iter().map(Primitive::aabb).collect();
+        let mut aabbs: Vec<_> = primitives.iter().map(Primitive::aabb).collect();
+        break_ties(&mut aabbs);
         // Small scenes build in milliseconds whatever the preset, so they
         // get obvhs' thorough one (wider PLOC search, more reinsertion):
         // −5.8 % instructions per cornell-box sample under callgrind. Large
@@ -107,6 +158,28 @@ impl Geometry {
             primitives: ordered,
         }
     }
+
+    /// Levels of nodes from the root to the deepest leaf.
+    pub(crate) fn depth(&self) -> usize {
+        let Some(bvh) = &self.bvh else { return 0 };
+        let mut deepest = 0;
+        let mut pending = vec![(0usize, 1usize)];
+        while let Some((index, depth)) = pending.pop() {
+            deepest = deepest.max(depth);
+            let node = &bvh.nodes[index];
+            for slot in 0..8 {
+                if node.imask & (1 << slot) != 0 {
+                    let rank = (node.imask & ((1u8 << slot) - 1)).count_ones() as usize;
+                    pending.push((node.child_base_idx as usize + rank, depth + 1));
+                }
+            }
+        }
+        deepest
+    }
+
+    /// The deepest tree the traversal stack serves: each level pushes at
+    /// most one group, and obvhs' fixed stack overwrites its top when full.
+    pub(crate) const MAX_DEPTH: usize = STACK_SIZE - 2;
 
     pub(crate) fn primitives(&self) -> &[Primitive] {
         &self.primitives

@@ -904,3 +904,32 @@ fn estimators_agree_under_an_environment_map_and_a_constant_map_is_the_constant_
         "map {ma} ± {ea} vs constant {mb} ± {eb}"
     );
 }
+
+/// Coincident copies of a surface tie every merge cost in obvhs' PLOC
+/// build, which then merged one pair per pass into a chain-shaped tree
+/// (quadratic to build, deeper than the traversal stack, whose overflow
+/// silently drops subtrees). Now a few thousand copies build a tree the
+/// traversal serves, and far more are refused with the reason.
+#[test]
+fn coincident_copies_of_a_triangle_are_traversed_or_refused_never_dropped() {
+    let copies = |n: usize| {
+        let mut desc = furnace(0.5);
+        desc.shapes.clear();
+        desc.shapes.push(ShapeDesc::Mesh {
+            normals: None,
+            uvs: None,
+            positions: vec![[-0.2, -0.2, 0.0], [0.2, -0.2, 0.0], [0.0, 0.2, 0.0]],
+            triangles: vec![[0, 1, 2]; n],
+            material: "white".into(),
+            emission: None,
+            transform: None,
+        });
+        desc
+    };
+    let scene = Scene::build(&copies(2_000)).unwrap();
+    // Straight at the copies from in front of them.
+    let t = scene.intersect([0.0, 0.0, 2.0], [0.0, 0.0, -1.0]);
+    assert_eq!(t, Some(2.0));
+    let error = Scene::build(&copies(20_000)).err().unwrap().to_string();
+    assert!(error.contains("degenerate"), "{error}");
+}

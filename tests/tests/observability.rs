@@ -140,8 +140,7 @@ async fn a_silent_worker_is_forgotten_with_its_metric_series() -> Result<()> {
 }
 
 #[tokio::test]
-async fn uploads_beyond_the_import_slots_get_503_and_the_running_import_is_counted() -> Result<()>
-{
+async fn uploads_beyond_the_import_slots_get_503_and_the_running_import_is_counted() -> Result<()> {
     let _one = ONE_FARM.lock().await;
     let farm = InProcessCoordinator::start(|c| {
         c.scheduler.max_concurrent_imports = 1;
@@ -170,14 +169,24 @@ async fn uploads_beyond_the_import_slots_get_503_and_the_running_import_is_count
     for y in 0..n - 1 {
         for x in 0..n - 1 {
             let v = y * n + x + 1;
-            heavy += &format!("f {v} {} {}\nf {} {} {}\n", v + 1, v + n, v + 1, v + n + 1, v + n);
+            heavy += &format!(
+                "f {v} {} {}\nf {} {} {}\n",
+                v + 1,
+                v + n,
+                v + 1,
+                v + n + 1,
+                v + n
+            );
         }
     }
     let small = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n".to_vec();
     let first = tokio::spawn(upload("heavy.obj", heavy.into_bytes()));
     let deadline = Instant::now() + Duration::from_secs(60);
     while value(&api.metrics_text().await?, "farm_scene_imports_running") < 1.0 {
-        ensure!(!first.is_finished(), "the heavy import ended before it was seen running");
+        ensure!(
+            !first.is_finished(),
+            "the heavy import ended before it was seen running"
+        );
         ensure!(Instant::now() < deadline, "the heavy import never started");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
@@ -187,7 +196,10 @@ async fn uploads_beyond_the_import_slots_get_503_and_the_running_import_is_count
     assert!(message.contains("scene import"), "{message}");
     let (status, body) = first.await??;
     assert_eq!(status, 201, "{body}");
-    assert_eq!(value(&api.metrics_text().await?, "farm_scene_imports_running"), 0.0);
+    assert_eq!(
+        value(&api.metrics_text().await?, "farm_scene_imports_running"),
+        0.0
+    );
     let (status, body) = upload("small.obj", small).await?;
     assert_eq!(status, 201, "{body}");
     farm.stop().await

@@ -505,11 +505,25 @@ impl Scene {
             })
             .sum();
         let radius = scene_radius(&prims);
+        let primitive_count = prims.len();
+        let geometry = Geometry::build(prims);
+        if geometry.depth() > Geometry::MAX_DEPTH {
+            return Err(SceneError::invalid(
+                "shapes",
+                format!(
+                    "the {primitive_count} primitives make a BVH {} levels deep (at most {} \
+                     can be traversed): the geometry is degenerate (thousands of \
+                     coincident copies of a surface?); remove the duplicates",
+                    geometry.depth(),
+                    Geometry::MAX_DEPTH
+                ),
+            ));
+        }
         let light_choice = LightDistribution::new(&lights, radius, |_| true);
         let delta_light_choice = LightDistribution::new(&lights, radius, Light::is_delta);
         Ok(Scene {
             camera: desc.camera.clone(),
-            geometry: Geometry::build(prims),
+            geometry,
             materials,
             albedo_textures,
             textures,
