@@ -111,14 +111,13 @@ pub fn certificate_problem(status: &Status) -> Option<String> {
         let inner = e
             .downcast_ref::<std::io::Error>()
             .and_then(|io| io.get_ref());
-        if let Some(why) = inner.and_then(|i| i.downcast_ref::<rustls::Error>()) {
-            if let rustls::Error::InvalidCertificate(why) = why {
-                return Some(format!(
-                    "the coordinator's certificate is not accepted ({why:?}): check that \
-                     --tls-ca holds the CA that signed it and that --tls-domain (or the \
-                     address's host) is a name it was issued for"
-                ));
-            }
+        let tls = inner.and_then(|i| i.downcast_ref::<rustls::Error>());
+        if let Some(rustls::Error::InvalidCertificate(why)) = tls {
+            return Some(format!(
+                "the coordinator's certificate is not accepted ({why:?}): check that \
+                 --tls-ca holds the CA that signed it and that --tls-domain (or the \
+                 address's host) is a name it was issued for"
+            ));
         } else if let Some(alert) = inner
             .map(|i| i.to_string())
             .and_then(|m| m.strip_prefix(ALERT).map(str::to_owned))

@@ -507,14 +507,14 @@ impl Scene {
         let radius = scene_radius(&prims);
         let primitive_count = prims.len();
         let geometry = Geometry::build(prims);
-        if geometry.depth() > Geometry::MAX_DEPTH {
+        let depth = geometry.depth();
+        if depth > Geometry::MAX_DEPTH {
             return Err(SceneError::invalid(
                 "shapes",
                 format!(
-                    "the {primitive_count} primitives make a BVH {} levels deep (at most {} \
+                    "the {primitive_count} primitives make a BVH {depth} levels deep (at most {} \
                      can be traversed): the geometry is degenerate (thousands of \
                      coincident copies of a surface?); remove the duplicates",
-                    geometry.depth(),
                     Geometry::MAX_DEPTH
                 ),
             ));
