@@ -3,7 +3,7 @@
 //! renderer on the same number of threads.
 //!
 //! Ignored by default (a measurement); run with
-//! `cargo test -p farm-tests --test overhead -- --ignored --nocapture`.
+//! `cargo test -p farm-tests --test e2e overhead:: -- --ignored --nocapture`.
 //! `FARM_OVERHEAD_SIZE` (default 256) and `FARM_OVERHEAD_SPP` (default 32)
 //! set the cornell-box render; the figure is 512 and 256.
 

@@ -2,7 +2,7 @@
 //! merges and commits durably, fed by many simulated workers over real gRPC.
 //!
 //! Ignored by default (it is a measurement, not a check); run with
-//! `cargo test -p farm-tests --test capacity -- --ignored --nocapture`.
+//! `cargo test -p farm-tests --test e2e capacity:: -- --ignored --nocapture`.
 //! `FARM_LOAD_WORKERS` (default 32) and `FARM_LOAD_RESULTS` (default 4000)
 //! tune it.
 

@@ -15,7 +15,7 @@ use farm_core::scene::{Scene, content_hash};
 use farm_tests::{Api, InProcessCoordinator, Render, assert_same_image};
 use serde_json::Value;
 
-const CORNELL_USDA: &[u8] = include_bytes!("../../core/tests/fixtures/usd/cornell-box.usda");
+const CORNELL_USDA: &[u8] = include_bytes!("../../../core/tests/fixtures/usd/cornell-box.usda");
 
 const CUBE_OBJ: &str = "mtllib materials/box.mtl
 v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1
