@@ -43,6 +43,17 @@ fn octant_inv4(dir: glam::Vec3A) -> u32 {
         | (if dir.z < 0.0 { 0 } else { 0x0101_0101 })
 }
 
+/// `dir` with −0 components made +0. obvhs' node test picks a slab's near
+/// plane by `direction < 0` but inverts −0 to −1/ε (`f32::signum`), so
+/// along an axis where the direction is −0 it swaps near and far and the
+/// interval comes out empty: such a ray (an orthographic camera's, a shadow
+/// ray between axis-aligned points) missed everything. −0 + 0 = +0 in IEEE
+/// arithmetic and every other value is unchanged, so no other ray's bits move.
+#[inline(always)]
+fn positive_zeros(dir: Vec3) -> Vec3 {
+    dir + Vec3::ZERO
+}
+
 /// State for obvhs' `traverse!` macro (the fields of its `Traversal`) with
 /// the stack borrowed from a [`Scratch`]; the scalars stay locals, so the
 /// optimiser keeps them in registers.
@@ -200,6 +211,7 @@ impl Geometry {
         scratch: &mut Scratch,
     ) -> Option<Hit> {
         let bvh = self.bvh.as_ref()?;
+        let dir = positive_zeros(dir);
         let shear = RayShear::new(org, dir);
         let mut ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut hit = RayHit::none();
@@ -261,6 +273,7 @@ impl Geometry {
         let Some(bvh) = self.bvh.as_ref() else {
             return false;
         };
+        let dir = positive_zeros(dir);
         let shear = RayShear::new(org, dir);
         let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut state = TraversalState::new(scratch, ray.direction);

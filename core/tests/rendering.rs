@@ -933,3 +933,52 @@ fn coincident_copies_of_a_triangle_are_traversed_or_refused_never_dropped() {
     let error = Scene::build(&copies(20_000)).err().unwrap().to_string();
     assert!(error.contains("degenerate"), "{error}");
 }
+
+#[test]
+fn rays_with_negative_zero_components_hit_what_they_point_at() {
+    // obvhs' node test chose a slab's near plane by `d < 0` but inverted −0
+    // to −1/ε, so along such an axis the slab came out empty: an
+    // orthographic camera saw nothing, and shadow rays between axis-aligned
+    // points passed through occluders.
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.shapes = vec![
+        ShapeDesc::Quad {
+            corners: [
+                [-0.5, -0.5, 0.0],
+                [0.5, -0.5, 0.0],
+                [0.5, 0.5, 0.0],
+                [-0.5, 0.5, 0.0],
+            ],
+            material: "white".into(),
+            emission: None,
+        },
+        ShapeDesc::Sphere {
+            center: [0.0, 0.0, -3.0],
+            radius: 0.5,
+            material: "white".into(),
+            emission: None,
+        },
+    ];
+    let scene = Scene::build(&desc).unwrap();
+    let mut query = scene.ray_query();
+    for dir in [
+        [-0.0, -0.0, -1.0],
+        [0.0, -0.0, -1.0],
+        [-0.0, 0.0, -1.0],
+        [0.0, 0.0, -1.0],
+    ] {
+        let t = query.intersect([0.1, 0.2, 1.0], dir);
+        assert_eq!(t, Some(1.0), "direction {dir:?}");
+        assert!(
+            query.occluded([0.1, 0.2, 1.0], dir, 2.0),
+            "direction {dir:?}"
+        );
+        // And along x and y, towards the sphere's side.
+        let sideways = [dir[2], dir[0], dir[1]];
+        let t = query.intersect([2.0, 0.0, -3.0], sideways);
+        assert!(
+            t.is_some_and(|t| (t - 1.5).abs() < 1e-5),
+            "{sideways:?}: {t:?}"
+        );
+    }
+}
