@@ -1,7 +1,9 @@
 //! Pinhole and thin-lens cameras, following `shared/scenes/cornell-box.md`:
 //! for pixel (px, py) with sub-pixel offset (sx, sy), u = (px+sx)/W,
 //! v = (py+sy)/H, t = tan(fov/2), dir = normalize(((2u−1)·t·W/H, (1−2v)·t, −1))
-//! in camera space (looking down −z, +y up, +x right).
+//! in camera space (looking down −z, +y up, +x right). An orthographic
+//! camera of view height h instead starts every ray at
+//! ((2u−1)·h/2·W/H, (1−2v)·h/2, 0) and sends it down −z.
 
 use glam::{Vec2, Vec3};
 
@@ -16,6 +18,8 @@ pub(crate) struct Camera {
     up: Vec3,
     back: Vec3,
     tan_half_fov: f32,
+    /// Half the view height of an orthographic camera; `None`: perspective.
+    half_height: Option<f32>,
     aspect: f32,
     width: f32,
     height: f32,
@@ -39,6 +43,7 @@ impl Camera {
             up,
             back,
             tan_half_fov: libm::tanf(desc.fov_y_degrees.to_radians() * 0.5),
+            half_height: desc.orthographic_height.map(|h| h * 0.5),
             aspect: width as f32 / height as f32,
             width: width as f32,
             height: height as f32,
@@ -68,6 +73,14 @@ impl Camera {
     fn unclipped_ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3) {
         let u = (px as f32 + offset.x) / self.width;
         let v = (py as f32 + offset.y) / self.height;
+        if let Some(half) = self.half_height {
+            let start = Vec3::new(
+                (2.0 * u - 1.0) * half * self.aspect,
+                (1.0 - 2.0 * v) * half,
+                0.0,
+            );
+            return (self.origin + self.to_world(start), -self.back);
+        }
         let local = Vec3::new(
             (2.0 * u - 1.0) * self.tan_half_fov * self.aspect,
             (1.0 - 2.0 * v) * self.tan_half_fov,
@@ -148,6 +161,30 @@ mod tests {
             origins.push(o);
         }
         assert!(origins[0] != origins[1], "a lens, not a pinhole");
+    }
+
+    #[test]
+    fn orthographic_rays_are_parallel_and_tile_the_view_window() {
+        let mut desc = crate::scene::SceneDesc::builtin("cornell-box")
+            .unwrap()
+            .camera;
+        desc.orthographic_height = Some(2.0);
+        desc.clip = Some([0.5, 3.0]);
+        // 2:1, so the window is 4 × 2 scene units around (0, 0, 3.9).
+        let cam = Camera::new(&desc, 128, 64);
+        for (px, py, offset, corner) in [
+            (0, 0, Vec2::ZERO, Vec3::new(-2.0, 1.0, 3.9)),
+            (127, 63, Vec2::ONE, Vec3::new(2.0, -1.0, 3.9)),
+            (64, 32, Vec2::ZERO, Vec3::new(0.0, 0.0, 3.9)),
+        ] {
+            let (o, d, tmax) = cam.ray(px, py, offset, Vec2::new(0.3, 0.8));
+            assert_eq!(d, -cam.back, "every ray along the view axis");
+            assert!((d - Vec3::new(0.0, 0.0, -1.0)).length() < 1e-6, "{d}");
+            // Clipping applies along that axis: the ray starts 0.5 in front.
+            let start = corner - Vec3::new(0.0, 0.0, 0.5);
+            assert!((o - start).length() < 1e-5, "{o} vs {start}");
+            assert!((tmax - 2.5).abs() < 1e-5, "{tmax}");
+        }
     }
 
     #[test]

@@ -92,6 +92,34 @@ fn the_usd_cornell_box_imports_its_walls_materials_light_and_camera() {
 }
 
 #[test]
+fn an_orthographic_usd_camera_views_a_window_of_its_vertical_aperture() {
+    let text = std::str::from_utf8(CORNELL).unwrap().replace(
+        r#"token projection = "perspective""#,
+        r#"token projection = "orthographic""#,
+    );
+    assert!(text.contains("orthographic"));
+    let desc = load(
+        Some("cornell-box.usda"),
+        text.as_bytes(),
+        &ImportLimits::default(),
+    )
+    .unwrap();
+    // verticalAperture 25 tenths of a unit: a window 2.5 units tall.
+    let height = desc
+        .camera
+        .orthographic_height
+        .expect("an orthographic camera");
+    assert!((height - 2.5).abs() < 1e-5, "{height}");
+    assert_eq!(desc.camera.clip, cornell().camera.clip, "clipping kept");
+    assert_eq!(desc.camera.position, cornell().camera.position);
+    desc.camera.validate().unwrap();
+    // It renders, and sees the box: the window is inside the back wall.
+    let img = render(&desc, 4);
+    let middle = region(&img, SIZE / 4, 3 * SIZE / 4, SIZE / 4, 3 * SIZE / 4);
+    assert!(middle.iter().all(|&c| c > 0.0), "{middle:?}");
+}
+
+#[test]
 fn the_usd_cornell_box_renders_as_a_cornell_box() {
     let img = render(&cornell(), 32);
     assert!(

@@ -250,6 +250,7 @@ fn no_camera_ray_escapes_a_closed_rotated_cube() {
             look_at: target,
             up: [0.3, 1.0, 0.1],
             fov_y_degrees: 150.0,
+            orthographic_height: None,
             aperture_radius: 0.0,
             focus_distance: None,
             clip: None,
@@ -357,6 +358,7 @@ fn a_textured_quad_spans_its_texture_from_corner_0_parallelogram_or_not() {
         look_at: [0.0, 0.0, 0.0],
         up: [0.0, 0.0, -1.0],
         fov_y_degrees: 30.0,
+        orthographic_height: None,
         aperture_radius: 0.0,
         focus_distance: None,
         clip: None,
@@ -932,6 +934,40 @@ fn coincident_copies_of_a_triangle_are_traversed_or_refused_never_dropped() {
     assert_eq!(t, Some(2.0));
     let error = Scene::build(&copies(20_000)).err().unwrap().to_string();
     assert!(error.contains("degenerate"), "{error}");
+}
+
+#[test]
+fn an_orthographic_view_of_an_emitter_is_the_same_image_from_any_distance() {
+    // A unit emitting square facing +z, seen by an orthographic camera two
+    // units tall on a 16² image: its edges fall on pixel boundaries 4 and
+    // 12, so the exact image is 1 on the middle 8 × 8 pixels and 0 around,
+    // at every distance (a perspective camera's square would shrink).
+    let mut desc = SceneDesc::builtin("furnace").unwrap();
+    desc.lights.clear();
+    desc.shapes = vec![ShapeDesc::Quad {
+        corners: [
+            [-0.5, -0.5, 0.0],
+            [0.5, -0.5, 0.0],
+            [0.5, 0.5, 0.0],
+            [-0.5, 0.5, 0.0],
+        ],
+        material: "white".into(),
+        emission: Some([1.0; 3]),
+    }];
+    for distance in [0.5, 3.0, 40.0] {
+        desc.camera = CameraDesc {
+            orthographic_height: Some(2.0),
+            fov_y_degrees: 0.0,
+            ..CameraDesc::pinhole([0.0, 0.0, distance], [0.0, 0.0, 0.0], 40.0)
+        };
+        let sums = render(&desc, &settings(16, 16, IntegratorKind::Path, 1), 4);
+        for (i, p) in sums.pixels().iter().enumerate() {
+            let (x, y) = (i % 16, i / 16);
+            let inside = (4..12).contains(&x) && (4..12).contains(&y);
+            let want = if inside { 1.0 } else { 0.0 };
+            assert_eq!(p.mean()[0], want, "distance {distance}, pixel ({x}, {y})");
+        }
+    }
 }
 
 #[test]

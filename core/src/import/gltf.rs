@@ -8,7 +8,8 @@
 //! roughness, as in our format. `emissiveFactor × emissive_strength` makes an
 //! emitter. `KHR_lights_punctual`: point → point light, directional →
 //! distant light, spot → spot light (glTF's cone falloff). The
-//! first camera in the scene is used, its znear/zfar as clipping planes;
+//! first camera in the scene is used (perspective or orthographic, whose
+//! `ymag` is half the view's height), its znear/zfar as clipping planes;
 //! otherwise one frames the geometry.
 //! A base-colour texture (PNG or JPEG, embedded, in a buffer view or a file
 //! next to the scene) multiplies a diffuse base colour factor per texel,
@@ -307,22 +308,35 @@ pub(crate) fn import_with_limits(
         }
         if camera.is_none()
             && let Some(cam) = node.camera()
-            && let gltf::camera::Projection::Perspective(p) = cam.projection()
         {
             let eye = world.transform_point3(Vec3::ZERO);
             let axis = world.transform_vector3(Vec3::NEG_Z);
             let forward = axis.normalize_or_zero();
-            let up = world.transform_vector3(Vec3::Y).normalize_or_zero();
+            let up_axis = world.transform_vector3(Vec3::Y);
+            let up = up_axis.normalize_or_zero();
+            // ymag is half the view's height, in the camera node's units.
+            let (fov_y_degrees, orthographic_height, znear, zfar) = match cam.projection() {
+                gltf::camera::Projection::Perspective(p) => {
+                    (p.yfov().to_degrees(), None, p.znear(), p.zfar())
+                }
+                gltf::camera::Projection::Orthographic(o) => (
+                    0.0,
+                    Some(2.0 * o.ymag().abs() * up_axis.length()),
+                    o.znear(),
+                    Some(o.zfar()),
+                ),
+            };
             // znear and zfar are in the camera node's units; no zfar is infinite.
             let scale = axis.length();
-            let near = p.znear() * scale;
-            let far = p.zfar().map_or(f32::MAX, |f| f * scale);
+            let near = znear * scale;
+            let far = zfar.map_or(f32::MAX, |f| f * scale);
             let clip = (near >= 0.0 && near < far && far.is_finite()).then_some([near, far]);
             camera = Some(CameraDesc {
                 position: eye.to_array(),
                 look_at: (eye + forward).to_array(),
                 up: up.to_array(),
-                fov_y_degrees: p.yfov().to_degrees(),
+                fov_y_degrees,
+                orthographic_height,
                 aperture_radius: 0.0,
                 focus_distance: None,
                 clip,
@@ -435,6 +449,23 @@ mod tests {
             b.extend_from_slice(&i.to_le_bytes());
         }
         b
+    }
+
+    #[test]
+    fn an_orthographic_gltf_camera_keeps_its_view_height_and_clipping() {
+        let data = base64::engine::general_purpose::STANDARD.encode(quad_buffer());
+        let json = quad_gltf(&format!("data:application/octet-stream;base64,{data}"), 60)
+            .replace(
+                r#"{"type":"perspective","perspective":{"yfov":0.8,"znear":0.01}}"#,
+                r#"{"type":"orthographic","orthographic":{"xmag":1.5,"ymag":0.75,"znear":0.5,"zfar":10}}"#,
+            );
+        assert!(json.contains("orthographic"));
+        let desc = import("quad.gltf", json.as_bytes(), &|_| None).unwrap();
+        assert_eq!(desc.camera.orthographic_height, Some(1.5));
+        assert_eq!(desc.camera.clip, Some([0.5, 10.0]));
+        assert_eq!(desc.camera.position, [1.0, 0.0, 3.0]);
+        desc.camera.validate().unwrap();
+        Scene::build(&desc).unwrap();
     }
 
     #[test]

@@ -32,9 +32,10 @@
 //!   `DistantLight` → distant light of irradiance L (× the cone's solid
 //!   angle unless `normalize`); `DomeLight` → constant environment, or an
 //!   environment map from its latlong `texture:file`.
-//! - The first perspective `Camera`: focalLength and verticalAperture give
-//!   the field of view; fStop/focusDistance a thin lens; an authored
-//!   `clippingRange` clips camera rays.
+//! - The first `Camera`: focalLength and verticalAperture give the field
+//!   of view; fStop/focusDistance a thin lens; an authored `clippingRange`
+//!   clips camera rays. An orthographic one views a window
+//!   verticalAperture tenths of a unit tall.
 //!
 //! Every file the stage opens goes through [`BundleResolver`]: only plain
 //! relative paths inside the upload resolve.
@@ -947,24 +948,29 @@ impl Reader<'_> {
     }
 
     fn camera(&mut self, prim: &Prim, world: &DMat4) -> Result<(), ImportError> {
-        if self.camera.is_some()
-            || self.token(prim, "projection")?.as_deref() == Some("orthographic")
-        {
+        if self.camera.is_some() {
             return Ok(());
         }
+        let orthographic = self.token(prim, "projection")?.as_deref() == Some("orthographic");
         let focal = self.scalar(prim, &["focalLength"], 50.0)?;
         let vertical = self.scalar(prim, &["verticalAperture"], 15.2908)?;
         if !(focal > 0.0 && vertical > 0.0) {
             return Err(self.err(prim, "focalLength and verticalAperture must be > 0"));
         }
         let fov = (2.0 * (vertical / (2.0 * focal)).atan()).to_degrees() as f32;
+        // An orthographic camera's aperture is its view window, in tenths
+        // of a scene unit like every filmback size (GfCamera::GetFrustum).
+        let orthographic_height = orthographic.then(|| {
+            let scale = world.transform_vector3(DVec3::Y).length();
+            (vertical * 0.1 * scale) as f32
+        });
         let eye = world.transform_point3(DVec3::ZERO);
         let forward = world.transform_vector3(DVec3::NEG_Z).normalize_or_zero();
         let up = world.transform_vector3(DVec3::Y).normalize_or_zero();
         let f_stop = self.scalar(prim, &["fStop"], 0.0)?;
         let focus = self.scalar(prim, &["focusDistance"], 0.0)?;
         // Lens sizes are in tenths of a scene unit (USD's camera convention).
-        let (aperture_radius, focus_distance) = if f_stop > 0.0 && focus > 0.0 {
+        let (aperture_radius, focus_distance) = if f_stop > 0.0 && focus > 0.0 && !orthographic {
             let scale = uniform_scale(world).unwrap_or(1.0);
             (
                 (focal * 0.1 * scale / (2.0 * f_stop)) as f32,
@@ -1002,7 +1008,8 @@ impl Reader<'_> {
             position: eye.as_vec3().to_array(),
             look_at: (eye + forward).as_vec3().to_array(),
             up: up.as_vec3().to_array(),
-            fov_y_degrees: fov,
+            fov_y_degrees: if orthographic { 0.0 } else { fov },
+            orthographic_height,
             aperture_radius,
             focus_distance,
             clip,

@@ -111,8 +111,16 @@ pub struct CameraDesc {
     pub look_at: Vec3Desc,
     #[serde(default = "up_y")]
     pub up: Vec3Desc,
-    /// Full vertical field of view in degrees.
+    /// Full vertical field of view in degrees (perspective cameras; unused
+    /// by an orthographic one, so it may be left out there).
+    #[serde(default)]
     pub fov_y_degrees: f32,
+    /// Full height of the view in scene units. Set, it makes the camera
+    /// orthographic: parallel rays along the viewing axis from a
+    /// `orthographic_height × orthographic_height·W/H` window centred on
+    /// `position` (architectural elevations, technical views).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub orthographic_height: Option<f32>,
     /// Lens radius; 0 is a pinhole.
     #[serde(default)]
     pub aperture_radius: f32,
@@ -386,6 +394,7 @@ impl CameraDesc {
             look_at,
             up: up_y(),
             fov_y_degrees,
+            orthographic_height: None,
             aperture_radius: 0.0,
             focus_distance: None,
             clip: None,
@@ -411,11 +420,34 @@ impl CameraDesc {
         if forward.normalize().cross(up).length_squared() <= 1e-12 {
             return Err("up must not be parallel to the viewing direction".into());
         }
-        if !(self.fov_y_degrees > 0.0 && self.fov_y_degrees < 180.0) {
-            return Err(format!(
-                "fov_y_degrees must be in (0, 180), got {}",
-                self.fov_y_degrees
-            ));
+        match self.orthographic_height {
+            Some(h) => {
+                if !(h > 0.0 && h.is_finite()) {
+                    return Err(format!(
+                        "orthographic_height must be > 0 and finite, got {h}"
+                    ));
+                }
+                if self.aperture_radius != 0.0 {
+                    return Err(format!(
+                        "aperture_radius {} needs a perspective camera: an orthographic \
+                         one (orthographic_height set) has no lens; set it to 0",
+                        self.aperture_radius
+                    ));
+                }
+            }
+            None if self.fov_y_degrees == 0.0 => {
+                return Err("fov_y_degrees is missing: a perspective camera needs its \
+                            vertical field of view in (0, 180), or set orthographic_height \
+                            for an orthographic one"
+                    .into());
+            }
+            None if !(self.fov_y_degrees > 0.0 && self.fov_y_degrees < 180.0) => {
+                return Err(format!(
+                    "fov_y_degrees must be in (0, 180), got {}",
+                    self.fov_y_degrees
+                ));
+            }
+            None => {}
         }
         if !(self.aperture_radius >= 0.0 && self.aperture_radius.is_finite()) {
             return Err(format!(

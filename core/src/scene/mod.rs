@@ -780,4 +780,39 @@ mod tests {
         let json = br#"{"format":1,"camera":{"position":[0,0,1],"look_at":[0,0,0],"fov_y_degrees":40},"materials":{},"shapes":[{"type":"sphere","center":[0,0,1e999],"radius":1,"material":"m"}]}"#;
         assert!(SceneDesc::from_json(json).is_err());
     }
+
+    #[test]
+    fn a_camera_is_perspective_with_a_field_of_view_or_orthographic_with_a_height() {
+        let scene = |camera: &str| {
+            format!(
+                r#"{{"format":1,"camera":{{"position":[0,0,1],"look_at":[0,0,0]{camera}}},"materials":{{}}}}"#
+            )
+        };
+        let ortho = SceneDesc::from_json(scene(r#","orthographic_height":2"#).as_bytes()).unwrap();
+        assert_eq!(ortho.camera.orthographic_height, Some(2.0));
+        for (camera, says) in [
+            ("", "fov_y_degrees is missing"),
+            (
+                r#","fov_y_degrees":200"#,
+                "fov_y_degrees must be in (0, 180)",
+            ),
+            (
+                r#","orthographic_height":-1"#,
+                "orthographic_height must be > 0",
+            ),
+            (
+                r#","orthographic_height":2,"aperture_radius":0.1"#,
+                "needs a perspective camera",
+            ),
+        ] {
+            let err = SceneDesc::from_json(scene(camera).as_bytes())
+                .err()
+                .unwrap()
+                .to_string();
+            assert!(
+                err.contains(says) && err.contains("camera"),
+                "{camera}: {err}"
+            );
+        }
+    }
 }
