@@ -212,7 +212,9 @@ impl Geometry {
     ) -> Option<Hit> {
         let bvh = self.bvh.as_ref()?;
         let dir = positive_zeros(dir);
-        let shear = RayShear::new(org, dir);
+        // Set up on the first triangle the ray meets: many rays (walls and
+        // boxes of parallelograms) meet none.
+        let mut shear: Option<RayShear> = None;
         let mut ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut hit = RayHit::none();
         // A hit reported here is always nearer than the current tmax, so the
@@ -228,7 +230,12 @@ impl Geometry {
             {
                 let id = state.primitive_id;
                 let t = match &self.primitives[id as usize].shape {
-                    Shape::Triangle(t) => match intersect_triangle(t, &shear, ray.tmin, ray.tmax) {
+                    Shape::Triangle(t) => match intersect_triangle(
+                        t,
+                        shear.get_or_insert_with(|| RayShear::new(org, dir)),
+                        ray.tmin,
+                        ray.tmax,
+                    ) {
                         Some((tt, b1, b2)) => {
                             bary = (b1, b2);
                             tt
@@ -274,7 +281,9 @@ impl Geometry {
             return false;
         };
         let dir = positive_zeros(dir);
-        let shear = RayShear::new(org, dir);
+        // Set up on the first triangle the ray meets: many rays (walls and
+        // boxes of parallelograms) meet none.
+        let mut shear: Option<RayShear> = None;
         let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut state = TraversalState::new(scratch, ray.direction);
         let mut node;
@@ -287,8 +296,13 @@ impl Geometry {
                 node.intersect_ray(&ray, state.oct_inv4),
                 {
                     let t = match &self.primitives[state.primitive_id as usize].shape {
-                        Shape::Triangle(t) => intersect_triangle(t, &shear, ray.tmin, ray.tmax)
-                            .map_or(f32::INFINITY, |h| h.0),
+                        Shape::Triangle(t) => intersect_triangle(
+                            t,
+                            shear.get_or_insert_with(|| RayShear::new(org, dir)),
+                            ray.tmin,
+                            ray.tmax,
+                        )
+                        .map_or(f32::INFINITY, |h| h.0),
                         Shape::Parallelogram(q) => {
                             intersect_parallelogram(q, org, dir, ray.tmin, ray.tmax)
                                 .map_or(f32::INFINITY, |h| h.0)
