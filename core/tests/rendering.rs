@@ -936,6 +936,20 @@ fn coincident_copies_of_a_triangle_are_traversed_or_refused_never_dropped() {
     assert!(error.contains("degenerate"), "{error}");
 }
 
+/// The square [−½, ½]² at z = 0, facing +z, of the furnace's white material.
+fn unit_square_facing_z(emission: Option<[f32; 3]>) -> ShapeDesc {
+    ShapeDesc::Quad {
+        corners: [
+            [-0.5, -0.5, 0.0],
+            [0.5, -0.5, 0.0],
+            [0.5, 0.5, 0.0],
+            [-0.5, 0.5, 0.0],
+        ],
+        material: "white".into(),
+        emission,
+    }
+}
+
 #[test]
 fn an_orthographic_view_of_an_emitter_is_the_same_image_from_any_distance() {
     // A unit emitting square facing +z, seen by an orthographic camera two
@@ -944,16 +958,7 @@ fn an_orthographic_view_of_an_emitter_is_the_same_image_from_any_distance() {
     // at every distance (a perspective camera's square would shrink).
     let mut desc = SceneDesc::builtin("furnace").unwrap();
     desc.lights.clear();
-    desc.shapes = vec![ShapeDesc::Quad {
-        corners: [
-            [-0.5, -0.5, 0.0],
-            [0.5, -0.5, 0.0],
-            [0.5, 0.5, 0.0],
-            [-0.5, 0.5, 0.0],
-        ],
-        material: "white".into(),
-        emission: Some([1.0; 3]),
-    }];
+    desc.shapes = vec![unit_square_facing_z(Some([1.0; 3]))];
     for distance in [0.5, 3.0, 40.0] {
         desc.camera = CameraDesc {
             orthographic_height: Some(2.0),
@@ -978,16 +983,7 @@ fn rays_with_negative_zero_components_hit_what_they_point_at() {
     // points passed through occluders.
     let mut desc = SceneDesc::builtin("furnace").unwrap();
     desc.shapes = vec![
-        ShapeDesc::Quad {
-            corners: [
-                [-0.5, -0.5, 0.0],
-                [0.5, -0.5, 0.0],
-                [0.5, 0.5, 0.0],
-                [-0.5, 0.5, 0.0],
-            ],
-            material: "white".into(),
-            emission: None,
-        },
+        unit_square_facing_z(None),
         ShapeDesc::Sphere {
             center: [0.0, 0.0, -3.0],
             radius: 0.5,
