@@ -69,7 +69,7 @@ impl Camera {
         (org + dir * t_near, dir, t_far - t_near)
     }
 
-    #[inline]
+    #[inline(always)]
     fn unclipped_ray(&self, px: u32, py: u32, offset: Vec2, lens: Vec2) -> (Vec3, Vec3) {
         let u = (px as f32 + offset.x) / self.width;
         let v = (py as f32 + offset.y) / self.height;

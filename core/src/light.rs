@@ -274,7 +274,9 @@ impl Light {
         }
     }
 
-    /// Samples a direction from `p` towards the light.
+    /// Samples a direction from `p` towards the light. Inlined so that it
+    /// compiles into the render loop's x86-64-v2 copy (`render::Row`).
+    #[inline(always)]
     pub(crate) fn sample(&self, p: Vec3, u: Vec2, rect: RectLightSampling) -> Option<LightSample> {
         match *self {
             Light::Point {

@@ -35,7 +35,10 @@ struct VertexSamples<'s> {
     vertex: u32,
     light: Vec2,
     bsdf: Vec2,
-    second: std::cell::OnceCell<[f32; 4]>,
+    /// Not a `OnceCell`: its initialisation is `#[cold]`, so it stayed out
+    /// of line, compiled for the baseline CPU rather than the render loop's
+    /// x86-64-v2 copy.
+    second: std::cell::Cell<Option<[f32; 4]>>,
 }
 
 impl<'s> VertexSamples<'s> {
@@ -47,27 +50,31 @@ impl<'s> VertexSamples<'s> {
             vertex,
             light: Vec2::new(a[0], a[1]),
             bsdf: Vec2::new(a[2], a[3]),
-            second: std::cell::OnceCell::new(),
+            second: std::cell::Cell::new(None),
         }
     }
 
-    #[inline]
-    fn second(&self) -> &[f32; 4] {
-        self.second
-            .get_or_init(|| self.sampler.group(2 + 2 * self.vertex))
+    #[inline(always)]
+    fn second(&self) -> [f32; 4] {
+        if let Some(values) = self.second.get() {
+            return values;
+        }
+        let values = self.sampler.group(2 + 2 * self.vertex);
+        self.second.set(Some(values));
+        values
     }
 
-    #[inline]
+    #[inline(always)]
     fn light_choice(&self) -> f32 {
         self.second()[0]
     }
 
-    #[inline]
+    #[inline(always)]
     fn lobe(&self) -> f32 {
         self.second()[1]
     }
 
-    #[inline]
+    #[inline(always)]
     fn roulette(&self) -> f32 {
         self.second()[2]
     }
