@@ -426,6 +426,7 @@ impl Light {
     /// Solid-angle density with which [`sample`](Self::sample) from `p`
     /// produces the direction `wi` that hits the light at `hit` (distance
     /// `dist`, surface normal `n`).
+    #[inline(always)]
     pub(crate) fn pdf(
         &self,
         p: Vec3,
@@ -577,7 +578,7 @@ impl LightDistribution {
 
     /// [`sample`](Self::sample) that draws `u` only when there is a choice
     /// to make (with one light, every u picks it).
-    #[inline]
+    #[inline(always)]
     pub(crate) fn sample_with(&self, u: impl FnOnce() -> f32) -> Option<(u32, f32)> {
         match self.lights.len() {
             0 => return None,
