@@ -17,6 +17,29 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
+/// The registration a hand-driven test worker sends: one thread, version
+/// "test" (the tests that drive the protocol themselves use it).
+pub fn hand_worker(name: &str) -> farm_proto::v1::RegisterRequest {
+    farm_proto::v1::RegisterRequest {
+        name: name.into(),
+        threads: 1,
+        version: "test".into(),
+    }
+}
+
+/// Registers a hand-driven worker named `name` over a plain channel — the
+/// real protocol over a real socket — and returns its worker id.
+pub async fn register_by_hand(
+    client: &mut farm_proto::FarmClient<tonic::transport::Channel>,
+    name: &str,
+) -> Result<String> {
+    Ok(client
+        .register(hand_worker(name))
+        .await?
+        .into_inner()
+        .worker_id)
+}
+
 /// Generous: the machine has two cores shared with other builds.
 pub const JOB_TIMEOUT: Duration = Duration::from_secs(180);
 

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail, ensure};
 use farm_proto::{FarmClient, v1};
-use farm_tests::{InProcessCoordinator, InProcessWorker, Render, metric_value};
+use farm_tests::{InProcessCoordinator, InProcessWorker, Render, metric_value, register_by_hand};
 use serde_json::Value;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::sync::Mutex;
@@ -79,26 +79,13 @@ async fn a_silent_worker_is_forgotten_with_its_metric_series() -> Result<()> {
     .await?;
     let api = farm.api();
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let register = |name: &str| v1::RegisterRequest {
-        name: name.into(),
-        threads: 1,
-        version: "test".into(),
-    };
-    let gone = client
-        .register(register("autoscaled-7"))
-        .await?
-        .into_inner()
-        .worker_id;
+    let gone = register_by_hand(&mut client, "autoscaled-7").await?;
     let series = r#"farm_worker_samples_per_second{worker="autoscaled-7"}"#;
     let text = api.metrics_text().await?;
     assert_eq!(metric_value(&text, series), Some(0.0), "{text}");
     assert_eq!(value(&text, "farm_workers"), 1.0);
     // A worker that keeps calling is kept meanwhile.
-    let stays = client
-        .register(register("steady"))
-        .await?
-        .into_inner()
-        .worker_id;
+    let stays = register_by_hand(&mut client, "steady").await?;
     let deadline = Instant::now() + Duration::from_secs(20);
     loop {
         client
@@ -216,15 +203,7 @@ async fn expired_leases_and_refused_results_are_counted() -> Result<()> {
     let before = api.metrics_text().await?;
     api.submit_render(&Render::small()).await?;
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let worker_id = client
-        .register(v1::RegisterRequest {
-            name: "silent".into(),
-            threads: 1,
-            version: "test".into(),
-        })
-        .await?
-        .into_inner()
-        .worker_id;
+    let worker_id = register_by_hand(&mut client, "silent").await?;
     let lease = |wait_ms| v1::LeaseRequest {
         worker_id: worker_id.clone(),
         wait_ms,

@@ -6,6 +6,7 @@ use std::time::Duration;
 use anyhow::Result;
 use farm_tests::{
     Api, ChildProcess, InProcessCoordinator, InProcessWorker, Render, assert_same_image,
+    hand_worker,
 };
 
 const COORDINATOR: &str = env!("CARGO_BIN_EXE_farm-test-coordinator");
@@ -205,11 +206,7 @@ async fn early_pass_waits_for_its_predecessor_across_a_restart() -> Result<()> {
     let api = farm.api();
     let id = api.submit_render(&render).await?;
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let register = v1::RegisterRequest {
-        name: "by-hand".into(),
-        threads: 1,
-        version: "test".into(),
-    };
+    let register = hand_worker("by-hand");
     let me = client
         .register(register.clone())
         .await?

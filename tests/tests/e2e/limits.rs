@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use farm_coordinator::TenantTokens;
 use farm_proto::{FarmClient, v1};
-use farm_tests::{Api, InProcessCoordinator, Render};
+use farm_tests::{Api, InProcessCoordinator, Render, register_by_hand};
 use reqwest::StatusCode;
 use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -162,15 +162,7 @@ async fn grpc_messages_over_the_limit_are_refused_with_the_limit_named() -> Resu
     render.tile_size = 64;
     let id = api.submit_render(&render).await?;
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let worker_id = client
-        .register(v1::RegisterRequest {
-            name: "big".into(),
-            threads: 1,
-            version: "test".into(),
-        })
-        .await?
-        .into_inner()
-        .worker_id;
+    let worker_id = register_by_hand(&mut client, "big").await?;
     let task = client
         .lease(v1::LeaseRequest {
             worker_id: worker_id.clone(),

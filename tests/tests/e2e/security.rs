@@ -4,8 +4,8 @@
 use anyhow::Result;
 use farm_coordinator::{TenantTokens, Token};
 use farm_core::scene::SceneDesc;
-use farm_proto::{FarmClient, v1};
-use farm_tests::{Api, InProcessCoordinator, InProcessWorker, Render};
+use farm_proto::FarmClient;
+use farm_tests::{Api, InProcessCoordinator, InProcessWorker, Render, hand_worker};
 use reqwest::{Method, StatusCode};
 use serde_json::{Value, json};
 use tonic::Code;
@@ -242,11 +242,7 @@ async fn local_workers_are_given_the_worker_token_and_render_the_same_bits() -> 
 #[tokio::test]
 async fn grpc_calls_without_the_worker_token_are_unauthenticated() -> Result<()> {
     let farm = farm(0).await?;
-    let register = || v1::RegisterRequest {
-        name: "intruder".into(),
-        threads: 1,
-        version: "test".into(),
-    };
+    let register = || hand_worker("intruder");
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
     let refused = client.register(register()).await.unwrap_err();
     assert_eq!(refused.code(), Code::Unauthenticated);

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail, ensure};
 use farm_coordinator::{Config, Listeners, TenantTokens, TlsFiles, Token};
 use farm_proto::{FarmClient, v1};
-use farm_tests::{InProcessWorker, Render, assert_same_image};
+use farm_tests::{InProcessWorker, Render, assert_same_image, hand_worker};
 use farm_worker::connection::WorkerTls;
 use rcgen::{
     BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose, IsCa,
@@ -302,11 +302,7 @@ async fn register_over_tls(farm: &TlsFarm, tls: ClientTlsConfig) -> Result<Strin
         .tls_config(tls)?
         .connect()
         .await?;
-    let mut request = tonic::Request::new(v1::RegisterRequest {
-        name: "probe".into(),
-        threads: 1,
-        version: "test".into(),
-    });
+    let mut request = tonic::Request::new(hand_worker("probe"));
     request
         .metadata_mut()
         .insert("authorization", format!("Bearer {WORKERS}").parse()?);

@@ -5,7 +5,7 @@ use anyhow::Result;
 use farm_core::{ENCODED_PIXEL_BYTES, TileRect, TileSums};
 use farm_proto::FarmClient;
 use farm_proto::v1;
-use farm_tests::{InProcessCoordinator, InProcessWorker, Render};
+use farm_tests::{InProcessCoordinator, InProcessWorker, Render, register_by_hand};
 use serde_json::{Value, json};
 use tonic::Code;
 
@@ -66,15 +66,7 @@ async fn malformed_results_are_refused_with_precise_status_and_strikes() -> Resu
 
     // A hand-driven worker: the real protocol over a real socket.
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let me = client
-        .register(v1::RegisterRequest {
-            name: "rogue".into(),
-            threads: 1,
-            version: "test".into(),
-        })
-        .await?
-        .into_inner()
-        .worker_id;
+    let me = register_by_hand(&mut client, "rogue").await?;
     let task = lease(&mut client, &me).await?;
     let t = task.tile.unwrap();
     let rect = TileRect::new(t.x, t.y, t.width, t.height).unwrap();
@@ -439,15 +431,7 @@ async fn a_task_failing_three_times_fails_its_job_with_the_reason() -> Result<()
     render.spp = 8;
     let id = api.submit_render(&render).await?;
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let me = client
-        .register(v1::RegisterRequest {
-            name: "unlucky".into(),
-            threads: 1,
-            version: "test".into(),
-        })
-        .await?
-        .into_inner()
-        .worker_id;
+    let me = register_by_hand(&mut client, "unlucky").await?;
     for attempt in 1..=3 {
         let task = lease(&mut client, &me).await?;
         assert_eq!(
@@ -506,15 +490,7 @@ async fn an_audit_that_reproduces_different_bits_is_flagged_on_both_workers() ->
 
     // The only task is done; an idle worker is handed its audit.
     let mut client = FarmClient::connect(farm.grpc.clone()).await?;
-    let me = client
-        .register(v1::RegisterRequest {
-            name: "auditor".into(),
-            threads: 1,
-            version: "test".into(),
-        })
-        .await?
-        .into_inner()
-        .worker_id;
+    let me = register_by_hand(&mut client, "auditor").await?;
     let task = lease(&mut client, &me).await?;
     assert_eq!(task.job_id, id);
     // Well-formed (right size, non-negative, right counts) but different bits.
