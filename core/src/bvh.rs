@@ -184,7 +184,7 @@ pub(crate) struct Geometry {
 /// prefetching ([`prefetch_hits`]). Measured on height fields (2-core
 /// Xeon VM, 2 MiB of L2 per core): 100k triangles (~10 MB) gained nothing
 /// and lost a little on coherent rays; 1M (~100 MB) gained 7–22 % on
-/// incoherent closest-hit and ~18 % on incoherent shadow rays.
+/// incoherent closest-hit and 13–23 % on incoherent shadow rays.
 const PREFETCH_MIN_BYTES: usize = 32 << 20;
 
 impl Geometry {
