@@ -281,6 +281,23 @@ impl Geometry {
         }
     }
 
+    /// obvhs' node test, followed by the prefetches of what it hit
+    /// ([`prefetch_hits`]) when `PREFETCH`.
+    #[inline(always)]
+    fn node_test<const PREFETCH: bool>(
+        &self,
+        bvh: &CwBvh,
+        node: &obvhs::cwbvh::node::CwBvhNode,
+        ray: &Ray,
+        oct_inv4: u32,
+    ) -> u32 {
+        let mask = node.intersect_ray(ray, oct_inv4);
+        if PREFETCH {
+            prefetch_hits(bvh, &self.primitives, node, mask);
+        }
+        mask
+    }
+
     #[inline(always)]
     fn closest_hit<const PREFETCH: bool>(
         &self,
@@ -291,8 +308,7 @@ impl Geometry {
     ) -> Option<Hit> {
         let bvh = self.bvh.as_ref()?;
         let dir = positive_zeros(dir);
-        // Set up on the first triangle the ray meets: many rays (walls and
-        // boxes of parallelograms) meet none.
+        // See `intersect_primitive`.
         let mut shear: Option<RayShear> = None;
         let mut ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut hit = RayHit::none();
@@ -305,44 +321,16 @@ impl Geometry {
             bvh,
             node,
             state,
-            {
-                let mask = node.intersect_ray(&ray, state.oct_inv4);
-                if PREFETCH {
-                    prefetch_hits(bvh, &self.primitives, node, mask);
-                }
-                mask
-            },
+            self.node_test::<PREFETCH>(bvh, node, &ray, state.oct_inv4),
             {
                 let id = state.primitive_id;
-                let t = match &self.primitives[id as usize].shape {
-                    Shape::Triangle(t) => match intersect_triangle(
-                        t,
-                        shear.get_or_insert_with(|| RayShear::new(org, dir)),
-                        ray.tmin,
-                        ray.tmax,
-                    ) {
-                        Some((tt, b1, b2)) => {
-                            bary = (b1, b2);
-                            tt
-                        }
-                        None => f32::INFINITY,
-                    },
-                    Shape::Parallelogram(q) => {
-                        match intersect_parallelogram(q, org, dir, ray.tmin, ray.tmax) {
-                            Some((tt, u, v)) => {
-                                bary = (u, v);
-                                tt
-                            }
-                            None => f32::INFINITY,
-                        }
+                let prim = &self.primitives[id as usize];
+                let t = match intersect_primitive(prim, org, dir, &mut shear, ray.tmin, ray.tmax) {
+                    Some((tt, b1, b2)) => {
+                        bary = (b1, b2);
+                        tt
                     }
-                    Shape::Sphere(s) => match intersect_sphere(s, org, dir, ray.tmin, ray.tmax) {
-                        Some(tt) => {
-                            bary = (0.0, 0.0);
-                            tt
-                        }
-                        None => f32::INFINITY,
-                    },
+                    None => f32::INFINITY,
                 };
                 if t < ray.tmax {
                     hit.primitive_id = id;
@@ -371,8 +359,7 @@ impl Geometry {
             return false;
         };
         let dir = positive_zeros(dir);
-        // Set up on the first triangle the ray meets: many rays (walls and
-        // boxes of parallelograms) meet none.
+        // See `intersect_primitive`.
         let mut shear: Option<RayShear> = None;
         let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut state = TraversalState::new(scratch, ray.direction);
@@ -383,29 +370,11 @@ impl Geometry {
                 bvh,
                 node,
                 state,
+                self.node_test::<PREFETCH>(bvh, node, &ray, state.oct_inv4),
                 {
-                    let mask = node.intersect_ray(&ray, state.oct_inv4);
-                    if PREFETCH {
-                        prefetch_hits(bvh, &self.primitives, node, mask);
-                    }
-                    mask
-                },
-                {
-                    let t = match &self.primitives[state.primitive_id as usize].shape {
-                        Shape::Triangle(t) => intersect_triangle(
-                            t,
-                            shear.get_or_insert_with(|| RayShear::new(org, dir)),
-                            ray.tmin,
-                            ray.tmax,
-                        )
-                        .map_or(f32::INFINITY, |h| h.0),
-                        Shape::Parallelogram(q) => {
-                            intersect_parallelogram(q, org, dir, ray.tmin, ray.tmax)
-                                .map_or(f32::INFINITY, |h| h.0)
-                        }
-                        Shape::Sphere(s) => intersect_sphere(s, org, dir, ray.tmin, ray.tmax)
-                            .unwrap_or(f32::INFINITY),
-                    };
+                    let prim = &self.primitives[state.primitive_id as usize];
+                    let t = intersect_primitive(prim, org, dir, &mut shear, ray.tmin, ray.tmax)
+                        .map_or(f32::INFINITY, |h| h.0);
                     if t < ray.tmax {
                         blocked = true;
                         break 'traversal;
@@ -414,6 +383,32 @@ impl Geometry {
             );
         }
         blocked
+    }
+}
+
+/// One primitive's hit in (tmin, tmax): t and its two surface parameters
+/// (barycentrics of p1 and p2 for triangles, (u, v) for parallelograms, 0
+/// for spheres). `shear` is the triangle test's per-ray set-up, made on the
+/// first triangle a ray meets: many rays (walls and boxes of
+/// parallelograms) meet none.
+#[inline(always)]
+fn intersect_primitive(
+    prim: &Primitive,
+    org: Vec3,
+    dir: Vec3,
+    shear: &mut Option<RayShear>,
+    tmin: f32,
+    tmax: f32,
+) -> Option<(f32, f32, f32)> {
+    match &prim.shape {
+        Shape::Triangle(t) => intersect_triangle(
+            t,
+            shear.get_or_insert_with(|| RayShear::new(org, dir)),
+            tmin,
+            tmax,
+        ),
+        Shape::Parallelogram(q) => intersect_parallelogram(q, org, dir, tmin, tmax),
+        Shape::Sphere(s) => intersect_sphere(s, org, dir, tmin, tmax).map(|t| (t, 0.0, 0.0)),
     }
 }
 
