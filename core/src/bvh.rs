@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use glam::{UVec2, Vec3};
 use obvhs::faststack::{FastStack, StackStack};
-use obvhs::{BvhBuildParams, cwbvh::CwBvh, ray::Ray, ray::RayHit};
+use obvhs::{BvhBuildParams, cwbvh::CwBvh, cwbvh::node::CwBvhNode, ray::Ray, ray::RayHit};
 
 use crate::shape::{
     Primitive, RayShear, Shape, intersect_parallelogram, intersect_sphere, intersect_triangle, to_a,
@@ -135,12 +135,7 @@ fn tie_broken(aabb: obvhs::aabb::Aabb, index: usize) -> obvhs::aabb::Aabb {
 /// large meshes traversal waits on memory. A hint only (x86-64's
 /// `prefetcht0`; nothing elsewhere): no result depends on it.
 #[inline(always)]
-fn prefetch_hits(
-    bvh: &CwBvh,
-    primitives: &[Primitive],
-    node: &obvhs::cwbvh::node::CwBvhNode,
-    hitmask: u32,
-) {
+fn prefetch_hits(bvh: &CwBvh, primitives: &[Primitive], node: &CwBvhNode, hitmask: u32) {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
@@ -149,9 +144,12 @@ fn prefetch_hits(
             let count = node.imask.count_ones() as usize;
             if let Some(nodes) = bvh.nodes.get(first..first + count) {
                 let start = nodes.as_ptr().cast::<i8>();
-                for offset in (0..std::mem::size_of_val(nodes)).step_by(64) {
+                let bytes = std::mem::size_of_val(nodes);
+                let mut offset = 0;
+                while offset < bytes {
                     // SAFETY: a prefetch is only a hint, and the address lies inside `nodes`.
                     unsafe { _mm_prefetch::<_MM_HINT_T0>(start.add(offset)) };
+                    offset += 64;
                 }
             }
         }
@@ -166,6 +164,108 @@ fn prefetch_hits(
         }
     }
 }
+
+/// Which children of `node` the ray enters: obvhs' CWBVH node test
+/// (`CwBvhNode::intersect_ray_simd`), the same arithmetic per child, with
+/// the hit mask assembled in SIMD instead of a branch per child. On
+/// incoherent rays those eight branches mispredicted, and their scalar
+/// byte extraction was ~70 instructions per node test; equal masks are
+/// tested against obvhs' own test (`simd_node_test_hits_what_obvhs_hits`).
+#[inline(always)]
+fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: SSE2 is part of x86-64; `get_unchecked` reads bytes 0..8 of 8-byte arrays.
+    unsafe {
+        use std::arch::x86_64::*;
+        let dir_inv = node.compute_extent() * ray.inv_direction;
+        let org = (glam::Vec3A::from(node.p) - ray.origin) * ray.inv_direction;
+        let (dix, diy, diz) = (
+            _mm_set1_ps(dir_inv.x),
+            _mm_set1_ps(dir_inv.y),
+            _mm_set1_ps(dir_inv.z),
+        );
+        let (ox, oy, oz) = (_mm_set1_ps(org.x), _mm_set1_ps(org.y), _mm_set1_ps(org.z));
+        let (rdx, rdy, rdz) = (
+            ray.direction.x < 0.0,
+            ray.direction.y < 0.0,
+            ray.direction.z < 0.0,
+        );
+        let (child_bits8, bit_index8) = node.get_child_and_index_bits(oct_inv4);
+        let q = |v: &[u8; 8], i: usize| {
+            _mm_set_ps(
+                *v.get_unchecked(i * 4 + 3) as f32,
+                *v.get_unchecked(i * 4 + 2) as f32,
+                *v.get_unchecked(i * 4 + 1) as f32,
+                *v.get_unchecked(i * 4) as f32,
+            )
+        };
+        // Slabs of four children at a time, near plane first along each
+        // axis by the direction's sign; mul then add (no FMA), as obvhs.
+        let slab = |lo: __m128, hi: __m128, neg: bool, inv: __m128, o: __m128| {
+            let (near, far) = if neg { (hi, lo) } else { (lo, hi) };
+            (
+                _mm_add_ps(_mm_mul_ps(near, inv), o),
+                _mm_add_ps(_mm_mul_ps(far, inv), o),
+            )
+        };
+        let mut entered = [_mm_setzero_si128(); 2];
+        for (i, entered) in entered.iter_mut().enumerate() {
+            let (tmin_x, tmax_x) = slab(
+                q(&node.child_min_x, i),
+                q(&node.child_max_x, i),
+                rdx,
+                dix,
+                ox,
+            );
+            let (tmin_y, tmax_y) = slab(
+                q(&node.child_min_y, i),
+                q(&node.child_max_y, i),
+                rdy,
+                diy,
+                oy,
+            );
+            let (tmin_z, tmax_z) = slab(
+                q(&node.child_min_z, i),
+                q(&node.child_max_z, i),
+                rdz,
+                diz,
+                oz,
+            );
+            let tmin = _mm_max_ps(tmin_x, _mm_max_ps(tmin_y, tmin_z));
+            let tmax = _mm_min_ps(tmax_x, _mm_min_ps(tmax_y, tmax_z));
+            let tmin = _mm_max_ps(tmin, _mm_set1_ps(NODE_EPSILON));
+            let tmax = _mm_min_ps(tmax, _mm_set1_ps(ray.tmax));
+            *entered = _mm_castps_si128(_mm_cmple_ps(tmin, tmax));
+        }
+        // Each entered child's bits shifted to their place (obvhs'
+        // `child_bits << bit_index`), in SSE2 so the baseline build can run
+        // it too: the shift by k is a multiplication by 2^k in f32, exact
+        // since child bits are at most 3 bits wide, and 1·2^31 converts to
+        // the integer-indefinite 0x8000_0000, which is that very bit.
+        let zero = _mm_setzero_si128();
+        let widen = |bytes: u64| {
+            let v = _mm_unpacklo_epi8(_mm_cvtsi64_si128(bytes as i64), zero);
+            (_mm_unpacklo_epi16(v, zero), _mm_unpackhi_epi16(v, zero))
+        };
+        let shifted = |bits: __m128i, index: __m128i| {
+            let pow2 = _mm_add_epi32(_mm_slli_epi32::<23>(index), _mm_set1_epi32(127 << 23));
+            _mm_cvttps_epi32(_mm_mul_ps(_mm_cvtepi32_ps(bits), _mm_castsi128_ps(pow2)))
+        };
+        let (bits_lo, bits_hi) = widen(child_bits8);
+        let (index_lo, index_hi) = widen(bit_index8);
+        let lo = _mm_and_si128(shifted(bits_lo, index_lo), entered[0]);
+        let hi = _mm_and_si128(shifted(bits_hi, index_hi), entered[1]);
+        let or = _mm_or_si128(lo, hi);
+        let or = _mm_or_si128(or, _mm_shuffle_epi32::<0b01_00_11_10>(or));
+        let or = _mm_or_si128(or, _mm_shuffle_epi32::<0b10_11_00_01>(or));
+        _mm_cvtsi128_si32(or) as u32
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    node.intersect_ray(ray, oct_inv4)
+}
+
+/// obvhs' node test's lower bound on a child's entry distance (its private `EPSILON`).
+const NODE_EPSILON: f32 = 0.0001;
 
 /// Up to this many primitives, the BVH is built with obvhs' slow preset.
 const THOROUGH_BUILD_MAX_PRIMS: usize = 65_536;
@@ -287,11 +387,11 @@ impl Geometry {
     fn node_test<const PREFETCH: bool>(
         &self,
         bvh: &CwBvh,
-        node: &obvhs::cwbvh::node::CwBvhNode,
+        node: &CwBvhNode,
         ray: &Ray,
         oct_inv4: u32,
     ) -> u32 {
-        let mask = node.intersect_ray(ray, oct_inv4);
+        let mask = node_hits(node, ray, oct_inv4);
         if PREFETCH {
             prefetch_hits(bvh, &self.primitives, node, mask);
         }
@@ -444,6 +544,35 @@ mod tests {
             }
         }
         (prims, uniform)
+    }
+
+    #[test]
+    fn simd_node_test_hits_what_obvhs_hits() {
+        let (prims, mut uniform) = soup(5_000);
+        let geometry = Geometry::build(prims);
+        let bvh = geometry.bvh.as_ref().unwrap();
+        let mut hits = 0usize;
+        for _ in 0..2_000 {
+            let org = Vec3::new(uniform(), uniform(), uniform()) * 1.4 - 0.2;
+            let dir = (Vec3::new(uniform(), uniform(), uniform()) - 0.5).normalize();
+            let dir = positive_zeros(dir);
+            let tmax = if uniform() < 0.5 {
+                f32::INFINITY
+            } else {
+                uniform()
+            };
+            let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
+            let oct = octant_inv4(ray.direction);
+            for node in &bvh.nodes {
+                let mask = node.intersect_ray(&ray, oct);
+                assert_eq!(node_hits(node, &ray, oct), mask);
+                hits += (mask != 0) as usize;
+            }
+        }
+        assert!(
+            hits > 5_000,
+            "the rays hit too few nodes to test anything: {hits}"
+        );
     }
 
     #[test]
