@@ -277,15 +277,51 @@ pub(crate) struct Geometry {
     /// Whether traversal prefetches what node tests hit: only where the tree
     /// and its primitives outgrow the caches. On the Cornell box, whose tree
     /// sits in L1, the prefetches were 4.5 % more instructions for nothing.
+    /// The same trees and primitives are kept in huge pages
+    /// ([`collect_in_huge_pages`]).
     prefetch: bool,
 }
 
 /// Trees and primitives of more bytes than this are traversed with
-/// prefetching ([`prefetch_hits`]). Measured on height fields (2-core
-/// Xeon VM, 2 MiB of L2 per core): 100k triangles (~10 MB) gained nothing
-/// and lost a little on coherent rays; 1M (~100 MB) gained 7–22 % on
-/// incoherent closest-hit and 13–23 % on incoherent shadow rays.
-const PREFETCH_MIN_BYTES: usize = 32 << 20;
+/// prefetching ([`prefetch_hits`]) and kept in huge pages
+/// ([`collect_in_huge_pages`]). Measured on height fields (2-core Xeon VM,
+/// 2 MiB of L2 per core): at 100k triangles (~10 MB) neither gained
+/// (prefetching lost a little on coherent rays); at 1M (~70 MB) prefetching
+/// gained 7–22 % on incoherent closest-hit and 13–23 % on incoherent
+/// shadow rays, huge pages another 7–16 % (5M: 14–18 %).
+const LARGE_GEOMETRY_BYTES: usize = 32 << 20;
+
+/// `items` collected into a vector whose memory the kernel is asked to
+/// back with 2 MiB pages (Linux's transparent huge pages, `madvise` mode,
+/// before the first write so that the pages are faulted in huge). An
+/// incoherent ray through a 1M-triangle tree touches a handful of nodes
+/// and primitives scattered over ~70 MB: with 4 KiB pages nearly each is
+/// also a TLB miss, which under virtualisation is a two-level page walk.
+/// A hint: where it is refused (another OS, THP off) nothing changes.
+fn collect_in_huge_pages<T>(items: impl ExactSizeIterator<Item = T>) -> Vec<T> {
+    let mut out = Vec::with_capacity(items.len());
+    #[cfg(target_os = "linux")]
+    {
+        const PAGE: usize = 4096;
+        let start = out.as_ptr() as usize;
+        let end = start + out.capacity() * std::mem::size_of::<T>();
+        // Only whole pages inside the allocation are advised.
+        let (first, last) = (start.next_multiple_of(PAGE), end / PAGE * PAGE);
+        if last > first {
+            // SAFETY: the range lies inside `out`'s allocation, and the
+            // advice changes how pages are backed, never their contents.
+            unsafe {
+                libc::madvise(
+                    first as *mut libc::c_void,
+                    last - first,
+                    libc::MADV_HUGEPAGE,
+                )
+            };
+        }
+    }
+    out.extend(items);
+    out
+}
 
 impl Geometry {
     pub(crate) fn build(primitives: Vec<Primitive>) -> Geometry {
@@ -308,17 +344,23 @@ impl Geometry {
             BvhBuildParams::medium_build()
         };
         let mut bvh = obvhs::cwbvh::builder::build_cwbvh(&aabbs, params, &mut Duration::default());
-        let ordered: Vec<Primitive> = bvh
+        let large = std::mem::size_of_val(bvh.nodes.as_slice())
+            + std::mem::size_of_val(primitives.as_slice())
+            > LARGE_GEOMETRY_BYTES;
+        let ordered = bvh
             .primitive_indices
             .iter()
-            .map(|&i| primitives[i as usize])
-            .collect();
+            .map(|&i| primitives[i as usize]);
+        let ordered: Vec<Primitive> = if large {
+            bvh.nodes = collect_in_huge_pages(bvh.nodes.iter().copied());
+            collect_in_huge_pages(ordered)
+        } else {
+            ordered.collect()
+        };
         // Leaves now index `ordered` directly.
         bvh.primitive_indices = (0..ordered.len() as u32).collect();
         Geometry {
-            prefetch: std::mem::size_of_val(bvh.nodes.as_slice())
-                + std::mem::size_of_val(ordered.as_slice())
-                > PREFETCH_MIN_BYTES,
+            prefetch: large,
             bvh: Some(bvh),
             primitives: ordered,
         }
