@@ -298,7 +298,10 @@ const LARGE_GEOMETRY_BYTES: usize = 32 << 20;
 /// and primitives scattered over ~70 MB: with 4 KiB pages nearly each is
 /// also a TLB miss, which under virtualisation is a two-level page walk.
 /// A hint: where it is refused (another OS, THP off) nothing changes.
-fn collect_in_huge_pages<T>(items: impl ExactSizeIterator<Item = T>) -> Vec<T> {
+fn collect_in_huge_pages<T: Send>(
+    items: impl rayon::iter::IndexedParallelIterator<Item = T>,
+) -> Vec<T> {
+    use rayon::iter::ParallelExtend;
     let mut out = Vec::with_capacity(items.len());
     #[cfg(target_os = "linux")]
     {
@@ -319,7 +322,9 @@ fn collect_in_huge_pages<T>(items: impl ExactSizeIterator<Item = T>) -> Vec<T> {
             };
         }
     }
-    out.extend(items);
+    // Filled in parallel: the page faults (zeroing, and compaction to
+    // find free huge pages) were most of the cost.
+    out.par_extend(items);
     out
 }
 
@@ -347,15 +352,19 @@ impl Geometry {
         let large = std::mem::size_of_val(bvh.nodes.as_slice())
             + std::mem::size_of_val(primitives.as_slice())
             > LARGE_GEOMETRY_BYTES;
-        let ordered = bvh
-            .primitive_indices
-            .iter()
-            .map(|&i| primitives[i as usize]);
         let ordered: Vec<Primitive> = if large {
-            bvh.nodes = collect_in_huge_pages(bvh.nodes.iter().copied());
-            collect_in_huge_pages(ordered)
+            use rayon::prelude::*;
+            bvh.nodes = collect_in_huge_pages(bvh.nodes.par_iter().copied());
+            collect_in_huge_pages(
+                bvh.primitive_indices
+                    .par_iter()
+                    .map(|&i| primitives[i as usize]),
+            )
         } else {
-            ordered.collect()
+            bvh.primitive_indices
+                .iter()
+                .map(|&i| primitives[i as usize])
+                .collect()
         };
         // Leaves now index `ordered` directly.
         bvh.primitive_indices = (0..ordered.len() as u32).collect();
