@@ -476,7 +476,13 @@ impl Worker {
 
     /// Best-effort report that a task will not be finished.
     async fn report(&mut self, worker_id: &str, lease: &str, kind: FailureKind, message: String) {
-        tracing::warn!(lease, ?kind, %message, "giving up task");
+        // Abandoning a task at shutdown is routine (the coordinator leases
+        // it again); a failed render is worth a warning.
+        if kind == FailureKind::Abandoned {
+            tracing::info!(lease, ?kind, %message, "giving up task");
+        } else {
+            tracing::warn!(lease, ?kind, %message, "giving up task");
+        }
         let call = self.client.report_failure(v1::FailureRequest {
             worker_id: worker_id.to_string(),
             lease_id: lease.to_string(),
