@@ -274,16 +274,16 @@ pub(crate) struct Geometry {
     bvh: Option<CwBvh>,
     /// In BVH order.
     primitives: Vec<Primitive>,
-    /// Whether traversal prefetches what node tests hit: only where the tree
-    /// and its primitives outgrow the caches. On the Cornell box, whose tree
-    /// sits in L1, the prefetches were 4.5 % more instructions for nothing.
-    /// The same trees and primitives are kept in huge pages
-    /// ([`collect_in_huge_pages`]).
-    prefetch: bool,
+    /// Whether the tree and its primitives outgrow the caches
+    /// ([`LARGE_GEOMETRY_BYTES`]). Traversal then uses our node test and
+    /// prefetches what it hits, and both arrays sit in huge pages; on the
+    /// Cornell box, whose tree sits in L1, the prefetches were 4.5 % more
+    /// instructions for nothing and obvhs' node test is faster.
+    large: bool,
 }
 
-/// Trees and primitives of more bytes than this are traversed with
-/// prefetching ([`prefetch_hits`]) and kept in huge pages
+/// Trees and primitives of more bytes than this are traversed with our node
+/// test ([`node_hits`]) and prefetching ([`prefetch_hits`]) and kept in huge pages
 /// ([`collect_in_huge_pages`]). Measured on height fields (2-core Xeon VM,
 /// 2 MiB of L2 per core): at 100k triangles (~10 MB) neither gained
 /// (prefetching lost a little on coherent rays); at 1M (~70 MB) prefetching
@@ -334,7 +334,7 @@ impl Geometry {
             return Geometry {
                 bvh: None,
                 primitives,
-                prefetch: false,
+                large: false,
             };
         }
         let mut aabbs: Vec<_> = primitives.iter().map(Primitive::aabb).collect();
@@ -369,7 +369,7 @@ impl Geometry {
         // Leaves now index `ordered` directly.
         bvh.primitive_indices = (0..ordered.len() as u32).collect();
         Geometry {
-            prefetch: large,
+            large,
             bvh: Some(bvh),
             primitives: ordered,
         }
@@ -415,7 +415,7 @@ impl Geometry {
         tmax: f32,
         scratch: &mut Scratch,
     ) -> Option<Hit> {
-        if self.prefetch {
+        if self.large {
             self.closest_hit::<true>(org, dir, tmax, scratch)
         } else {
             self.closest_hit::<false>(org, dir, tmax, scratch)
@@ -425,32 +425,37 @@ impl Geometry {
     /// Whether anything blocks `org + t·dir` for t in (0, tmax).
     #[inline(always)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
-        if self.prefetch {
+        if self.large {
             self.any_hit::<true>(org, dir, tmax, scratch)
         } else {
             self.any_hit::<false>(org, dir, tmax, scratch)
         }
     }
 
-    /// obvhs' node test, followed by the prefetches of what it hit
-    /// ([`prefetch_hits`]) when `PREFETCH`.
+    /// The node test: on large geometry ours ([`node_hits`]), followed by
+    /// the prefetches of what it hit ([`prefetch_hits`]); on small scenes,
+    /// whose tree sits in L1 and whose rays branch alike, obvhs' own, whose
+    /// branches there predict well (the kernel bench's Cornell-box rays
+    /// took 90–94 ns with it against 103–107 ns with ours). Same masks.
     #[inline(always)]
-    fn node_test<const PREFETCH: bool>(
+    fn node_test<const LARGE: bool>(
         &self,
         bvh: &CwBvh,
         node: &CwBvhNode,
         ray: &Ray,
         oct_inv4: u32,
     ) -> u32 {
-        let mask = node_hits(node, ray, oct_inv4);
-        if PREFETCH {
+        if LARGE {
+            let mask = node_hits(node, ray, oct_inv4);
             prefetch_hits(bvh, &self.primitives, node, mask);
+            mask
+        } else {
+            node.intersect_ray(ray, oct_inv4)
         }
-        mask
     }
 
     #[inline(always)]
-    fn closest_hit<const PREFETCH: bool>(
+    fn closest_hit<const LARGE: bool>(
         &self,
         org: Vec3,
         dir: Vec3,
@@ -472,7 +477,7 @@ impl Geometry {
             bvh,
             node,
             state,
-            self.node_test::<PREFETCH>(bvh, node, &ray, state.oct_inv4),
+            self.node_test::<LARGE>(bvh, node, &ray, state.oct_inv4),
             {
                 let id = state.primitive_id;
                 let prim = &self.primitives[id as usize];
@@ -499,7 +504,7 @@ impl Geometry {
     }
 
     #[inline(always)]
-    fn any_hit<const PREFETCH: bool>(
+    fn any_hit<const LARGE: bool>(
         &self,
         org: Vec3,
         dir: Vec3,
@@ -521,7 +526,7 @@ impl Geometry {
                 bvh,
                 node,
                 state,
-                self.node_test::<PREFETCH>(bvh, node, &ray, state.oct_inv4),
+                self.node_test::<LARGE>(bvh, node, &ray, state.oct_inv4),
                 {
                     let prim = &self.primitives[state.primitive_id as usize];
                     let t = intersect_primitive(prim, org, dir, &mut shear, ray.tmin, ray.tmax)
@@ -627,12 +632,12 @@ mod tests {
     }
 
     #[test]
-    fn prefetching_changes_no_hit() {
+    fn large_geometry_traversal_changes_no_hit() {
         let (prims, mut uniform) = soup(20_000);
         let mut plain = Geometry::build(prims.clone());
-        let mut prefetching = Geometry::build(prims);
-        (plain.prefetch, prefetching.prefetch) = (false, true);
-        let (mut a, mut b) = (plain.scratch(), prefetching.scratch());
+        let mut large = Geometry::build(prims);
+        (plain.large, large.large) = (false, true);
+        let (mut a, mut b) = (plain.scratch(), large.scratch());
         let mut hits = 0;
         for _ in 0..20_000 {
             let org = Vec3::new(uniform(), uniform(), uniform()) * 1.4 - 0.2;
@@ -640,7 +645,7 @@ mod tests {
             let tmax = 2.0 * uniform();
             let (h0, h1) = (
                 plain.intersect(org, dir, tmax, &mut a),
-                prefetching.intersect(org, dir, tmax, &mut b),
+                large.intersect(org, dir, tmax, &mut b),
             );
             let key =
                 |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()));
@@ -648,7 +653,7 @@ mod tests {
             hits += h0.is_some() as u32;
             assert_eq!(
                 plain.occluded(org, dir, tmax, &mut a),
-                prefetching.occluded(org, dir, tmax, &mut b)
+                large.occluded(org, dir, tmax, &mut b)
             );
         }
         assert!(
@@ -658,11 +663,11 @@ mod tests {
     }
 
     #[test]
-    fn only_geometry_beyond_the_caches_is_prefetched() {
+    fn only_geometry_beyond_the_caches_counts_as_large() {
         let (small, _) = soup(1_000);
-        assert!(!Geometry::build(small).prefetch);
+        assert!(!Geometry::build(small).large);
         // 64-byte primitives: 600k of them alone are over 32 MiB.
         let (large, _) = soup(600_000);
-        assert!(Geometry::build(large).prefetch);
+        assert!(Geometry::build(large).large);
     }
 }
