@@ -167,10 +167,10 @@ fn prefetch_hits(bvh: &CwBvh, primitives: &[Primitive], node: &CwBvhNode, hitmas
 
 /// Which children of `node` the ray enters: obvhs' CWBVH node test
 /// (`CwBvhNode::intersect_ray_simd`), the same arithmetic per child, with
-/// the hit mask assembled in SIMD instead of a branch per child. On
-/// incoherent rays those eight branches mispredicted, and their scalar
-/// byte extraction was ~70 instructions per node test; equal masks are
-/// tested against obvhs' own test (`simd_node_test_hits_what_obvhs_hits`).
+/// the hit mask assembled in SIMD instead of by a branch per child and a
+/// scalar extraction of its bits: on incoherent rays those eight branches
+/// mispredict. Equal masks are tested against obvhs' own test
+/// (`simd_node_test_hits_what_obvhs_hits`).
 #[inline(always)]
 fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
     #[cfg(target_arch = "x86_64")]
@@ -288,7 +288,7 @@ pub(crate) struct Geometry {
 /// 2 MiB of L2 per core): at 100k triangles (~10 MB) neither gained
 /// (prefetching lost a little on coherent rays); at 1M (~70 MB) prefetching
 /// gained 7–22 % on incoherent closest-hit and 13–23 % on incoherent
-/// shadow rays, huge pages another 7–16 % (5M: 14–18 %).
+/// shadow rays, huge pages another 9–14 % (5M: 13–15 %).
 const LARGE_GEOMETRY_BYTES: usize = 32 << 20;
 
 /// `items` collected into a vector whose memory the kernel is asked to
@@ -322,8 +322,8 @@ fn collect_in_huge_pages<T: Send>(
             };
         }
     }
-    // Filled in parallel: the page faults (zeroing, and compaction to
-    // find free huge pages) were most of the cost.
+    // Filled in parallel: the first-touch faults, each zeroing 2 MiB, are
+    // most of the cost.
     out.par_extend(items);
     out
 }
