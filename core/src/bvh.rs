@@ -208,29 +208,15 @@ fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
                 _mm_add_ps(_mm_mul_ps(far, inv), o),
             )
         };
+        let axes = [
+            (&node.child_min_x, &node.child_max_x, rdx, dix, ox),
+            (&node.child_min_y, &node.child_max_y, rdy, diy, oy),
+            (&node.child_min_z, &node.child_max_z, rdz, diz, oz),
+        ];
         let mut entered = [_mm_setzero_si128(); 2];
         for (i, entered) in entered.iter_mut().enumerate() {
-            let (tmin_x, tmax_x) = slab(
-                q(&node.child_min_x, i),
-                q(&node.child_max_x, i),
-                rdx,
-                dix,
-                ox,
-            );
-            let (tmin_y, tmax_y) = slab(
-                q(&node.child_min_y, i),
-                q(&node.child_max_y, i),
-                rdy,
-                diy,
-                oy,
-            );
-            let (tmin_z, tmax_z) = slab(
-                q(&node.child_min_z, i),
-                q(&node.child_max_z, i),
-                rdz,
-                diz,
-                oz,
-            );
+            let [(tmin_x, tmax_x), (tmin_y, tmax_y), (tmin_z, tmax_z)] =
+                axes.map(|(lo, hi, neg, inv, o)| slab(q(lo, i), q(hi, i), neg, inv, o));
             let tmin = _mm_max_ps(tmin_x, _mm_max_ps(tmin_y, tmin_z));
             let tmax = _mm_min_ps(tmax_x, _mm_min_ps(tmax_y, tmax_z));
             let tmin = _mm_max_ps(tmin, _mm_set1_ps(NODE_EPSILON));
