@@ -338,19 +338,13 @@ impl Geometry {
         let large = std::mem::size_of_val(bvh.nodes.as_slice())
             + std::mem::size_of_val(primitives.as_slice())
             > LARGE_GEOMETRY_BYTES;
+        let at = |&i: &u32| primitives[i as usize];
         let ordered: Vec<Primitive> = if large {
             use rayon::prelude::*;
             bvh.nodes = collect_in_huge_pages(bvh.nodes.par_iter().copied());
-            collect_in_huge_pages(
-                bvh.primitive_indices
-                    .par_iter()
-                    .map(|&i| primitives[i as usize]),
-            )
+            collect_in_huge_pages(bvh.primitive_indices.par_iter().map(at))
         } else {
-            bvh.primitive_indices
-                .iter()
-                .map(|&i| primitives[i as usize])
-                .collect()
+            bvh.primitive_indices.iter().map(at).collect()
         };
         // Leaves now index `ordered` directly.
         bvh.primitive_indices = (0..ordered.len() as u32).collect();
