@@ -90,3 +90,40 @@ pub fn light_sample(scene: &Scene, p: [f32; 3], u_choice: f32, u: [f32; 2]) -> O
     let s = scene.lights[index as usize].sample(p.into(), Vec2::from(u), Default::default())?;
     Some(pmf * s.pdf)
 }
+
+/// Closest hits of `rays` (origin, unit direction) traced eight at a time
+/// against a small scene's flat primitive list, in the copy compiled for
+/// AVX2 where the CPU has it; returns how many hit. `None` for a scene too
+/// large for packets.
+pub fn packet_closest_hits(
+    scene: &Scene,
+    rays: &[([f32; 3], [f32; 3])],
+    avx2: bool,
+) -> Option<usize> {
+    let flat = scene.geometry.flat()?;
+    #[cfg(target_arch = "x86_64")]
+    if avx2 && std::arch::is_x86_feature_detected!("avx2") {
+        #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+        fn run(flat: &crate::packet::FlatGeometry, rays: &[([f32; 3], [f32; 3])]) -> usize {
+            packet_hits(flat, rays)
+        }
+        // SAFETY: the CPU has the features.
+        return Some(unsafe { run(flat, rays) });
+    }
+    Some(packet_hits(flat, rays))
+}
+
+#[inline(always)]
+fn packet_hits(flat: &crate::packet::FlatGeometry, rays: &[([f32; 3], [f32; 3])]) -> usize {
+    use crate::packet::{LANES, RayPacket};
+    let mut hits = 0;
+    for chunk in rays.chunks(LANES) {
+        let mut packet = RayPacket::default();
+        for (l, (o, d)) in chunk.iter().enumerate() {
+            packet.set(l, Vec3::from(*o), Vec3::from(*d), f32::INFINITY);
+        }
+        let h = std::hint::black_box(flat.closest_hits(&packet));
+        hits += (0..LANES).filter(|&l| h.get(l).is_some()).count();
+    }
+    hits
+}
