@@ -127,41 +127,6 @@ fn main() {
         |(o, d)| q.occluded(*o, *d, 1.0),
     );
 
-    // The same rays, eight at a time against the flat primitive list
-    // (unit directions, as the renderer passes them).
-    let unit = |rays: &[([f32; 3], [f32; 3])]| -> Vec<([f32; 3], [f32; 3])> {
-        rays.iter()
-            .map(|&(o, d)| {
-                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                (o, d.map(|x| x / len))
-            })
-            .collect()
-    };
-    for (name, rays) in [
-        ("coherent", unit(&coherent)),
-        ("incoherent", unit(&incoherent)),
-    ] {
-        for avx2 in [false, true] {
-            let mut best = f64::INFINITY;
-            let mut hits = 0;
-            for _ in 0..5 {
-                let start = Instant::now();
-                hits = kernels::packet_closest_hits(&scene, black_box(&rays), avx2).unwrap();
-                best = best.min(start.elapsed().as_secs_f64());
-            }
-            println!(
-                "{:<44} {:>8.1} ns/ray    ({:.1} M/s, {:.0} % true)",
-                format!(
-                    "packet closest hit ({}), {name}",
-                    if avx2 { "AVX2" } else { "SSE2" }
-                ),
-                best * 1e9 / rays.len() as f64,
-                rays.len() as f64 / best / 1e6,
-                100.0 * hits as f64 / rays.len() as f64
-            );
-        }
-    }
-
     let bsdf_inputs: Vec<([f32; 3], f32, [f32; 2])> = (0..n)
         .map(|_| {
             let mut w = rng.unit_vector();

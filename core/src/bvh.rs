@@ -8,7 +8,6 @@ use glam::{UVec2, Vec3};
 use obvhs::faststack::{FastStack, StackStack};
 use obvhs::{BvhBuildParams, cwbvh::CwBvh, cwbvh::node::CwBvhNode, ray::Ray, ray::RayHit};
 
-use crate::packet::FlatGeometry;
 use crate::shape::{
     Primitive, RayShear, Shape, intersect_parallelogram, intersect_sphere, intersect_triangle, to_a,
 };
@@ -267,8 +266,6 @@ pub(crate) struct Geometry {
     /// Cornell box, whose tree sits in L1, the prefetches were 4.5 % more
     /// instructions for nothing and obvhs' node test is faster.
     large: bool,
-    /// Scenes of a few primitives: all of them by kind, for ray packets.
-    flat: Option<FlatGeometry>,
 }
 
 /// Trees and primitives of more bytes than this are traversed with our node
@@ -324,7 +321,6 @@ impl Geometry {
                 bvh: None,
                 primitives,
                 large: false,
-                flat: None,
             };
         }
         let mut aabbs: Vec<_> = primitives.iter().map(Primitive::aabb).collect();
@@ -354,7 +350,6 @@ impl Geometry {
         bvh.primitive_indices = (0..ordered.len() as u32).collect();
         Geometry {
             large,
-            flat: FlatGeometry::new(&ordered),
             bvh: Some(bvh),
             primitives: ordered,
         }
@@ -384,11 +379,6 @@ impl Geometry {
 
     pub(crate) fn primitives(&self) -> &[Primitive] {
         &self.primitives
-    }
-
-    /// The flat list of a small scene's primitives, for ray packets.
-    pub(crate) fn flat(&self) -> Option<&FlatGeometry> {
-        self.flat.as_ref()
     }
 
     /// Traversal state to reuse across the rays one thread traces.

@@ -8,11 +8,9 @@ use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
-use crate::bvh::Hit;
 use crate::bvh::Scratch;
 use crate::camera::Camera;
-use crate::integrator::{Params, Path, ShadowRay, radiance};
-use crate::packet::{FlatGeometry, LANES, RayPacket};
+use crate::integrator::{Params, radiance};
 use crate::sampler::{PixelSampler, Sampler};
 use crate::scene::Scene;
 use crate::settings::RenderSettings;
@@ -121,17 +119,9 @@ impl Row<'_> {
     /// Cornell box here). The baseline build stays for older CPUs. Both
     /// compute the same IEEE operations in the same order — Rust contracts
     /// no multiply-add into an FMA — so they give the same bits (tested).
-    ///
-    /// Scenes small enough for a flat primitive list ([`FlatGeometry`])
-    /// trace eight paths at a time, their rays in packets; where the CPU
-    /// has AVX2 that runs in a third copy, a packet test per instruction.
     fn render(&self, out: &mut [PixelSums]) -> u64 {
         #[cfg(target_arch = "x86_64")]
         if cpu_is_x86_64_v2() {
-            if self.scene.geometry.flat().is_some() && cpu_has_avx2() {
-                // SAFETY: the CPU has the features the clone is compiled for.
-                return unsafe { self.render_avx2(out) };
-            }
             // SAFETY: the CPU has the features the clone is compiled for.
             return unsafe { self.render_x86_64_v2(out) };
         }
@@ -144,20 +134,9 @@ impl Row<'_> {
         self.render_portable(out)
     }
 
-    /// x86-64-v2 plus AVX and AVX2 (no FMA: Rust contracts nothing into
-    /// one, and the lanes must round as the scalar code does).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
-    fn render_avx2(&self, out: &mut [PixelSums]) -> u64 {
-        self.render_portable(out)
-    }
-
     /// The loop itself, inlined into each compiled copy.
     #[inline(always)]
     fn render_portable(&self, out: &mut [PixelSums]) -> u64 {
-        if let Some(flat) = self.scene.geometry.flat() {
-            return self.render_packets(flat, out);
-        }
         let mut rays = 0u64;
         let mut scratch = self.scene.geometry.scratch();
         for (col, sums) in out.iter_mut().enumerate() {
@@ -179,92 +158,6 @@ impl Row<'_> {
         }
         rays
     }
-
-    /// The row's samples as paths eight at a time, one per lane: the
-    /// closest-hit rays of all eight traced as one packet, then their shadow
-    /// rays as another; a lane whose path ends takes the row's next sample.
-    /// A path computes what it would alone ([`Path`]), and the sums are
-    /// exact integers (order-free), so the bits are those of the loop above.
-    #[inline(always)]
-    fn render_packets(&self, flat: &FlatGeometry, out: &mut [PixelSums]) -> u64 {
-        let per_pixel = self.samples.count() as usize;
-        let total = out.len() * per_pixel;
-        let mut next = 0usize;
-        let mut rays = 0u64;
-        let mut lanes: [Option<(Path, usize)>; LANES] = Default::default();
-        let mut packet = RayPacket::default();
-        let mut shadows = RayPacket::default();
-        let mut pending: [Option<ShadowRay>; LANES] = [None; LANES];
-        loop {
-            let mut busy = false;
-            for (l, lane) in lanes.iter_mut().enumerate() {
-                if lane.is_none() && next < total {
-                    let col = next / per_pixel;
-                    let index = self.samples.first() + (next % per_pixel) as u32;
-                    next += 1;
-                    let x = self.x + col as u32;
-                    let sampler = PixelSampler::new(self.seed, x, self.y).sample(index);
-                    let c = sampler.group(0);
-                    let (org, dir, tmax) =
-                        self.camera
-                            .ray(x, self.y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-                    *lane = Some((Path::new(org, dir, tmax, sampler), col));
-                    packet.set(l, org, dir, tmax);
-                }
-                busy |= lane.is_some();
-            }
-            if !busy {
-                return rays;
-            }
-            let hits = flat.closest_hits(&packet);
-            let mut any_shadow = false;
-            for (l, lane) in lanes.iter_mut().enumerate() {
-                let Some((path, _)) = lane else { continue };
-                rays += 1;
-                let hit = hits.get(l).map(|(t, prim, b1, b2)| Hit { t, prim, b1, b2 });
-                let (shadow, more) = path.step(self.scene, self.params, hit);
-                match &shadow {
-                    Some(s) => {
-                        shadows.set(l, s.org, s.dir, s.tmax);
-                        any_shadow = true;
-                    }
-                    None => shadows.clear(l),
-                }
-                pending[l] = shadow;
-                if more {
-                    let (org, dir, tmax) = path.ray();
-                    packet.set(l, org, dir, tmax);
-                } else {
-                    packet.clear(l);
-                }
-            }
-            let blocked = if any_shadow {
-                flat.occluded(&shadows)
-            } else {
-                0
-            };
-            for (l, lane) in lanes.iter_mut().enumerate() {
-                let Some((path, col)) = lane else { continue };
-                if let Some(s) = pending[l].take() {
-                    rays += 1;
-                    if blocked & (1 << l) == 0 {
-                        path.unblocked(&s);
-                    }
-                }
-                if !packet.is_set(l) {
-                    out[*col].add_sample(path.radiance().to_array());
-                    *lane = None;
-                }
-            }
-        }
-    }
-}
-
-/// Whether the CPU has AVX2 (on top of x86-64-v2): the packet loop's copy.
-#[cfg(target_arch = "x86_64")]
-#[inline]
-fn cpu_has_avx2() -> bool {
-    std::arch::is_x86_feature_detected!("avx2")
 }
 
 /// How a local render splits its work: the same tile × pass grid a farm job uses.
