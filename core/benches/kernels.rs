@@ -1,7 +1,8 @@
 //! `cargo bench -p farm-core --bench kernels --features kernels`: the hot
 //! kernels one at a time, as nanoseconds per call on one thread — the
 //! sampler, the triangle and parallelogram tests, BVH closest-hit and shadow queries on the
-//! Cornell box (coherent camera-like and incoherent random rays), BSDF
+//! Cornell box (coherent camera-like and incoherent random rays), the same
+//! against its flat primitive list (one ray, and eight-ray packets), BSDF
 //! sampling and next-event light sampling. Each runs the renderer's own
 //! code (`farm_core::kernels` wraps it); inputs are precomputed so only the
 //! kernel is timed. Figures are printed, not asserted.
@@ -110,22 +111,68 @@ fn main() {
             (p, rng.unit_vector())
         })
         .collect();
-    let mut q = scene.ray_query();
+    // Unit directions, as the renderer passes them.
+    let unit = |rays: &[([f32; 3], [f32; 3])]| -> Vec<([f32; 3], [f32; 3])> {
+        rays.iter()
+            .map(|&(o, d)| {
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                (o, d.map(|x| x / len))
+            })
+            .collect()
+    };
+    let (coherent_unit, incoherent_unit) = (unit(&coherent), unit(&incoherent));
+    let mut tree = kernels::TreeQuery::new(&scene);
     time(
         "BVH closest hit, cornell-box, coherent",
-        &coherent,
-        |(o, d)| q.intersect(*o, *d).is_some(),
+        &coherent_unit,
+        |(o, d)| tree.query(*o, *d, None),
     );
     time(
         "BVH closest hit, cornell-box, incoherent",
-        &incoherent,
-        |(o, d)| q.intersect(*o, *d).is_some(),
+        &incoherent_unit,
+        |(o, d)| tree.query(*o, *d, None),
     );
     time(
         "BVH shadow ray (t < 1), cornell-box, incoherent",
-        &incoherent,
+        &incoherent_unit,
+        |(o, d)| tree.query(*o, *d, Some(1.0)),
+    );
+    // What a render of the box uses: its flat list, one ray alone (CPUs
+    // without AVX2) and eight at a time.
+    let mut q = scene.ray_query();
+    time(
+        "flat list closest hit, one ray, incoherent",
+        &incoherent_unit,
+        |(o, d)| q.intersect(*o, *d).is_some(),
+    );
+    time(
+        "flat list shadow ray (t < 1), one ray, incoh.",
+        &incoherent_unit,
         |(o, d)| q.occluded(*o, *d, 1.0),
     );
+    for (name, rays) in [
+        ("coherent", &coherent_unit),
+        ("incoherent", &incoherent_unit),
+    ] {
+        let mut best = f64::INFINITY;
+        let mut hits = None;
+        for _ in 0..5 {
+            let start = Instant::now();
+            hits = kernels::packet_closest_hits(&scene, black_box(rays));
+            best = best.min(start.elapsed().as_secs_f64());
+        }
+        let Some(hits) = hits else {
+            println!("packet closest hit: needs AVX2");
+            break;
+        };
+        println!(
+            "{:<44} {:>8.1} ns/ray    ({:.1} M/s, {:.0} % true)",
+            format!("packet closest hit (AVX2), {name}"),
+            best * 1e9 / rays.len() as f64,
+            rays.len() as f64 / best / 1e6,
+            100.0 * hits as f64 / rays.len() as f64
+        );
+    }
 
     let bsdf_inputs: Vec<([f32; 3], f32, [f32; 2])> = (0..n)
         .map(|_| {

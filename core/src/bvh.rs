@@ -8,6 +8,7 @@ use glam::{UVec2, Vec3};
 use obvhs::faststack::{FastStack, StackStack};
 use obvhs::{BvhBuildParams, cwbvh::CwBvh, cwbvh::node::CwBvhNode, ray::Ray, ray::RayHit};
 
+use crate::packet::FlatGeometry;
 use crate::shape::{
     Primitive, RayShear, Shape, intersect_parallelogram, intersect_sphere, intersect_triangle, to_a,
 };
@@ -266,6 +267,8 @@ pub(crate) struct Geometry {
     /// Cornell box, whose tree sits in L1, the prefetches were 4.5 % more
     /// instructions for nothing and obvhs' node test is faster.
     large: bool,
+    /// Scenes of a few primitives: all of them by kind, for ray packets.
+    flat: Option<FlatGeometry>,
 }
 
 /// Trees and primitives of more bytes than this are traversed with our node
@@ -321,6 +324,7 @@ impl Geometry {
                 bvh: None,
                 primitives,
                 large: false,
+                flat: None,
             };
         }
         let mut aabbs: Vec<_> = primitives.iter().map(Primitive::aabb).collect();
@@ -350,6 +354,7 @@ impl Geometry {
         bvh.primitive_indices = (0..ordered.len() as u32).collect();
         Geometry {
             large,
+            flat: FlatGeometry::new(&ordered),
             bvh: Some(bvh),
             primitives: ordered,
         }
@@ -381,14 +386,45 @@ impl Geometry {
         &self.primitives
     }
 
+    /// The flat list of a small scene's primitives, for ray packets.
+    pub(crate) fn flat(&self) -> Option<&FlatGeometry> {
+        self.flat.as_ref()
+    }
+
     /// Traversal state to reuse across the rays one thread traces.
     pub(crate) fn scratch(&self) -> Scratch {
         Scratch(StackStack::default())
     }
 
-    /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit length.
+    /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit
+    /// length. Small scenes test their flat list (the hit a packet lane
+    /// would find), the rest traverse the tree.
     #[inline(always)]
     pub(crate) fn intersect(
+        &self,
+        org: Vec3,
+        dir: Vec3,
+        tmax: f32,
+        scratch: &mut Scratch,
+    ) -> Option<Hit> {
+        match &self.flat {
+            Some(flat) => flat.closest_hit(org, dir, tmax),
+            None => self.traverse_tree(org, dir, tmax, scratch),
+        }
+    }
+
+    /// Whether anything blocks `org + t·dir` for t in (0, tmax).
+    #[inline(always)]
+    pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
+        match &self.flat {
+            Some(flat) => flat.occluded(org, dir, tmax),
+            None => self.occluded_in_tree(org, dir, tmax, scratch),
+        }
+    }
+
+    /// [`intersect`](Self::intersect) through the tree, whatever the scene's size.
+    #[inline(always)]
+    pub(crate) fn traverse_tree(
         &self,
         org: Vec3,
         dir: Vec3,
@@ -402,9 +438,15 @@ impl Geometry {
         }
     }
 
-    /// Whether anything blocks `org + t·dir` for t in (0, tmax).
+    /// [`occluded`](Self::occluded) through the tree, whatever the scene's size.
     #[inline(always)]
-    pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
+    pub(crate) fn occluded_in_tree(
+        &self,
+        org: Vec3,
+        dir: Vec3,
+        tmax: f32,
+        scratch: &mut Scratch,
+    ) -> bool {
         if self.large {
             self.any_hit::<true>(org, dir, tmax, scratch)
         } else {

@@ -90,3 +90,79 @@ pub fn light_sample(scene: &Scene, p: [f32; 3], u_choice: f32, u: [f32; 2]) -> O
     let s = scene.lights[index as usize].sample(p.into(), Vec2::from(u), Default::default())?;
     Some(pmf * s.pdf)
 }
+
+/// Closest hits of `rays` (origin, unit direction) traced eight at a time
+/// against a small scene's flat primitive list, in a copy compiled for
+/// AVX2; returns how many hit. `None` for a scene too large for a flat
+/// list or a CPU without AVX2.
+#[cfg(target_arch = "x86_64")]
+pub fn packet_closest_hits(scene: &Scene, rays: &[([f32; 3], [f32; 3])]) -> Option<usize> {
+    use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn run(flat: &FlatGeometry, avx: Avx2, rays: &[([f32; 3], [f32; 3])]) -> usize {
+        let mut hits = 0;
+        for chunk in rays.chunks(LANES) {
+            let mut packet = RayPacket::default();
+            for (l, (o, d)) in chunk.iter().enumerate() {
+                packet.set(l, Vec3::from(*o), Vec3::from(*d), f32::INFINITY);
+            }
+            let h = std::hint::black_box(flat.closest_hits(avx, &packet));
+            hits += (0..LANES).filter(|&l| h.get(l).is_some()).count();
+        }
+        hits
+    }
+    let flat = scene.geometry.flat()?;
+    let avx = Avx2::detect()?;
+    // SAFETY: the CPU has the features (the token says so).
+    Some(unsafe { run(flat, avx, rays) })
+}
+
+/// Packets need AVX2 (x86-64 only).
+#[cfg(not(target_arch = "x86_64"))]
+pub fn packet_closest_hits(_scene: &Scene, _rays: &[([f32; 3], [f32; 3])]) -> Option<usize> {
+    None
+}
+
+/// Queries through a scene's tree even where the scene is small enough
+/// for its flat list (which [`Scene::ray_query`] then uses): the tree's
+/// cost for comparison. Runs the x86-64-v2 copy where the CPU has it, as
+/// renders do.
+pub struct TreeQuery<'s> {
+    scene: &'s Scene,
+    scratch: crate::bvh::Scratch,
+}
+
+impl<'s> TreeQuery<'s> {
+    pub fn new(scene: &'s Scene) -> TreeQuery<'s> {
+        TreeQuery {
+            scene,
+            scratch: scene.geometry.scratch(),
+        }
+    }
+
+    /// Closest-hit distance (`dir` unit length), or shadow-ray answer
+    /// when `shadow_tmax` is given.
+    pub fn query(&mut self, org: [f32; 3], dir: [f32; 3], shadow_tmax: Option<f32>) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        if crate::render::cpu_is_x86_64_v2() {
+            #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
+            fn v2(q: &mut TreeQuery, org: [f32; 3], dir: [f32; 3], shadow: Option<f32>) -> bool {
+                q.query_portable(org, dir, shadow)
+            }
+            // SAFETY: the CPU has the features.
+            return unsafe { v2(self, org, dir, shadow_tmax) };
+        }
+        self.query_portable(org, dir, shadow_tmax)
+    }
+
+    #[inline(always)]
+    fn query_portable(&mut self, org: [f32; 3], dir: [f32; 3], shadow_tmax: Option<f32>) -> bool {
+        let g = &self.scene.geometry;
+        match shadow_tmax {
+            Some(tmax) => g.occluded_in_tree(org.into(), dir.into(), tmax, &mut self.scratch),
+            None => g
+                .traverse_tree(org.into(), dir.into(), f32::INFINITY, &mut self.scratch)
+                .is_some(),
+        }
+    }
+}

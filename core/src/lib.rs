@@ -17,6 +17,7 @@ mod integrator;
 pub mod kernels;
 mod light;
 pub mod output;
+mod packet;
 pub mod render;
 mod sampler;
 mod sampling;

@@ -11,6 +11,10 @@ use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSum
 use crate::bvh::Scratch;
 use crate::camera::Camera;
 use crate::integrator::{Params, radiance};
+#[cfg(target_arch = "x86_64")]
+use crate::integrator::{Path, ShadowRay};
+#[cfg(target_arch = "x86_64")]
+use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
 use crate::sampler::{PixelSampler, Sampler};
 use crate::scene::Scene;
 use crate::settings::RenderSettings;
@@ -119,9 +123,17 @@ impl Row<'_> {
     /// Cornell box here). The baseline build stays for older CPUs. Both
     /// compute the same IEEE operations in the same order — Rust contracts
     /// no multiply-add into an FMA — so they give the same bits (tested).
+    ///
+    /// Scenes small enough for a flat primitive list ([`FlatGeometry`])
+    /// trace eight paths at a time, their rays in packets; where the CPU
+    /// has AVX2 that runs in a third copy, a packet test per instruction.
     fn render(&self, out: &mut [PixelSums]) -> u64 {
         #[cfg(target_arch = "x86_64")]
         if cpu_is_x86_64_v2() {
+            if let (Some(flat), Some(avx)) = (self.scene.geometry.flat(), Avx2::detect()) {
+                // SAFETY: the CPU has the features the clone is compiled for.
+                return unsafe { self.render_avx2(flat, avx, out) };
+            }
             // SAFETY: the CPU has the features the clone is compiled for.
             return unsafe { self.render_x86_64_v2(out) };
         }
@@ -132,6 +144,14 @@ impl Row<'_> {
     #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
     fn render_x86_64_v2(&self, out: &mut [PixelSums]) -> u64 {
         self.render_portable(out)
+    }
+
+    /// x86-64-v2 plus AVX and AVX2 (no FMA: Rust contracts nothing into
+    /// one, and the lanes must round as the scalar code does).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn render_avx2(&self, flat: &FlatGeometry, avx: Avx2, out: &mut [PixelSums]) -> u64 {
+        self.render_packets(flat, avx, out)
     }
 
     /// The loop itself, inlined into each compiled copy.
@@ -157,6 +177,85 @@ impl Row<'_> {
             }
         }
         rays
+    }
+
+    /// The row's samples as paths eight at a time, one per lane: the
+    /// closest-hit rays of all eight traced as one packet, then their shadow
+    /// rays as another; a lane whose path ends takes the row's next sample.
+    /// A path computes what it would alone ([`Path`]), and the sums are
+    /// exact integers (order-free), so the bits are those of the loop above.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn render_packets(&self, flat: &FlatGeometry, avx: Avx2, out: &mut [PixelSums]) -> u64 {
+        let per_pixel = self.samples.count() as usize;
+        let total = out.len() * per_pixel;
+        let mut next = 0usize;
+        let mut rays = 0u64;
+        let mut lanes: [Option<(Path, usize)>; LANES] = Default::default();
+        let mut packet = RayPacket::default();
+        let mut shadows = RayPacket::default();
+        let mut pending: [Option<ShadowRay>; LANES] = [None; LANES];
+        loop {
+            let mut busy = false;
+            for (l, lane) in lanes.iter_mut().enumerate() {
+                if lane.is_none() && next < total {
+                    let col = next / per_pixel;
+                    let index = self.samples.first() + (next % per_pixel) as u32;
+                    next += 1;
+                    let x = self.x + col as u32;
+                    let sampler = PixelSampler::new(self.seed, x, self.y).sample(index);
+                    let c = sampler.group(0);
+                    let (org, dir, tmax) =
+                        self.camera
+                            .ray(x, self.y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
+                    *lane = Some((Path::new(org, dir, tmax, sampler), col));
+                    packet.set(l, org, dir, tmax);
+                }
+                busy |= lane.is_some();
+            }
+            if !busy {
+                return rays;
+            }
+            let hits = flat.closest_hits(avx, &packet);
+            let mut any_shadow = false;
+            for (l, lane) in lanes.iter_mut().enumerate() {
+                let Some((path, _)) = lane else { continue };
+                rays += 1;
+                let (shadow, more) = path.step(self.scene, self.params, hits.get(l));
+                match &shadow {
+                    Some(s) => {
+                        shadows.set(l, s.org, s.dir, s.tmax);
+                        any_shadow = true;
+                    }
+                    None => shadows.clear(l),
+                }
+                pending[l] = shadow;
+                if more {
+                    let (org, dir, tmax) = path.ray();
+                    packet.set(l, org, dir, tmax);
+                } else {
+                    packet.clear(l);
+                }
+            }
+            let blocked = if any_shadow {
+                flat.occluded_packet(avx, &shadows)
+            } else {
+                0
+            };
+            for (l, lane) in lanes.iter_mut().enumerate() {
+                let Some((path, col)) = lane else { continue };
+                if let Some(s) = pending[l].take() {
+                    rays += 1;
+                    if blocked & (1 << l) == 0 {
+                        path.unblocked(&s);
+                    }
+                }
+                if !packet.is_set(l) {
+                    out[*col].add_sample(path.radiance().to_array());
+                    *lane = None;
+                }
+            }
+        }
     }
 }
 
@@ -285,7 +384,7 @@ mod tests {
     }
 
     #[test]
-    fn the_x86_64_v2_copy_of_the_render_loop_gives_the_portable_bits() {
+    fn every_compiled_copy_of_the_render_loop_gives_the_portable_bits() {
         assert!(
             cpu_is_x86_64_v2(),
             "this test needs an x86-64-v2 CPU to run the copy it checks"
@@ -327,6 +426,17 @@ mod tests {
             });
             assert!(portable.1 > 0);
             assert_eq!(portable, v2);
+            // Both scenes are small enough for packets; rays counted alike too.
+            let flat = scene
+                .geometry
+                .flat()
+                .expect("a flat list for the Cornell box");
+            let avx = Avx2::detect().expect("this test needs an AVX2 CPU for the packet copy");
+            // SAFETY: the CPU has the features (the token says so).
+            let packets = render_rows(&scene, &settings, |row, out| unsafe {
+                row.render_avx2(flat, avx, out)
+            });
+            assert_eq!(portable, packets);
         }
     }
 }

@@ -50,7 +50,7 @@ pub(crate) struct Parallelogram {
 /// 10⁻⁵ of an edge instead of leaving a crack where both tests round
 /// outwards: unlike the watertight triangle test, the plane test is not
 /// exact along shared edges. Rounding errors of u and v are ~10⁻⁷.
-const EDGE_SLACK: f32 = 1e-5;
+pub(crate) const EDGE_SLACK: f32 = 1e-5;
 
 impl Parallelogram {
     /// The parallelogram spanned by `e1` and `e2` from `corner`; `None`
@@ -71,6 +71,11 @@ impl Parallelogram {
             a1: a1.as_vec3(),
             a2: a2.as_vec3(),
         })
+    }
+
+    /// Corner, unit normal and dual basis (a1, a2): what the test reads.
+    pub(crate) fn parts(&self) -> (Vec3, Vec3, Vec3, Vec3) {
+        (self.corner, self.n, self.a1, self.a2)
     }
 
     /// The edges (e1, e2), recovered from the dual basis: e1 ⟂ a2, n with

@@ -5,7 +5,7 @@
 
 mod path;
 
-pub(crate) use path::radiance;
+pub(crate) use path::{Path, ShadowRay, radiance};
 
 use crate::settings::{IntegratorKind, RectLightSampling, RenderSettings};
 

@@ -30,8 +30,8 @@ use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape};
 /// nothing does, and that group was ~10 % of a sample's time. A group's
 /// values are a pure function of (seed, pixel, sample, group), so computing
 /// it or not changes no number that is read.
-struct VertexSamples<'s> {
-    sampler: &'s Sampler,
+struct VertexSamples {
+    sampler: Sampler,
     vertex: u32,
     light: Vec2,
     bsdf: Vec2,
@@ -41,9 +41,9 @@ struct VertexSamples<'s> {
     second: std::cell::Cell<Option<[f32; 4]>>,
 }
 
-impl<'s> VertexSamples<'s> {
+impl VertexSamples {
     #[inline]
-    fn new(sampler: &'s Sampler, vertex: u32) -> VertexSamples<'s> {
+    fn new(sampler: Sampler, vertex: u32) -> VertexSamples {
         let a = sampler.group(1 + 2 * vertex);
         VertexSamples {
             sampler,
@@ -161,7 +161,20 @@ fn shade(
     (mat, shading_normal)
 }
 
-/// One light-sampling estimate of direct light at a vertex (`wo` local).
+/// A shadow ray a path asks for: where the light-sampling estimate of
+/// direct light at its vertex goes once nothing blocks the segment.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct ShadowRay {
+    pub org: Vec3,
+    pub dir: Vec3,
+    pub tmax: f32,
+    /// β · f · Lᵢ · |cos θ| · w / p: what reaches the camera if unblocked.
+    contribution: Vec3,
+}
+
+/// One light-sampling estimate of direct light at a vertex (`wo` local),
+/// without its visibility: the shadow ray that decides it and its value
+/// times `beta`, or `None` where the estimate is zero whatever the ray finds.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn sample_direct(
@@ -175,18 +188,13 @@ fn sample_direct(
     p: Vec3,
     wo: Vec3,
     u: &VertexSamples,
-    rays: &mut u64,
-    scratch: &mut Scratch,
-) -> Vec3 {
-    let Some((index, pmf)) = choice.sample_with(|| u.light_choice()) else {
-        return Vec3::ZERO;
-    };
+    beta: Vec3,
+) -> Option<ShadowRay> {
+    let (index, pmf) = choice.sample_with(|| u.light_choice())?;
     let light = &scene.lights[index as usize];
-    let Some(ls) = light.sample(p, u.light, params.rect) else {
-        return Vec3::ZERO;
-    };
+    let ls = light.sample(p, u.light, params.rect)?;
     if ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite() {
-        return Vec3::ZERO;
+        return None;
     }
     let wi = frame.to_local(ls.wi);
     // With a shading normal, the geometric normal still decides whether
@@ -195,11 +203,11 @@ fn sample_direct(
     if let Some(ng) = ng
         && ls.wi.dot(ng) * wi.z <= 0.0
     {
-        return Vec3::ZERO;
+        return None;
     }
     let f = mat.eval(wo, wi);
     if f.max_element() <= 0.0 {
-        return Vec3::ZERO;
+        return None;
     }
     // The shadow ray runs between the two surfaces, each end pulled off its
     // surface along its normal: otherwise, at grazing angles, rounding lets
@@ -217,58 +225,113 @@ fn sample_direct(
         let d = target - origin;
         let len = d.length();
         if len.is_nan() || len <= 0.0 {
-            return Vec3::ZERO;
+            return None;
         }
         (d / len, len * (1.0 - 1e-4))
     } else {
         (ls.wi, f32::INFINITY)
     };
-    *rays += 1;
-    if scene.geometry.occluded(origin, shadow_dir, tmax, scratch) {
-        return Vec3::ZERO;
-    }
     let light_pdf = pmf * ls.pdf;
     let weight = if ls.delta || params.strategy != Strategy::Mis {
         1.0
     } else {
         power_heuristic(light_pdf, mat.pdf(wo, wi))
     };
-    f * ls.li * (wi.z.abs() * weight / light_pdf)
+    Some(ShadowRay {
+        org: origin,
+        dir: shadow_dir,
+        tmax,
+        contribution: beta * (f * ls.li * (wi.z.abs() * weight / light_pdf)),
+    })
 }
 
-/// Radiance arriving at the camera along `org + t·dir`, t < `tmax` (the
-/// far clipping distance), for one sample. `rays` counts the rays traced
-/// and `scratch` is the thread's traversal stack.
-#[allow(clippy::too_many_arguments)]
-// Inlined into each compiled copy of the render loop (see `render::Row`).
-#[inline(always)]
-pub(crate) fn radiance(
-    scene: &Scene,
-    params: &Params,
-    mut org: Vec3,
-    mut dir: Vec3,
-    mut tmax: f32,
-    sampler: &Sampler,
-    rays: &mut u64,
-    scratch: &mut Scratch,
-) -> Vec3 {
-    let mut l = Vec3::ZERO;
-    let mut beta = Vec3::ONE;
-    let mut eta_scale = 1.0f32;
-    // State of the previous vertex, for MIS on emitters a BSDF sample hits.
-    let mut specular = true;
-    let mut prev_pdf = 0.0f32;
-    let mut prev_p = org;
-    let mut depth = 1u32; // segments traced, including the current ray
-    let mut vertex = 0u32; // scattering vertices so far
-    let mut last_segment = false;
-    let choice = if params.strategy == Strategy::Bsdf {
-        &scene.delta_light_choice
-    } else {
-        &scene.light_choice
-    };
-    let emitter_weight =
-        |specular: bool, prev_pdf: f32, light_pdf: &dyn Fn() -> f32| match params.strategy {
+/// A path in flight: what the path loop keeps from one ray to the next,
+/// so that a driver can trace the rays of several paths together
+/// ([`crate::render`]'s packets) or one path's rays one by one
+/// ([`radiance`]). Either way a path computes the same numbers in the same
+/// order, so its radiance does not depend on how its rays were traced.
+pub(crate) struct Path {
+    l: Vec3,
+    beta: Vec3,
+    eta_scale: f32,
+    /// State of the previous vertex, for MIS on emitters a BSDF sample hits.
+    specular: bool,
+    prev_pdf: f32,
+    prev_p: Vec3,
+    /// Segments traced, including the current ray.
+    depth: u32,
+    /// Scattering vertices so far.
+    vertex: u32,
+    last_segment: bool,
+    /// The ray to trace next: `org + t·dir`, t in (0, tmax).
+    org: Vec3,
+    dir: Vec3,
+    tmax: f32,
+    /// The samples of the vertex that ray reaches, drawn before it is
+    /// traced although the path may end there: they depend on nothing the
+    /// traversal computes, so the CPU overlaps them with its long
+    /// dependency chain (+4 % samples/s on the Cornell box for +1.8 %
+    /// instructions, the groups of paths that end).
+    u: VertexSamples,
+}
+
+impl Path {
+    /// A path starting with the camera ray `org + t·dir`, t < `tmax` (the
+    /// far clipping distance), drawing its numbers from `sampler`.
+    #[inline(always)]
+    pub(crate) fn new(org: Vec3, dir: Vec3, tmax: f32, sampler: Sampler) -> Path {
+        Path {
+            l: Vec3::ZERO,
+            beta: Vec3::ONE,
+            eta_scale: 1.0,
+            specular: true,
+            prev_pdf: 0.0,
+            prev_p: org,
+            depth: 1,
+            vertex: 0,
+            last_segment: false,
+            org,
+            dir,
+            tmax,
+            u: VertexSamples::new(sampler, 0),
+        }
+    }
+
+    /// The ray to trace next: origin, unit direction, tmax.
+    #[inline(always)]
+    pub(crate) fn ray(&self) -> (Vec3, Vec3, f32) {
+        (self.org, self.dir, self.tmax)
+    }
+
+    /// Radiance gathered so far: the sample's value once the path is done.
+    #[inline(always)]
+    pub(crate) fn radiance(&self) -> Vec3 {
+        // Every estimator is guarded (zero pdfs, grazing angles, degenerate
+        // geometry); a non-finite value here is a bug, caught loudly in tests.
+        debug_assert!(self.l.is_finite(), "non-finite radiance {}", self.l);
+        self.l
+    }
+
+    /// Adds a shadow ray's contribution, once the driver found nothing
+    /// blocking it. Call before the next [`step`](Self::step).
+    #[inline(always)]
+    pub(crate) fn unblocked(&mut self, shadow: &ShadowRay) {
+        self.l += shadow.contribution;
+    }
+
+    /// Takes the hit of [`ray`](Self::ray): adds what it sees, samples the
+    /// light (the shadow ray returned, if any) and the BSDF (the next ray).
+    /// Returns whether the path goes on.
+    #[inline(always)]
+    pub(crate) fn step(
+        &mut self,
+        scene: &Scene,
+        params: &Params,
+        hit: Option<Hit>,
+    ) -> (Option<ShadowRay>, bool) {
+        let (org, dir) = (self.org, self.dir);
+        let (specular, prev_pdf, prev_p) = (self.specular, self.prev_pdf, self.prev_p);
+        let emitter_weight = |light_pdf: &dyn Fn() -> f32| match params.strategy {
             Strategy::Bsdf => 1.0,
             Strategy::Nee => {
                 if specular {
@@ -285,37 +348,29 @@ pub(crate) fn radiance(
                 }
             }
         };
-    loop {
-        *rays += 1;
-        // The next vertex's samples, drawn before the ray is traced although
-        // the path may end there: they depend on nothing the traversal
-        // computes, so the CPU overlaps them with its long dependency chain
-        // (+4 % samples/s on the Cornell box for +1.8 % instructions, the
-        // groups of paths that end).
-        let u = VertexSamples::new(sampler, vertex);
-        let Some(hit) = scene.geometry.intersect(org, dir, tmax, scratch) else {
+        let Some(hit) = hit else {
             if let Some(env) = scene.environment {
                 let light = &scene.lights[env as usize];
-                let w = emitter_weight(specular, prev_pdf, &|| {
+                let w = emitter_weight(&|| {
                     scene.light_choice.pmf(env)
                         * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
                 });
-                l += beta * light.radiance(dir) * w;
+                self.l += self.beta * light.radiance(dir) * w;
             }
-            break;
+            return (None, false);
         };
         let prim = &scene.geometry.primitives()[hit.prim as usize];
         let (p, n) = surface(prim, hit.t, hit.b1, hit.b2, org, dir);
         let front = dir.dot(n) < 0.0;
         if prim.light != NO_LIGHT && front {
             let light = &scene.lights[prim.light as usize];
-            let w = emitter_weight(specular, prev_pdf, &|| {
+            let w = emitter_weight(&|| {
                 scene.light_choice.pmf(prim.light) * light.pdf(prev_p, dir, hit.t, n, params.rect)
             });
-            l += beta * light.radiance(dir) * w;
+            self.l += self.beta * light.radiance(dir) * w;
         }
-        if depth >= params.max_depth || last_segment {
-            break;
+        if self.depth >= params.max_depth || self.last_segment {
+            return (None, false);
         }
         // Only primitives with attributes (or textured materials) need
         // shading work; the rest use their material as it is.
@@ -328,57 +383,95 @@ pub(crate) fn radiance(
             (&shaded, ns)
         };
         if mat.one_sided() && !front {
-            break; // the back of a one-sided surface is a black absorber
+            return (None, false); // the back of a one-sided surface is a black absorber
         }
         let frame = Frame::new(shading_normal.unwrap_or(n));
         let wo = frame.to_local(-dir);
+        let u = &self.u;
+        let mut shadow = None;
         if !mat.is_delta() {
-            l += beta
-                * sample_direct(
-                    scene,
-                    params,
-                    choice,
-                    mat,
-                    &frame,
-                    shading_normal.map(|_| n),
-                    p,
-                    wo,
-                    &u,
-                    rays,
-                    scratch,
-                );
-            last_segment = params.first_vertex_only;
+            let choice = if params.strategy == Strategy::Bsdf {
+                &scene.delta_light_choice
+            } else {
+                &scene.light_choice
+            };
+            shadow = sample_direct(
+                scene,
+                params,
+                choice,
+                mat,
+                &frame,
+                shading_normal.map(|_| n),
+                p,
+                wo,
+                u,
+                self.beta,
+            );
+            self.last_segment = params.first_vertex_only;
         }
         let Some(bs) = mat.sample_with(wo, || u.lobe(), u.bsdf) else {
-            break;
+            return (shadow, false);
         };
-        beta *= bs.weight();
-        if !beta.is_finite() || beta.max_element() <= 0.0 {
-            break;
+        self.beta *= bs.weight();
+        if !self.beta.is_finite() || self.beta.max_element() <= 0.0 {
+            return (shadow, false);
         }
-        eta_scale *= bs.eta * bs.eta;
-        specular = bs.delta;
-        prev_pdf = bs.pdf;
-        prev_p = p;
-        vertex += 1;
-        if vertex >= params.rr_depth {
-            let q = (beta.max_element() * eta_scale).min(0.95);
+        self.eta_scale *= bs.eta * bs.eta;
+        self.specular = bs.delta;
+        self.prev_pdf = bs.pdf;
+        self.prev_p = p;
+        self.vertex += 1;
+        if self.vertex >= params.rr_depth {
+            let q = (self.beta.max_element() * self.eta_scale).min(0.95);
             if u.roulette() >= q {
-                break;
+                return (shadow, false);
             }
-            beta /= q;
+            self.beta /= q;
         }
         let wi = frame.to_world(bs.wi);
         if shading_normal.is_some() && wi.dot(n) * bs.wi.z <= 0.0 {
-            break; // sampled about the shading normal into the wrong geometric side
+            return (shadow, false); // sampled about the shading normal into the wrong geometric side
         }
-        org = spawn_origin(p, n, wi);
-        dir = wi.normalize();
-        tmax = f32::INFINITY;
-        depth += 1;
+        self.org = spawn_origin(p, n, wi);
+        self.dir = wi.normalize();
+        self.tmax = f32::INFINITY;
+        self.depth += 1;
+        self.u = VertexSamples::new(self.u.sampler, self.vertex);
+        (shadow, true)
     }
-    // Every estimator above is guarded (zero pdfs, grazing angles, degenerate
-    // geometry); a non-finite value here is a bug, caught loudly in tests.
-    debug_assert!(l.is_finite(), "non-finite radiance {l}");
-    l
+}
+
+/// Radiance arriving at the camera along `org + t·dir`, t < `tmax` (the
+/// far clipping distance), for one sample, its rays traced one by one.
+/// `rays` counts the rays traced and `scratch` is the thread's traversal
+/// stack.
+#[allow(clippy::too_many_arguments)]
+// Inlined into each compiled copy of the render loop (see `render::Row`).
+#[inline(always)]
+pub(crate) fn radiance(
+    scene: &Scene,
+    params: &Params,
+    org: Vec3,
+    dir: Vec3,
+    tmax: f32,
+    sampler: &Sampler,
+    rays: &mut u64,
+    scratch: &mut Scratch,
+) -> Vec3 {
+    let mut path = Path::new(org, dir, tmax, *sampler);
+    loop {
+        *rays += 1;
+        let (org, dir, tmax) = path.ray();
+        let hit = scene.geometry.intersect(org, dir, tmax, scratch);
+        let (shadow, more) = path.step(scene, params, hit);
+        if let Some(s) = shadow {
+            *rays += 1;
+            if !scene.geometry.occluded(s.org, s.dir, s.tmax, scratch) {
+                path.unblocked(&s);
+            }
+        }
+        if !more {
+            return path.radiance();
+        }
+    }
 }

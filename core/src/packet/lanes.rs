@@ -1,0 +1,252 @@
+//! Eight `f32` lanes in one AVX register. Every operation is one AVX
+//! instruction computing, lane by lane, exactly the IEEE operation the
+//! scalar code computes (no FMA), so a lane's results are the scalar
+//! code's bits.
+//!
+//! The operations are `#[inline(always)]` functions around AVX intrinsics
+//! and compile to single instructions only once inlined into a function
+//! compiled for AVX (the render loop's AVX2 copy). They are reachable only
+//! through an [`Avx2`] token, which exists only on a CPU that has AVX2.
+
+use std::arch::x86_64::*;
+use std::ops::{Add, BitAnd, BitOr, Div, Mul, Neg, Not, Sub};
+
+pub(crate) const LANES: usize = 8;
+
+/// Proof that the CPU runs AVX and AVX2 instructions.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Avx2(());
+
+impl Avx2 {
+    #[inline]
+    pub(crate) fn detect() -> Option<Avx2> {
+        (is_x86_feature_detected!("avx") && is_x86_feature_detected!("avx2")).then_some(Avx2(()))
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct F8(__m256);
+
+/// A lane mask: all bits set where true.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct M8(__m256);
+
+// SAFETY (every `unsafe` block below): an `F8` or `M8` is only made from an
+// `Avx2` token's methods or from another one, so the CPU has AVX and AVX2.
+impl Avx2 {
+    #[inline(always)]
+    pub(crate) fn splat(self, x: f32) -> F8 {
+        F8(unsafe { _mm256_set1_ps(x) })
+    }
+
+    #[inline(always)]
+    pub(crate) fn load(self, x: &[f32; LANES]) -> F8 {
+        F8(unsafe { _mm256_loadu_ps(x.as_ptr()) })
+    }
+
+    #[inline(always)]
+    pub(crate) fn mask(self, bits: u32) -> M8 {
+        let lane = |l: u32| if bits >> l & 1 != 0 { -1 } else { 0 };
+        M8(unsafe {
+            _mm256_castsi256_ps(_mm256_setr_epi32(
+                lane(0),
+                lane(1),
+                lane(2),
+                lane(3),
+                lane(4),
+                lane(5),
+                lane(6),
+                lane(7),
+            ))
+        })
+    }
+}
+
+impl Avx2 {
+    /// Clears the upper halves of the AVX registers (`vzeroupper`). Call
+    /// when the packet work is done: the scalar code after it runs
+    /// non-VEX SSE instructions too (libm's `sqrtf` is an inline-asm
+    /// `sqrtss`, out of LLVM's sight), and each of those, with the upper
+    /// halves dirty, pays a state transition — 14 % of the render's time
+    /// before this call.
+    #[inline(always)]
+    pub(crate) fn zero_upper(self) {
+        unsafe { _mm256_zeroupper() }
+    }
+}
+
+impl F8 {
+    #[inline(always)]
+    pub(crate) fn store(self, out: &mut [f32; LANES]) {
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), self.0) }
+    }
+
+    #[inline(always)]
+    pub(crate) fn sqrt(self) -> F8 {
+        F8(unsafe { _mm256_sqrt_ps(self.0) })
+    }
+
+    #[inline(always)]
+    pub(crate) fn abs(self) -> F8 {
+        F8(unsafe { _mm256_andnot_ps(_mm256_set1_ps(-0.0), self.0) })
+    }
+
+    /// `f32::signum` for every lane that is not NaN: 1 with the lane's sign.
+    #[inline(always)]
+    pub(crate) fn sign(self) -> F8 {
+        unsafe {
+            let sign = _mm256_and_ps(_mm256_set1_ps(-0.0), self.0);
+            F8(_mm256_or_ps(sign, _mm256_set1_ps(1.0)))
+        }
+    }
+
+    #[inline(always)]
+    fn cmp<const OP: i32>(self, o: F8) -> M8 {
+        M8(unsafe { _mm256_cmp_ps::<OP>(self.0, o.0) })
+    }
+
+    // Ordered, non-signalling compares: false where either lane is NaN,
+    // as Rust's `<`, `<=`, `>`, `>=`, `==` are.
+    #[inline(always)]
+    pub(crate) fn lt(self, o: F8) -> M8 {
+        self.cmp::<_CMP_LT_OQ>(o)
+    }
+
+    #[inline(always)]
+    pub(crate) fn le(self, o: F8) -> M8 {
+        self.cmp::<_CMP_LE_OQ>(o)
+    }
+
+    #[inline(always)]
+    pub(crate) fn gt(self, o: F8) -> M8 {
+        self.cmp::<_CMP_GT_OQ>(o)
+    }
+
+    #[inline(always)]
+    pub(crate) fn ge(self, o: F8) -> M8 {
+        self.cmp::<_CMP_GE_OQ>(o)
+    }
+
+    #[inline(always)]
+    pub(crate) fn eq(self, o: F8) -> M8 {
+        self.cmp::<_CMP_EQ_OQ>(o)
+    }
+}
+
+macro_rules! binary {
+    ($trait:ident, $method:ident, $intrinsic:ident) => {
+        impl $trait for F8 {
+            type Output = F8;
+            #[inline(always)]
+            fn $method(self, o: F8) -> F8 {
+                F8(unsafe { $intrinsic(self.0, o.0) })
+            }
+        }
+    };
+}
+binary!(Add, add, _mm256_add_ps);
+binary!(Sub, sub, _mm256_sub_ps);
+binary!(Mul, mul, _mm256_mul_ps);
+binary!(Div, div, _mm256_div_ps);
+
+impl Neg for F8 {
+    type Output = F8;
+    #[inline(always)]
+    fn neg(self) -> F8 {
+        F8(unsafe { _mm256_xor_ps(_mm256_set1_ps(-0.0), self.0) })
+    }
+}
+
+impl M8 {
+    /// `a` where set, else `b`.
+    #[inline(always)]
+    pub(crate) fn select(self, a: F8, b: F8) -> F8 {
+        F8(unsafe { _mm256_blendv_ps(b.0, a.0, self.0) })
+    }
+
+    /// `a` where set, else `b`, for eight `u32` lanes held in an `F8`.
+    #[inline(always)]
+    pub(crate) fn select_bits(self, a: u32, b: F8) -> F8 {
+        F8(unsafe {
+            _mm256_blendv_ps(
+                b.0,
+                _mm256_castsi256_ps(_mm256_set1_epi32(a as i32)),
+                self.0,
+            )
+        })
+    }
+
+    /// Bit l set where lane l is.
+    #[inline(always)]
+    pub(crate) fn bits(self) -> u32 {
+        unsafe { _mm256_movemask_ps(self.0) as u32 }
+    }
+}
+
+macro_rules! logic {
+    ($trait:ident, $method:ident, $intrinsic:ident) => {
+        impl $trait for M8 {
+            type Output = M8;
+            #[inline(always)]
+            fn $method(self, o: M8) -> M8 {
+                M8(unsafe { $intrinsic(self.0, o.0) })
+            }
+        }
+    };
+}
+logic!(BitAnd, bitand, _mm256_and_ps);
+logic!(BitOr, bitor, _mm256_or_ps);
+
+impl Not for M8 {
+    type Output = M8;
+    #[inline(always)]
+    fn not(self) -> M8 {
+        M8(unsafe { _mm256_xor_ps(self.0, _mm256_castsi256_ps(_mm256_set1_epi32(-1))) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lanes_compute_what_scalars_compute() {
+        let Some(avx) = Avx2::detect() else {
+            panic!("this test needs a CPU with AVX2, as the packets do");
+        };
+        let xs = [1.0, -2.0, 0.0, -0.0, 3.5, f32::INFINITY, f32::NAN, 1e-30];
+        let ys = [3.0, 7.0, -0.0, 0.0, 0.1, 2.0, 1.0, 1e30];
+        let (a, b) = (avx.load(&xs), avx.load(&ys));
+        let out = |v: F8| {
+            let mut o = [0.0; LANES];
+            v.store(&mut o);
+            o
+        };
+        let same = |v: f32, w: f32| v.to_bits() == w.to_bits() || (v.is_nan() && w.is_nan());
+        for l in 0..LANES {
+            let (x, y) = (xs[l], ys[l]);
+            assert!(same(out(a / b)[l], x / y));
+            assert!(same(out(a * b - a)[l], x * y - x));
+            assert!(same(out(a + b)[l], x + y));
+            assert!(same(out(-a)[l], -x));
+            assert!(same(out(a.abs().sqrt())[l], x.abs().sqrt()));
+            assert_eq!(a.lt(b).bits() >> l & 1 == 1, x < y);
+            assert_eq!(a.le(b).bits() >> l & 1 == 1, x <= y);
+            assert_eq!(a.gt(b).bits() >> l & 1 == 1, x > y);
+            assert_eq!(a.ge(b).bits() >> l & 1 == 1, x >= y);
+            assert_eq!(a.eq(b).bits() >> l & 1 == 1, x == y);
+            assert_eq!(
+                (!a.lt(b)).bits() >> l & 1 == 1,
+                x.partial_cmp(&y) != Some(std::cmp::Ordering::Less)
+            );
+            if !x.is_nan() {
+                assert_eq!(out(a.sign())[l].to_bits(), x.signum().to_bits());
+            }
+            assert!(same(
+                out(a.lt(b).select(a, b))[l],
+                if x < y { x } else { y }
+            ));
+        }
+        assert_eq!(avx.mask(0b1010_0101).bits(), 0b1010_0101);
+    }
+}
