@@ -2,7 +2,7 @@
 //! kernels one at a time, as nanoseconds per call on one thread — the
 //! sampler, the triangle and parallelogram tests, BVH closest-hit and shadow queries on the
 //! Cornell box (coherent camera-like and incoherent random rays), the same
-//! against its flat primitive list (one ray, and eight-ray packets), BSDF
+//! rays in eight-ray packets against its flat primitive list, BSDF
 //! sampling and next-event light sampling. Each runs the renderer's own
 //! code (`farm_core::kernels` wraps it); inputs are precomputed so only the
 //! kernel is timed. Figures are printed, not asserted.
@@ -121,33 +121,20 @@ fn main() {
             .collect()
     };
     let (coherent_unit, incoherent_unit) = (unit(&coherent), unit(&incoherent));
-    let mut tree = kernels::TreeQuery::new(&scene);
-    time(
-        "BVH closest hit, cornell-box, coherent",
-        &coherent_unit,
-        |(o, d)| tree.query(*o, *d, None),
-    );
-    time(
-        "BVH closest hit, cornell-box, incoherent",
-        &incoherent_unit,
-        |(o, d)| tree.query(*o, *d, None),
-    );
-    time(
-        "BVH shadow ray (t < 1), cornell-box, incoherent",
-        &incoherent_unit,
-        |(o, d)| tree.query(*o, *d, Some(1.0)),
-    );
-    // What a render of the box uses: its flat list, one ray alone (CPUs
-    // without AVX2) and eight at a time.
     let mut q = scene.ray_query();
     time(
-        "flat list closest hit, one ray, incoherent",
-        &incoherent_unit,
+        "BVH closest hit, cornell-box, coherent",
+        &coherent,
         |(o, d)| q.intersect(*o, *d).is_some(),
     );
     time(
-        "flat list shadow ray (t < 1), one ray, incoh.",
-        &incoherent_unit,
+        "BVH closest hit, cornell-box, incoherent",
+        &incoherent,
+        |(o, d)| q.intersect(*o, *d).is_some(),
+    );
+    time(
+        "BVH shadow ray (t < 1), cornell-box, incoherent",
+        &incoherent,
         |(o, d)| q.occluded(*o, *d, 1.0),
     );
     for (name, rays) in [

@@ -387,6 +387,7 @@ impl Geometry {
     }
 
     /// The flat list of a small scene's primitives, for ray packets.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub(crate) fn flat(&self) -> Option<&FlatGeometry> {
         self.flat.as_ref()
     }
@@ -396,9 +397,7 @@ impl Geometry {
         Scratch(StackStack::default())
     }
 
-    /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit
-    /// length. Small scenes test their flat list (the hit a packet lane
-    /// would find), the rest traverse the tree.
+    /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit length.
     #[inline(always)]
     pub(crate) fn intersect(
         &self,
@@ -407,46 +406,18 @@ impl Geometry {
         tmax: f32,
         scratch: &mut Scratch,
     ) -> Option<Hit> {
-        match &self.flat {
-            Some(flat) => flat.closest_hit(org, dir, tmax),
-            None => self.traverse_tree(org, dir, tmax, scratch),
+        if self.large {
+            self.closest_hit::<true, false>(org, dir, tmax, scratch)
+        } else if self.flat.is_some() {
+            self.closest_hit::<false, true>(org, dir, tmax, scratch)
+        } else {
+            self.closest_hit::<false, false>(org, dir, tmax, scratch)
         }
     }
 
     /// Whether anything blocks `org + t·dir` for t in (0, tmax).
     #[inline(always)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
-        match &self.flat {
-            Some(flat) => flat.occluded(org, dir, tmax),
-            None => self.occluded_in_tree(org, dir, tmax, scratch),
-        }
-    }
-
-    /// [`intersect`](Self::intersect) through the tree, whatever the scene's size.
-    #[inline(always)]
-    pub(crate) fn traverse_tree(
-        &self,
-        org: Vec3,
-        dir: Vec3,
-        tmax: f32,
-        scratch: &mut Scratch,
-    ) -> Option<Hit> {
-        if self.large {
-            self.closest_hit::<true>(org, dir, tmax, scratch)
-        } else {
-            self.closest_hit::<false>(org, dir, tmax, scratch)
-        }
-    }
-
-    /// [`occluded`](Self::occluded) through the tree, whatever the scene's size.
-    #[inline(always)]
-    pub(crate) fn occluded_in_tree(
-        &self,
-        org: Vec3,
-        dir: Vec3,
-        tmax: f32,
-        scratch: &mut Scratch,
-    ) -> bool {
         if self.large {
             self.any_hit::<true>(org, dir, tmax, scratch)
         } else {
@@ -476,8 +447,13 @@ impl Geometry {
         }
     }
 
+    /// With `FLAT_ORDER` (scenes that also have a flat list), of equally
+    /// near hits the one first in the flat list's order wins
+    /// ([`FlatGeometry`]), so that a packet on an AVX2 CPU and this
+    /// traversal on any other CPU return the same hit; otherwise the first
+    /// found.
     #[inline(always)]
-    fn closest_hit<const LARGE: bool>(
+    fn closest_hit<const LARGE: bool, const FLAT_ORDER: bool>(
         &self,
         org: Vec3,
         dir: Vec3,
@@ -490,8 +466,6 @@ impl Geometry {
         let mut shear: Option<RayShear> = None;
         let mut ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
         let mut hit = RayHit::none();
-        // A hit reported here is always nearer than the current tmax, so the
-        // last barycentrics written are the closest's.
         let mut bary = (0.0f32, 0.0f32);
         let mut state = TraversalState::new(scratch, ray.direction);
         let mut node;
@@ -503,17 +477,25 @@ impl Geometry {
             {
                 let id = state.primitive_id;
                 let prim = &self.primitives[id as usize];
-                let t = match intersect_primitive(prim, org, dir, &mut shear, ray.tmin, ray.tmax) {
-                    Some((tt, b1, b2)) => {
+                if let Some((t, b1, b2)) =
+                    intersect_primitive(prim, org, dir, &mut shear, ray.tmin, ray.tmax)
+                {
+                    // Without FLAT_ORDER a reported hit is always nearer
+                    // than the current one (tmax shrinks to it).
+                    let nearer = !FLAT_ORDER
+                        || t < hit.t
+                        || flat_order(prim, id)
+                            < flat_order(
+                                &self.primitives[hit.primitive_id as usize],
+                                hit.primitive_id,
+                            );
+                    if nearer {
+                        hit.primitive_id = id;
+                        hit.t = t;
                         bary = (b1, b2);
-                        tt
+                        // With FLAT_ORDER, equally near hits are still tested.
+                        ray.tmax = if FLAT_ORDER { t.next_up() } else { t };
                     }
-                    None => f32::INFINITY,
-                };
-                if t < ray.tmax {
-                    hit.primitive_id = id;
-                    hit.t = t;
-                    ray.tmax = t;
                 }
             }
         );
@@ -588,6 +570,18 @@ fn intersect_primitive(
         Shape::Parallelogram(q) => intersect_parallelogram(q, org, dir, tmin, tmax),
         Shape::Sphere(s) => intersect_sphere(s, org, dir, tmin, tmax).map(|t| (t, 0.0, 0.0)),
     }
+}
+
+/// A primitive's place in a flat list's order ([`FlatGeometry`]):
+/// parallelograms, then triangles, then spheres, each by index.
+#[inline(always)]
+fn flat_order(prim: &Primitive, index: u32) -> u32 {
+    let kind = match prim.shape {
+        Shape::Parallelogram(_) => 0,
+        Shape::Triangle(_) => 1,
+        Shape::Sphere(_) => 2,
+    };
+    kind << 30 | index
 }
 
 #[cfg(test)]

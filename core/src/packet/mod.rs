@@ -11,12 +11,13 @@
 //! visit every node anyway.
 //!
 //! Each lane runs the scalar tests' exact IEEE operations in the same order
-//! ([`crate::shape`]), and a ray traced alone ([`FlatGeometry::closest_hit`],
-//! for CPUs without AVX2 and for one-off queries) meets the primitives in
-//! the same order with the same rule — the first of equally near hits
-//! wins — so a ray's hit is the same bits however it is traced, on every
-//! CPU. (Against the tree, only which of two primitives at exactly the same
-//! distance wins could differ.)
+//! ([`crate::shape`]), so its hit distance and surface parameters are the
+//! bits of the ray tested alone. Of equally near hits the first in the
+//! list's order wins, and the tree traversal of these scenes applies the
+//! same rule (`bvh::flat_order`), so CPUs without AVX2, which traverse the
+//! tree, return the same hits: the tree only skips primitives whose
+//! (conservative) boxes a ray misses. The tests check both, ray by ray and
+//! image by image.
 
 #[cfg(target_arch = "x86_64")]
 mod lanes;
@@ -24,10 +25,9 @@ mod lanes;
 use glam::Vec3;
 
 use crate::bvh::Hit;
-use crate::shape::{
-    Primitive, RayShear, Shape, Sphere, Triangle, intersect_parallelogram, intersect_sphere,
-    intersect_triangle,
-};
+use crate::shape::{Primitive, RayShear, Shape, Sphere, Triangle, intersect_triangle};
+#[cfg(test)]
+use crate::shape::{intersect_parallelogram, intersect_sphere};
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) use lanes::{Avx2, LANES};
@@ -41,6 +41,7 @@ pub(crate) const FLAT_MAX_PRIMITIVES: usize = 32;
 /// A small scene's primitives by kind: parallelograms first, then
 /// triangles, then spheres, each kind in the geometry's order.
 #[derive(Clone, Debug)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) struct FlatGeometry {
     parallelograms: Vec<(crate::shape::Parallelogram, u32)>,
     triangles: Vec<(Triangle, u32)>,
@@ -72,8 +73,8 @@ impl FlatGeometry {
     }
 
     /// Closest hit along `org + t·dir`, t in (0, tmax), one ray alone: the
-    /// same hit as the ray's lane of a packet.
-    #[inline(always)]
+    /// rule a packet lane follows, spelled out (for tests).
+    #[cfg(test)]
     pub(crate) fn closest_hit(&self, org: Vec3, dir: Vec3, tmax: f32) -> Option<Hit> {
         let dir = dir + Vec3::ZERO; // as a packet lane holds it
         let mut best: Option<Hit> = None;
@@ -103,8 +104,9 @@ impl FlatGeometry {
         best
     }
 
-    /// Whether anything blocks `org + t·dir` for t in (0, tmax), one ray alone.
-    #[inline(always)]
+    /// Whether anything blocks `org + t·dir` for t in (0, tmax), one ray
+    /// alone (for tests).
+    #[cfg(test)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32) -> bool {
         let dir = dir + Vec3::ZERO;
         self.parallelograms
@@ -558,33 +560,24 @@ mod tests {
     }
 
     #[test]
-    fn a_ray_alone_hits_in_the_flat_list_what_it_hits_in_the_tree() {
+    fn the_tree_finds_the_hit_the_flat_list_finds_even_among_equally_near_ones() {
         for geometry in scenes() {
             let flat = FlatGeometry::new(geometry.primitives()).expect("the Cornell box is small");
             let mut scratch = geometry.scratch();
+            let key =
+                |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()));
             let mut hits = 0;
-            let mut ties = 0;
-            for (i, (o, d, tmax)) in rays(20_000).into_iter().enumerate() {
-                let tree = geometry.traverse_tree(o, d, tmax, &mut scratch);
-                let alone = flat.closest_hit(o, d, tmax);
+            for (o, d, tmax) in rays(20_000) {
+                let tree = geometry.intersect(o, d, tmax, &mut scratch);
+                hits += tree.is_some() as usize;
                 assert_eq!(
-                    tree.map(|h| h.t.to_bits()),
-                    alone.map(|h| h.t.to_bits()),
-                    "{o} {d}"
+                    key(tree),
+                    key(flat.closest_hit(o, d, tmax)),
+                    "{o} {d} {tmax}"
                 );
-                if let (Some(a), Some(b)) = (tree, alone) {
-                    hits += 1;
-                    let key = |h: Hit| (h.prim, h.b1.to_bits(), h.b2.to_bits());
-                    if key(a) != key(b) {
-                        // Equally near primitives: only the rays aimed at
-                        // the room's corner, where three walls meet.
-                        assert_eq!(i % 17, 2, "{o} {d}: {a:?} in the tree, {b:?} alone");
-                        ties += 1;
-                    }
-                }
                 assert_eq!(
+                    geometry.occluded(o, d, tmax, &mut scratch),
                     flat.occluded(o, d, tmax),
-                    geometry.occluded_in_tree(o, d, tmax, &mut scratch),
                     "{o} {d} {tmax}"
                 );
             }
@@ -592,8 +585,33 @@ mod tests {
                 hits > 10_000,
                 "{hits} hits: the rays should mostly hit the box"
             );
-            assert!(ties > 0, "the corner rays should meet equally near walls");
         }
+    }
+
+    #[test]
+    fn rays_into_the_rooms_corner_meet_equally_near_walls() {
+        // What the tie rule is for: without it the tree's order would pick
+        // one of these walls and the flat list another (the test above
+        // aims every 17th ray here).
+        let geometry = &scenes()[0];
+        let org = Vec3::new(0.0, 0.0, 3.9);
+        let dir = (Vec3::new(1.0, 1.0, -1.0) - org).normalize();
+        let hits: Vec<f32> = geometry
+            .primitives()
+            .iter()
+            .filter_map(|p| match p.shape {
+                Shape::Parallelogram(q) => {
+                    intersect_parallelogram(&q, org, dir, 0.0, f32::INFINITY)
+                }
+                _ => None,
+            })
+            .map(|h| h.0)
+            .collect();
+        let nearest = hits.iter().copied().fold(f32::INFINITY, f32::min);
+        assert!(
+            hits.iter().filter(|&&t| t == nearest).count() >= 2,
+            "{hits:?}"
+        );
     }
 
     #[cfg(target_arch = "x86_64")]
