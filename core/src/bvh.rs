@@ -164,6 +164,8 @@ fn prefetch_hits(bvh: &CwBvh, primitives: &[Primitive], node: &CwBvhNode, hitmas
             leaves &= leaves - 1;
         }
     }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (bvh, primitives, node, hitmask);
 }
 
 /// Which children of `node` the ray enters: obvhs' CWBVH node test
@@ -252,6 +254,7 @@ fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
 }
 
 /// obvhs' node test's lower bound on a child's entry distance (its private `EPSILON`).
+#[cfg(target_arch = "x86_64")]
 const NODE_EPSILON: f32 = 0.0001;
 
 /// Up to this many primitives, the BVH is built with obvhs' slow preset.

@@ -74,6 +74,7 @@ impl Parallelogram {
     }
 
     /// Corner, unit normal and dual basis (a1, a2): what the test reads.
+    #[cfg(target_arch = "x86_64")]
     pub(crate) fn parts(&self) -> (Vec3, Vec3, Vec3, Vec3) {
         (self.corner, self.n, self.a1, self.a2)
     }

@@ -5,7 +5,9 @@
 
 mod path;
 
-pub(crate) use path::{Path, ShadowRay, radiance};
+pub(crate) use path::radiance;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use path::{Path, ShadowRay};
 
 use crate::settings::{IntegratorKind, RectLightSampling, RenderSettings};
 

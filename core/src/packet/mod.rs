@@ -22,10 +22,14 @@
 #[cfg(target_arch = "x86_64")]
 mod lanes;
 
+#[cfg(any(test, target_arch = "x86_64"))]
 use glam::Vec3;
 
+#[cfg(any(test, target_arch = "x86_64"))]
 use crate::bvh::Hit;
-use crate::shape::{Primitive, RayShear, Shape, Sphere, Triangle, intersect_triangle};
+use crate::shape::{Primitive, Shape, Sphere, Triangle};
+#[cfg(any(test, target_arch = "x86_64"))]
+use crate::shape::{RayShear, intersect_triangle};
 #[cfg(test)]
 use crate::shape::{intersect_parallelogram, intersect_sphere};
 
