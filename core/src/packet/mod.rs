@@ -3,7 +3,7 @@
 //!
 //! A CWBVH query on the Cornell box costs 70–100 ns per ray for 1.4 node
 //! tests and 3.3 primitive tests, nearly all of it latency: each test
-//! waits on the one before. Tested against all 20 of the box's primitives
+//! waits on the one before. Tested against all 19 of the box's primitives
 //! instead, eight rays at a time (a packet, one ray per AVX lane), the same
 //! arithmetic is eight lanes of independent work. This is the leaf end of
 //! packet tracing (Wald et al. 2001, "Interactive Rendering with Coherent
@@ -39,8 +39,13 @@ pub(crate) use lanes::{Avx2, LANES};
 use lanes::{F8, M8};
 
 /// Scenes of at most this many primitives are traced against a flat list
-/// of them ([`FlatGeometry`]); larger ones through the tree.
-pub(crate) const FLAT_MAX_PRIMITIVES: usize = 32;
+/// of them ([`FlatGeometry`]); larger ones through the tree. Measured on
+/// the Cornell box with k small cubes added (one thread, 256², 32 spp,
+/// three alternations, M samples/s, packets vs tree): 31 primitives
+/// 1.12–1.25 vs 0.84–1.19, 43 primitives 0.91–1.14 vs 0.70–0.86, 55
+/// primitives 0.99–1.02 vs 0.91–0.98, 67 primitives 0.62–1.00 vs
+/// 0.96–0.99: the break-even lies near 60.
+pub(crate) const FLAT_MAX_PRIMITIVES: usize = 48;
 
 /// A small scene's primitives by kind: parallelograms first, then
 /// triangles, then spheres, each kind in the geometry's order.
