@@ -195,6 +195,7 @@ impl Row<'_> {
         let mut packet = RayPacket::default();
         let mut shadows = RayPacket::default();
         let mut pending: [Option<ShadowRay>; LANES] = [None; LANES];
+        let mut pixel = (usize::MAX, PixelSampler::new(self.seed, self.x, self.y));
         loop {
             let mut busy = false;
             for (l, lane) in lanes.iter_mut().enumerate() {
@@ -203,7 +204,12 @@ impl Row<'_> {
                     let index = self.samples.first() + (next % per_pixel) as u32;
                     next += 1;
                     let x = self.x + col as u32;
-                    let sampler = PixelSampler::new(self.seed, x, self.y).sample(index);
+                    // A pixel's samples are taken one after another: its key
+                    // is hashed once, as in the loop above.
+                    if pixel.0 != col {
+                        pixel = (col, PixelSampler::new(self.seed, x, self.y));
+                    }
+                    let sampler = pixel.1.sample(index);
                     let c = sampler.group(0);
                     let (org, dir, tmax) =
                         self.camera
