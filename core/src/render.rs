@@ -437,12 +437,15 @@ mod tests {
                 .geometry
                 .flat()
                 .expect("a flat list for the Cornell box");
-            let avx = Avx2::detect().expect("this test needs an AVX2 CPU for the packet copy");
-            // SAFETY: the CPU has the features (the token says so).
-            let packets = render_rows(&scene, &settings, |row, out| unsafe {
-                row.render_avx2(flat, avx, out)
-            });
-            assert_eq!(portable, packets);
+            // (On a CPU without AVX2 that copy never runs, so there is
+            // nothing to compare.)
+            if let Some(avx) = crate::packet::tests::avx2_or_say_why_not() {
+                // SAFETY: the CPU has the features (the token says so).
+                let packets = render_rows(&scene, &settings, |row, out| unsafe {
+                    row.render_avx2(flat, avx, out)
+                });
+                assert_eq!(portable, packets);
+            }
         }
     }
 }

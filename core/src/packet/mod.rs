@@ -504,10 +504,25 @@ impl FlatGeometry {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::bvh::Geometry;
     use crate::scene::{Scene, SceneDesc};
+
+    /// The AVX2 token, or `None` with a note on stderr: on a CPU without
+    /// AVX2 no packet code runs (renders take the tree), so a packet test
+    /// has nothing there to check. The tree-against-flat-list test runs
+    /// everywhere.
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn avx2_or_say_why_not() -> Option<Avx2> {
+        let avx = Avx2::detect();
+        if avx.is_none() {
+            eprintln!(
+                "no AVX2 on this CPU: its renders never run packets, so this test checks nothing here"
+            );
+        }
+        avx
+    }
 
     /// splitmix64 in [0, 1): test inputs.
     fn uniform(state: &mut u64) -> f32 {
@@ -626,7 +641,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn a_packet_hits_what_its_rays_hit_alone() {
-        let avx = Avx2::detect().expect("this test needs a CPU with AVX2, as packets do");
+        let Some(avx) = avx2_or_say_why_not() else {
+            return;
+        };
         for geometry in scenes() {
             let flat = FlatGeometry::new(geometry.primitives()).unwrap();
             for chunk in rays(20_000).chunks(LANES) {
@@ -655,7 +672,9 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn empty_lanes_hit_nothing_and_are_never_blocked() {
-        let avx = Avx2::detect().expect("this test needs a CPU with AVX2, as packets do");
+        let Some(avx) = avx2_or_say_why_not() else {
+            return;
+        };
         let geometry = &scenes()[0];
         let flat = FlatGeometry::new(geometry.primitives()).unwrap();
         let mut packet = RayPacket::default();
