@@ -571,6 +571,11 @@ pub(crate) mod tests {
             .collect()
     }
 
+    /// A hit as comparable bits: distance, primitive, surface parameters.
+    fn key(h: Option<Hit>) -> Option<(u32, u32, u32, u32)> {
+        h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()))
+    }
+
     /// The Cornell boxes (one with a sphere and triangles of its light):
     /// their tree and their flat list.
     fn scenes() -> Vec<Geometry> {
@@ -588,8 +593,6 @@ pub(crate) mod tests {
         for geometry in scenes() {
             let flat = FlatGeometry::new(geometry.primitives()).expect("the Cornell box is small");
             let mut scratch = geometry.scratch();
-            let key =
-                |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()));
             let mut hits = 0;
             for (o, d, tmax) in rays(20_000) {
                 let tree = geometry.intersect(o, d, tmax, &mut scratch);
@@ -655,9 +658,6 @@ pub(crate) mod tests {
                 let blocked = flat.occluded_packet(avx, &packet);
                 for (l, &(o, d, tmax)) in chunk.iter().enumerate() {
                     let alone = flat.closest_hit(o, d, tmax);
-                    let key = |h: Option<Hit>| {
-                        h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()))
-                    };
                     assert_eq!(key(got.get(l)), key(alone), "{o} {d} {tmax}");
                     assert_eq!(
                         blocked >> l & 1 == 1,
