@@ -594,6 +594,14 @@ impl LightDistribution {
         Some((light, self.pmf[light as usize]))
     }
 
+    /// Whether [`sample_with`](Self::sample_with) draws its number: there
+    /// are several lights to choose from.
+    #[inline]
+    #[cfg(target_arch = "x86_64")]
+    pub(crate) fn is_choice(&self) -> bool {
+        self.lights.len() > 1
+    }
+
     #[inline]
     pub(crate) fn pmf(&self, light: u32) -> f32 {
         self.pmf.get(light as usize).copied().unwrap_or(0.0)

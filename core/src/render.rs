@@ -15,6 +15,8 @@ use crate::integrator::{Params, radiance};
 use crate::integrator::{Path, ShadowRay};
 #[cfg(target_arch = "x86_64")]
 use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
+#[cfg(target_arch = "x86_64")]
+use crate::sampler;
 use crate::sampler::{PixelSampler, Sampler};
 use crate::scene::Scene;
 use crate::settings::RenderSettings;
@@ -196,6 +198,8 @@ impl Row<'_> {
         let mut shadows = RayPacket::default();
         let mut pending: [Option<ShadowRay>; LANES] = [None; LANES];
         let mut pixel = (usize::MAX, PixelSampler::new(self.seed, self.x, self.y));
+        let draw_second =
+            self.scene.light_choice.is_choice() || self.scene.delta_light_choice.is_choice();
         loop {
             let mut busy = false;
             for (l, lane) in lanes.iter_mut().enumerate() {
@@ -214,7 +218,7 @@ impl Row<'_> {
                     let (org, dir, tmax) =
                         self.camera
                             .ray(x, self.y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-                    *lane = Some((Path::new(org, dir, tmax, sampler), col));
+                    *lane = Some((Path::new_undrawn(org, dir, tmax, sampler), col));
                     packet.set(l, org, dir, tmax);
                 }
                 busy |= lane.is_some();
@@ -222,12 +226,31 @@ impl Row<'_> {
             if !busy {
                 return rays;
             }
+            // The numbers of the vertices these rays reach, for all eight
+            // paths at once; the second group only where most vertices
+            // read it (the choice between several lights).
+            let mut samplers = [Sampler::default(); LANES];
+            let mut firsts = [0u32; LANES];
+            let mut seconds = [0u32; LANES];
+            for (l, lane) in lanes.iter().enumerate() {
+                if let Some((path, _)) = lane {
+                    let (sampler, groups) = path.next_groups();
+                    (samplers[l], firsts[l], seconds[l]) = (sampler, groups[0], groups[1]);
+                }
+            }
+            let first = sampler::lanes::groups(avx, &samplers, &firsts);
+            let second = draw_second.then(|| sampler::lanes::groups(avx, &samplers, &seconds));
+            for (l, lane) in lanes.iter_mut().enumerate() {
+                if let Some((path, _)) = lane {
+                    path.give_samples(first[l], second.map(|s| s[l]));
+                }
+            }
             let hits = flat.closest_hits(avx, &packet);
             let mut any_shadow = false;
             for (l, lane) in lanes.iter_mut().enumerate() {
                 let Some((path, _)) = lane else { continue };
                 rays += 1;
-                let (shadow, more) = path.step(self.scene, self.params, hits.get(l));
+                let (shadow, more) = path.step_undrawn(self.scene, self.params, hits.get(l));
                 match &shadow {
                     Some(s) => {
                         shadows.set(l, s.org, s.dir, s.tmax);

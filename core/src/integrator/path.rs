@@ -54,6 +54,20 @@ impl VertexSamples {
         }
     }
 
+    /// The same values, drawn by the caller: `first` is group 1 + 2v,
+    /// `second` group 2 + 2v if drawn.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn given(sampler: Sampler, vertex: u32, first: [f32; 4], second: Option<[f32; 4]>) -> Self {
+        VertexSamples {
+            sampler,
+            vertex,
+            light: Vec2::new(first[0], first[1]),
+            bsdf: Vec2::new(first[2], first[3]),
+            second: std::cell::Cell::new(second),
+        }
+    }
+
     #[inline(always)]
     fn second(&self) -> [f32; 4] {
         if let Some(values) = self.second.get() {
@@ -79,6 +93,10 @@ impl VertexSamples {
         self.second()[2]
     }
 }
+
+/// `VertexSamples::vertex` of samples not yet given (a debugging aid).
+#[cfg(target_arch = "x86_64")]
+const UNDRAWN: u32 = u32::MAX;
 
 /// Offset that keeps a spawned ray from re-hitting its own surface,
 /// relative to the magnitude of the coordinates.
@@ -280,6 +298,26 @@ impl Path {
     /// far clipping distance), drawing its numbers from `sampler`.
     #[inline(always)]
     pub(crate) fn new(org: Vec3, dir: Vec3, tmax: f32, sampler: Sampler) -> Path {
+        Path::new_with(org, dir, tmax, VertexSamples::new(sampler, 0))
+    }
+
+    /// As [`new`](Self::new), but the first vertex's samples are left to
+    /// the driver ([`give_samples`](Self::give_samples)).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn new_undrawn(org: Vec3, dir: Vec3, tmax: f32, sampler: Sampler) -> Path {
+        let mut path = Path::new_with(
+            org,
+            dir,
+            tmax,
+            VertexSamples::given(sampler, 0, [0.0; 4], None),
+        );
+        path.u.vertex = UNDRAWN;
+        path
+    }
+
+    #[inline(always)]
+    fn new_with(org: Vec3, dir: Vec3, tmax: f32, u: VertexSamples) -> Path {
         Path {
             l: Vec3::ZERO,
             beta: Vec3::ONE,
@@ -293,8 +331,26 @@ impl Path {
             org,
             dir,
             tmax,
-            u: VertexSamples::new(sampler, 0),
+            u,
         }
+    }
+
+    /// The sampler and the sample groups (1 + 2v, 2 + 2v) of the vertex
+    /// the next ray reaches, for a driver that draws them for several paths
+    /// at once.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn next_groups(&self) -> (Sampler, [u32; 2]) {
+        (self.u.sampler, [1 + 2 * self.vertex, 2 + 2 * self.vertex])
+    }
+
+    /// The groups [`next_groups`](Self::next_groups) names, drawn by the
+    /// driver (`second` may be left to the path, which then draws it if it
+    /// reads it). Call before each [`step_undrawn`](Self::step_undrawn).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn give_samples(&mut self, first: [f32; 4], second: Option<[f32; 4]>) {
+        self.u = VertexSamples::given(self.u.sampler, self.vertex, first, second);
     }
 
     /// The ray to trace next: origin, unit direction, tmax.
@@ -329,6 +385,35 @@ impl Path {
         params: &Params,
         hit: Option<Hit>,
     ) -> (Option<ShadowRay>, bool) {
+        self.advance::<true>(scene, params, hit)
+    }
+
+    /// As [`step`](Self::step), but the next vertex's samples are left to
+    /// the driver ([`give_samples`](Self::give_samples)).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn step_undrawn(
+        &mut self,
+        scene: &Scene,
+        params: &Params,
+        hit: Option<Hit>,
+    ) -> (Option<ShadowRay>, bool) {
+        self.advance::<false>(scene, params, hit)
+    }
+
+    /// [`step`](Self::step); `DRAW` says whether it draws the next
+    /// vertex's samples itself.
+    #[inline(always)]
+    fn advance<const DRAW: bool>(
+        &mut self,
+        scene: &Scene,
+        params: &Params,
+        hit: Option<Hit>,
+    ) -> (Option<ShadowRay>, bool) {
+        debug_assert_eq!(
+            self.u.vertex, self.vertex,
+            "the vertex's samples were not given"
+        );
         let (org, dir) = (self.org, self.dir);
         let (specular, prev_pdf, prev_p) = (self.specular, self.prev_pdf, self.prev_p);
         let emitter_weight = |light_pdf: &dyn Fn() -> f32| match params.strategy {
@@ -436,7 +521,9 @@ impl Path {
         self.dir = wi.normalize();
         self.tmax = f32::INFINITY;
         self.depth += 1;
-        self.u = VertexSamples::new(self.u.sampler, self.vertex);
+        if DRAW {
+            self.u = VertexSamples::new(self.u.sampler, self.vertex);
+        }
         (shadow, true)
     }
 }

@@ -9,6 +9,9 @@
 //! front: sample 1000 of a pixel is the same number whether the job asked for
 //! 1024 samples at once or was extended to them later.
 
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod lanes;
+
 /// Sobol direction numbers for dimensions 0–3 (Joe & Kuo 2008 primitive
 /// polynomials; dimension 0 is van der Corput), built at compile time.
 const DIRECTIONS: [[u32; 32]; 4] = {
@@ -142,7 +145,7 @@ fn to_unit(x: u32) -> f32 {
 }
 
 /// The random numbers of one sample of one pixel.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub(crate) struct Sampler {
     /// Hash of (seed, pixel): what makes pixels decorrelated.
     pixel_key: u64,

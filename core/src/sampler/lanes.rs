@@ -1,0 +1,289 @@
+//! [`Sampler::group`] for eight samples at once, one per AVX2 lane: the
+//! ray packets' paths draw their vertices' numbers together.
+//!
+//! Every step is the scalar code's integer operation lane by lane (32-bit
+//! multiplies with `vpmulld`, 64-bit ones built from three `vpmuludq`,
+//! bit reversal from byte shuffles), and the final conversion is exact, so
+//! each lane's numbers are the scalar group's bits. Only the Sobol table
+//! lookups stay per lane: four 16-byte loads, already vector-wide.
+//!
+//! Measured on the Cornell box's render loop before this: a group cost
+//! ~110 instructions per sample, about a tenth of the render's time
+//! (perf, with the sampler kept out of line).
+
+use std::arch::x86_64::*;
+
+use super::{BYTE_TABLES, Sampler};
+use crate::packet::{Avx2, LANES};
+
+/// Eight samplers' groups: lane `l` gets `samplers[l].group(groups[l])`.
+///
+/// Inlined into the render loop's AVX2 copy, whose target features the
+/// intrinsics need to compile to single instructions.
+#[inline(always)]
+pub(crate) fn groups(
+    avx: Avx2,
+    samplers: &[Sampler; LANES],
+    groups: &[u32; LANES],
+) -> [[f32; 4]; LANES] {
+    let _ = avx;
+    // SAFETY: an `Avx2` token exists only on a CPU with AVX and AVX2, and
+    // every load and store below stays inside the arrays it names.
+    unsafe {
+        // 64-bit lanes: samples 0–3, then 4–7.
+        let key = [key(samplers, groups, 0), key(samplers, groups, 4)];
+        let rev_index = _mm256_setr_epi32(
+            samplers[0].rev_index as i32,
+            samplers[1].rev_index as i32,
+            samplers[2].rev_index as i32,
+            samplers[3].rev_index as i32,
+            samplers[4].rev_index as i32,
+            samplers[5].rev_index as i32,
+            samplers[6].rev_index as i32,
+            samplers[7].rev_index as i32,
+        );
+        let rev_shuffled = lk_permutation(rev_index, low_halves(key));
+        let mut shuffled = [0u32; LANES];
+        _mm256_storeu_si256(shuffled.as_mut_ptr().cast(), rev_shuffled);
+        // The Sobol points, one 128-bit row of four dimensions per sample,
+        // paired as (sample k, sample k + 4) and transposed to one register
+        // per dimension, lanes in sample order.
+        let r = [
+            _mm256_set_m128i(sobol_row(shuffled[4]), sobol_row(shuffled[0])),
+            _mm256_set_m128i(sobol_row(shuffled[5]), sobol_row(shuffled[1])),
+            _mm256_set_m128i(sobol_row(shuffled[6]), sobol_row(shuffled[2])),
+            _mm256_set_m128i(sobol_row(shuffled[7]), sobol_row(shuffled[3])),
+        ];
+        let t0 = _mm256_unpacklo_epi32(r[0], r[1]);
+        let t1 = _mm256_unpacklo_epi32(r[2], r[3]);
+        let t2 = _mm256_unpackhi_epi32(r[0], r[1]);
+        let t3 = _mm256_unpackhi_epi32(r[2], r[3]);
+        let x = [
+            _mm256_unpacklo_epi64(t0, t1),
+            _mm256_unpackhi_epi64(t0, t1),
+            _mm256_unpacklo_epi64(t2, t3),
+            _mm256_unpackhi_epi64(t2, t3),
+        ];
+        let h1 = [
+            mix64(_mm256_xor_si256(key[0], _mm256_set1_epi64x(1))),
+            mix64(_mm256_xor_si256(key[1], _mm256_set1_epi64x(1))),
+        ];
+        let h2 = [
+            mix64(_mm256_xor_si256(key[0], _mm256_set1_epi64x(2))),
+            mix64(_mm256_xor_si256(key[1], _mm256_set1_epi64x(2))),
+        ];
+        let seeds = [
+            low_halves(h1),
+            high_halves(h1),
+            low_halves(h2),
+            high_halves(h2),
+        ];
+        let scale = _mm256_set1_ps(1.0 / (1u32 << 24) as f32);
+        let mut dims = [[0f32; LANES]; 4];
+        for d in 0..4 {
+            let v = reverse_bits(lk_permutation(x[d], seeds[d]));
+            // `to_unit`: 24 bits, converted and scaled exactly.
+            let u = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(v)), scale);
+            _mm256_storeu_ps(dims[d].as_mut_ptr(), u);
+        }
+        let mut out = [[0f32; 4]; LANES];
+        for (l, values) in out.iter_mut().enumerate() {
+            *values = [dims[0][l], dims[1][l], dims[2][l], dims[3][l]];
+        }
+        out
+    }
+}
+
+// The helpers are functions, not closures: a closure does not inherit the
+// render loop's target features, so its intrinsics would stay calls.
+
+/// The group keys of samples `from .. from + 4`, one per 64-bit lane.
+#[inline(always)]
+unsafe fn key(samplers: &[Sampler; LANES], groups: &[u32; LANES], from: usize) -> __m256i {
+    let (s, g) = (&samplers[from..from + 4], &groups[from..from + 4]);
+    unsafe {
+        let pixel = _mm256_setr_epi64x(
+            s[0].pixel_key as i64,
+            s[1].pixel_key as i64,
+            s[2].pixel_key as i64,
+            s[3].pixel_key as i64,
+        );
+        let group = _mm256_setr_epi64x(g[0] as i64, g[1] as i64, g[2] as i64, g[3] as i64);
+        mix64(_mm256_xor_si256(pixel, mul64(group, 0xd1b54a32d192ed03)))
+    }
+}
+
+/// `sobol4_reversed` of one (shuffled, reversed) index: four dimensions.
+#[inline(always)]
+unsafe fn sobol_row(rev_index: u32) -> __m128i {
+    unsafe {
+        let mut x = _mm_setzero_si128();
+        for (j, table) in BYTE_TABLES.iter().enumerate() {
+            let entry = &table[((rev_index >> (8 * j)) & 0xff) as usize];
+            x = _mm_xor_si128(x, _mm_loadu_si128(entry.as_ptr().cast()));
+        }
+        x
+    }
+}
+
+/// `x · c` mod 2⁶⁴ per 64-bit lane, from 32 × 32 → 64-bit products.
+#[inline(always)]
+unsafe fn mul64(x: __m256i, c: u64) -> __m256i {
+    unsafe {
+        let c_lo = _mm256_set1_epi64x((c & 0xffff_ffff) as i64);
+        let c_hi = _mm256_set1_epi64x((c >> 32) as i64);
+        let lo = _mm256_mul_epu32(x, c_lo);
+        let cross = _mm256_add_epi64(
+            _mm256_mul_epu32(_mm256_srli_epi64::<32>(x), c_lo),
+            _mm256_mul_epu32(x, c_hi),
+        );
+        _mm256_add_epi64(lo, _mm256_slli_epi64::<32>(cross))
+    }
+}
+
+/// The scalar `mix64` per 64-bit lane.
+#[inline(always)]
+unsafe fn mix64(mut x: __m256i) -> __m256i {
+    unsafe {
+        x = _mm256_xor_si256(x, _mm256_srli_epi64::<33>(x));
+        x = mul64(x, 0xff51afd7ed558ccd);
+        x = _mm256_xor_si256(x, _mm256_srli_epi64::<33>(x));
+        x = mul64(x, 0xc4ceb9fe1a85ec53);
+        _mm256_xor_si256(x, _mm256_srli_epi64::<33>(x))
+    }
+}
+
+/// The scalar `lk_permutation` per 32-bit lane.
+#[inline(always)]
+unsafe fn lk_permutation(mut x: __m256i, seed: __m256i) -> __m256i {
+    unsafe {
+        x = _mm256_xor_si256(x, _mm256_mullo_epi32(x, _mm256_set1_epi32(0x3d20adea)));
+        x = _mm256_add_epi32(x, seed);
+        let odd = _mm256_or_si256(_mm256_srli_epi32::<16>(seed), _mm256_set1_epi32(1));
+        x = _mm256_mullo_epi32(x, odd);
+        x = _mm256_xor_si256(x, _mm256_mullo_epi32(x, _mm256_set1_epi32(0x05526c56)));
+        _mm256_xor_si256(x, _mm256_mullo_epi32(x, _mm256_set1_epi32(0x53a22864)))
+    }
+}
+
+/// The low 32 bits of eight 64-bit lanes (`x as u32`), in lane order.
+#[inline(always)]
+unsafe fn low_halves(x: [__m256i; 2]) -> __m256i {
+    unsafe { halves(x, _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6)) }
+}
+
+/// The high 32 bits of eight 64-bit lanes (`(x >> 32) as u32`), in lane order.
+#[inline(always)]
+unsafe fn high_halves(x: [__m256i; 2]) -> __m256i {
+    unsafe { halves(x, _mm256_setr_epi32(1, 3, 5, 7, 1, 3, 5, 7)) }
+}
+
+#[inline(always)]
+unsafe fn halves(x: [__m256i; 2], pick: __m256i) -> __m256i {
+    unsafe {
+        let a = _mm256_permutevar8x32_epi32(x[0], pick);
+        let b = _mm256_permutevar8x32_epi32(x[1], pick);
+        _mm256_blend_epi32::<0xf0>(a, b)
+    }
+}
+
+/// Nibble n with its four bits reversed, for both 128-bit halves of a
+/// byte shuffle.
+const NIBBLES_REVERSED: [u8; 32] = {
+    let mut t = [0u8; 32];
+    let mut i = 0;
+    while i < 32 {
+        t[i] = ((i as u8) & 0xf).reverse_bits() >> 4;
+        i += 1;
+    }
+    t
+};
+
+/// The same, moved to the high nibble.
+const NIBBLES_REVERSED_HIGH: [u8; 32] = {
+    let mut t = [0u8; 32];
+    let mut i = 0;
+    while i < 32 {
+        t[i] = NIBBLES_REVERSED[i] << 4;
+        i += 1;
+    }
+    t
+};
+
+/// `u32::reverse_bits` per lane: bytes reversed by one shuffle, the bits
+/// of each byte by two nibble look-ups.
+#[inline(always)]
+unsafe fn reverse_bits(x: __m256i) -> __m256i {
+    unsafe {
+        let bytes = _mm256_setr_epi8(
+            3, 2, 1, 0, 7, 6, 5, 4, 11, 10, 9, 8, 15, 14, 13, 12, 3, 2, 1, 0, 7, 6, 5, 4, 11, 10,
+            9, 8, 15, 14, 13, 12,
+        );
+        let x = _mm256_shuffle_epi8(x, bytes);
+        let to_high = _mm256_loadu_si256(NIBBLES_REVERSED_HIGH.as_ptr().cast());
+        let to_low = _mm256_loadu_si256(NIBBLES_REVERSED.as_ptr().cast());
+        let nibble = _mm256_set1_epi8(0x0f);
+        let low = _mm256_and_si256(x, nibble);
+        let high = _mm256_and_si256(_mm256_srli_epi16::<4>(x), nibble);
+        _mm256_or_si256(
+            _mm256_shuffle_epi8(to_high, low),
+            _mm256_shuffle_epi8(to_low, high),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::packet::tests::avx2_or_say_why_not;
+
+    #[test]
+    fn eight_lanes_draw_the_scalar_groups_bits() {
+        let Some(avx) = avx2_or_say_why_not() else {
+            return;
+        };
+        let mut state = 0x1234_5678_9abc_def0u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            state
+        };
+        for round in 0..20_000 {
+            let samplers: [Sampler; LANES] = std::array::from_fn(|_| {
+                let r = next();
+                // Small indices and groups as well as arbitrary ones.
+                let index = if round % 2 == 0 {
+                    (r >> 40) as u32 & 0xff
+                } else {
+                    r as u32
+                };
+                Sampler::new(
+                    next(),
+                    (r >> 8) as u32 & 0xfff,
+                    (r >> 20) as u32 & 0xfff,
+                    index,
+                )
+            });
+            let groups: [u32; LANES] = std::array::from_fn(|_| {
+                let r = next();
+                if round % 3 == 0 {
+                    r as u32
+                } else {
+                    (r >> 50) as u32 & 31
+                }
+            });
+            let lanes = super::groups(avx, &samplers, &groups);
+            for l in 0..LANES {
+                let scalar = samplers[l].group(groups[l]);
+                assert_eq!(
+                    lanes[l].map(f32::to_bits),
+                    scalar.map(f32::to_bits),
+                    "lane {l}: {:?} group {}",
+                    samplers[l],
+                    groups[l]
+                );
+            }
+        }
+    }
+}
