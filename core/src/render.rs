@@ -18,6 +18,8 @@ use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
 #[cfg(target_arch = "x86_64")]
 use crate::sampler;
 use crate::sampler::{PixelSampler, Sampler};
+#[cfg(target_arch = "x86_64")]
+use crate::sampling::cosine_hemisphere_lanes;
 use crate::scene::Scene;
 use crate::settings::RenderSettings;
 
@@ -240,9 +242,17 @@ impl Row<'_> {
             }
             let first = sampler::lanes::groups(avx, &samplers, &firsts);
             let second = draw_second.then(|| sampler::lanes::groups(avx, &samplers, &seconds));
+            // The diffuse BSDF's direction for each lane's (BSDF) pair.
+            let mut cosine = [[0f32; LANES]; 3];
+            let [x, y, z] =
+                cosine_hemisphere_lanes(avx, avx.load(&first.dims[2]), avx.load(&first.dims[3]));
+            x.store(&mut cosine[0]);
+            y.store(&mut cosine[1]);
+            z.store(&mut cosine[2]);
             for (l, lane) in lanes.iter_mut().enumerate() {
                 if let Some((path, _)) = lane {
-                    path.give_samples(first[l], second.map(|s| s[l]));
+                    let c = Vec3::new(cosine[0][l], cosine[1][l], cosine[2][l]);
+                    path.give_samples(first.lane(l), second.map(|s| s.lane(l)), c);
                 }
             }
             let hits = flat.closest_hits(avx, &packet);

@@ -4,6 +4,9 @@ use std::f32::consts::{FRAC_PI_4, PI};
 
 use glam::{Vec2, Vec3};
 
+#[cfg(target_arch = "x86_64")]
+use crate::packet::{Avx2, F8};
+
 /// Shirley–Chiu concentric map of the square onto the unit disk.
 #[inline]
 pub(crate) fn concentric_disk(u: Vec2) -> Vec2 {
@@ -22,6 +25,16 @@ pub(crate) fn concentric_disk(u: Vec2) -> Vec2 {
     }
 }
 
+/// The Taylor coefficients of sin (x³ … x⁹) and cos (x² … x¹⁰).
+const QUARTER_PI_SIN: [f32; 4] = [-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362_880.0];
+const QUARTER_PI_COS: [f32; 5] = [
+    -1.0 / 2.0,
+    1.0 / 24.0,
+    -1.0 / 720.0,
+    1.0 / 40_320.0,
+    -1.0 / 3_628_800.0,
+];
+
 /// (sin, cos) of π/4·x for x ∈ [−1, 1], by their Taylor series to x⁹ and
 /// x¹⁰: the first omitted terms are below 2·10⁻⁹, under f32's rounding.
 /// Plain multiplies and adds, so the same bits on every CPU, for a fifth of
@@ -31,14 +44,8 @@ pub(crate) fn concentric_disk(u: Vec2) -> Vec2 {
 fn sin_cos_quarter_pi(x: f32) -> (f32, f32) {
     let a = FRAC_PI_4 * x;
     let a2 = a * a;
-    const S: [f32; 4] = [-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362_880.0];
-    const C: [f32; 5] = [
-        -1.0 / 2.0,
-        1.0 / 24.0,
-        -1.0 / 720.0,
-        1.0 / 40_320.0,
-        -1.0 / 3_628_800.0,
-    ];
+    const S: [f32; 4] = QUARTER_PI_SIN;
+    const C: [f32; 5] = QUARTER_PI_COS;
     let sin = a * (1.0 + a2 * (S[0] + a2 * (S[1] + a2 * (S[2] + a2 * S[3]))));
     let cos = 1.0 + a2 * (C[0] + a2 * (C[1] + a2 * (C[2] + a2 * (C[3] + a2 * C[4]))));
     (sin, cos)
@@ -50,6 +57,33 @@ pub(crate) fn cosine_hemisphere(u: Vec2) -> Vec3 {
     let d = concentric_disk(u);
     let z = (1.0 - d.length_squared()).max(0.0).sqrt();
     Vec3::new(d.x, d.y, z)
+}
+
+/// [`cosine_hemisphere`] for eight points at once, one per AVX lane: both
+/// branches of the concentric map computed and blended, each with the
+/// scalar code's exact operations, so every lane is the scalar bits (and
+/// the branch on the octant, which incoherent samples mispredict half the
+/// time, is gone).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+pub(crate) fn cosine_hemisphere_lanes(avx: Avx2, ux: F8, uy: F8) -> [F8; 3] {
+    let (zero, one, two) = (avx.splat(0.0), avx.splat(1.0), avx.splat(2.0));
+    let (ox, oy) = (two * ux - one, two * uy - one);
+    let x_major = ox.abs().gt(oy.abs());
+    // The ratio's denominator is also the radius the map scales by.
+    let (num, den) = (x_major.select(oy, ox), x_major.select(ox, oy));
+    let a = avx.splat(FRAC_PI_4) * (num / den);
+    let a2 = a * a;
+    let [s0, s1, s2, s3] = QUARTER_PI_SIN.map(|c| avx.splat(c));
+    let [c0, c1, c2, c3, c4] = QUARTER_PI_COS.map(|c| avx.splat(c));
+    let sin = a * (one + a2 * (s0 + a2 * (s1 + a2 * (s2 + a2 * s3))));
+    let cos = one + a2 * (c0 + a2 * (c1 + a2 * (c2 + a2 * (c3 + a2 * c4))));
+    // The centre maps to itself (there the ratio is 0/0).
+    let centre = ox.eq(zero) & oy.eq(zero);
+    let dx = centre.select(zero, den * x_major.select(cos, sin));
+    let dy = centre.select(zero, den * x_major.select(sin, cos));
+    let r2 = one - (dx * dx + dy * dy);
+    [dx, dy, r2.ge(zero).select(r2, zero).sqrt()]
 }
 
 /// Uniform direction on the unit sphere; pdf = 1/(4π).
@@ -134,6 +168,59 @@ impl Frame {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn eight_lanes_of_the_cosine_map_give_the_scalar_bits() {
+        use crate::packet::LANES;
+        let Some(avx) = crate::packet::tests::avx2_or_say_why_not() else {
+            return;
+        };
+        // The centre, the diagonals (|x| = |y|: the branch's tie), the
+        // edges and their neighbours, then pseudo-random points.
+        let mut points: Vec<Vec2> = Vec::new();
+        let special = [
+            0.0,
+            0.25,
+            0.5,
+            0.75,
+            1.0 - f32::EPSILON / 2.0,
+            0.5f32.next_up(),
+            0.5f32.next_down(),
+        ];
+        for &x in &special {
+            for &y in &special {
+                points.push(Vec2::new(x, y));
+            }
+        }
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        for _ in 0..200_000 {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let (a, b) = ((state >> 40) as u32, (state >> 16) as u32 & 0xff_ffff);
+            points.push(Vec2::new(
+                a as f32 / (1 << 24) as f32,
+                b as f32 / (1 << 24) as f32,
+            ));
+        }
+        for chunk in points.chunks(LANES) {
+            let (mut ux, mut uy) = ([0.0; LANES], [0.0; LANES]);
+            for (l, u) in chunk.iter().enumerate() {
+                (ux[l], uy[l]) = (u.x, u.y);
+            }
+            let lanes = cosine_hemisphere_lanes(avx, avx.load(&ux), avx.load(&uy));
+            let mut out = [[0.0; LANES]; 3];
+            for (d, v) in lanes.iter().enumerate() {
+                v.store(&mut out[d]);
+            }
+            for (l, &u) in chunk.iter().enumerate() {
+                let scalar = cosine_hemisphere(u).to_array().map(f32::to_bits);
+                let lane = [out[0][l], out[1][l], out[2][l]].map(f32::to_bits);
+                assert_eq!(lane, scalar, "u = {u:?}");
+            }
+        }
+    }
 
     #[test]
     fn quarter_pi_sine_and_cosine_are_within_f32_rounding() {

@@ -29,12 +29,18 @@ impl Diffuse {
             0.0
         }
     }
+    /// `cosine` is `cosine_hemisphere(u)` where the caller computed it
+    /// already (the packet loop, eight lanes at once).
     #[inline]
-    pub(crate) fn sample(&self, wo: Vec3, u: Vec2) -> Option<BsdfSample> {
+    pub(crate) fn sample(&self, wo: Vec3, u: Vec2, cosine: Option<Vec3>) -> Option<BsdfSample> {
         if wo.z <= 0.0 {
             return None;
         }
-        let wi = cosine_hemisphere(u);
+        debug_assert!(
+            cosine.is_none_or(|c| c.to_array().map(f32::to_bits)
+                == cosine_hemisphere(u).to_array().map(f32::to_bits))
+        );
+        let wi = cosine.unwrap_or_else(|| cosine_hemisphere(u));
         Some(BsdfSample {
             wi,
             f: self.albedo * FRAC_1_PI,

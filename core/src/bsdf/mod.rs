@@ -82,7 +82,7 @@ impl Material {
     #[cfg(any(test, feature = "kernels"))]
     #[inline(always)]
     pub(crate) fn sample(&self, wo: Vec3, uc: f32, u: Vec2) -> Option<BsdfSample> {
-        self.sample_with(wo, || uc, u)
+        self.sample_with(wo, || uc, u, None)
     }
 
     /// [`sample`](Self::sample) that draws the lobe choice only from
@@ -94,9 +94,10 @@ impl Material {
         wo: Vec3,
         uc: impl FnOnce() -> f32,
         u: Vec2,
+        cosine: Option<Vec3>,
     ) -> Option<BsdfSample> {
         let s = match self {
-            Material::Diffuse(m) => m.sample(wo, u),
+            Material::Diffuse(m) => m.sample(wo, u, cosine),
             Material::Conductor(m) => m.sample(wo, u),
             Material::Dielectric(m) => m.sample(wo, uc(), u),
         }?;

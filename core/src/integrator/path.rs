@@ -39,6 +39,9 @@ struct VertexSamples {
     /// of line, compiled for the baseline CPU rather than the render loop's
     /// x86-64-v2 copy.
     second: std::cell::Cell<Option<[f32; 4]>>,
+    /// `cosine_hemisphere(bsdf)`, where the driver computed it (for a
+    /// diffuse BSDF's sample).
+    cosine: Option<Vec3>,
 }
 
 impl VertexSamples {
@@ -51,20 +54,29 @@ impl VertexSamples {
             light: Vec2::new(a[0], a[1]),
             bsdf: Vec2::new(a[2], a[3]),
             second: std::cell::Cell::new(None),
+            cosine: None,
         }
     }
 
     /// The same values, drawn by the caller: `first` is group 1 + 2v,
-    /// `second` group 2 + 2v if drawn.
+    /// `second` group 2 + 2v if drawn, `cosine` the cosine-hemisphere
+    /// direction of `first`'s BSDF pair if computed.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn given(sampler: Sampler, vertex: u32, first: [f32; 4], second: Option<[f32; 4]>) -> Self {
+    fn given(
+        sampler: Sampler,
+        vertex: u32,
+        first: [f32; 4],
+        second: Option<[f32; 4]>,
+        cosine: Option<Vec3>,
+    ) -> Self {
         VertexSamples {
             sampler,
             vertex,
             light: Vec2::new(first[0], first[1]),
             bsdf: Vec2::new(first[2], first[3]),
             second: std::cell::Cell::new(second),
+            cosine,
         }
     }
 
@@ -310,7 +322,7 @@ impl Path {
             org,
             dir,
             tmax,
-            VertexSamples::given(sampler, 0, [0.0; 4], None),
+            VertexSamples::given(sampler, 0, [0.0; 4], None, None),
         );
         path.u.vertex = UNDRAWN;
         path
@@ -346,11 +358,12 @@ impl Path {
 
     /// The groups [`next_groups`](Self::next_groups) names, drawn by the
     /// driver (`second` may be left to the path, which then draws it if it
-    /// reads it). Call before each [`step_undrawn`](Self::step_undrawn).
+    /// reads it), and `cosine_hemisphere` of `first`'s BSDF pair (dimensions
+    /// 2 and 3). Call before each [`step_undrawn`](Self::step_undrawn).
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    pub(crate) fn give_samples(&mut self, first: [f32; 4], second: Option<[f32; 4]>) {
-        self.u = VertexSamples::given(self.u.sampler, self.vertex, first, second);
+    pub(crate) fn give_samples(&mut self, first: [f32; 4], second: Option<[f32; 4]>, cosine: Vec3) {
+        self.u = VertexSamples::given(self.u.sampler, self.vertex, first, second, Some(cosine));
     }
 
     /// The ray to trace next: origin, unit direction, tmax.
@@ -494,7 +507,7 @@ impl Path {
             );
             self.last_segment = params.first_vertex_only;
         }
-        let Some(bs) = mat.sample_with(wo, || u.lobe(), u.bsdf) else {
+        let Some(bs) = mat.sample_with(wo, || u.lobe(), u.bsdf, u.cosine) else {
             return (shadow, false);
         };
         self.beta *= bs.weight();

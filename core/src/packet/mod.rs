@@ -34,9 +34,9 @@ use crate::shape::{RayShear, intersect_triangle};
 use crate::shape::{intersect_parallelogram, intersect_sphere};
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use lanes::{Avx2, LANES};
+use lanes::M8;
 #[cfg(target_arch = "x86_64")]
-use lanes::{F8, M8};
+pub(crate) use lanes::{Avx2, F8, LANES};
 
 /// Scenes of at most this many primitives are traced against a flat list
 /// of them ([`FlatGeometry`]); larger ones through the tree. Measured on

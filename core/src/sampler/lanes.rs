@@ -16,16 +16,32 @@ use std::arch::x86_64::*;
 use super::{BYTE_TABLES, Sampler};
 use crate::packet::{Avx2, LANES};
 
+/// Eight samples' groups, dimension by dimension: `dims[d][l]` is
+/// dimension d of lane l's group.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Groups {
+    pub dims: [[f32; LANES]; 4],
+}
+
+impl Groups {
+    /// Lane `l`'s group, as [`Sampler::group`] returns it.
+    #[inline(always)]
+    pub(crate) fn lane(&self, l: usize) -> [f32; 4] {
+        [
+            self.dims[0][l],
+            self.dims[1][l],
+            self.dims[2][l],
+            self.dims[3][l],
+        ]
+    }
+}
+
 /// Eight samplers' groups: lane `l` gets `samplers[l].group(groups[l])`.
 ///
 /// Inlined into the render loop's AVX2 copy, whose target features the
 /// intrinsics need to compile to single instructions.
 #[inline(always)]
-pub(crate) fn groups(
-    avx: Avx2,
-    samplers: &[Sampler; LANES],
-    groups: &[u32; LANES],
-) -> [[f32; 4]; LANES] {
+pub(crate) fn groups(avx: Avx2, samplers: &[Sampler; LANES], groups: &[u32; LANES]) -> Groups {
     let _ = avx;
     // SAFETY: an `Avx2` token exists only on a CPU with AVX and AVX2, and
     // every load and store below stays inside the arrays it names.
@@ -86,11 +102,7 @@ pub(crate) fn groups(
             let u = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(v)), scale);
             _mm256_storeu_ps(dims[d].as_mut_ptr(), u);
         }
-        let mut out = [[0f32; 4]; LANES];
-        for (l, values) in out.iter_mut().enumerate() {
-            *values = [dims[0][l], dims[1][l], dims[2][l], dims[3][l]];
-        }
-        out
+        Groups { dims }
     }
 }
 
@@ -277,7 +289,7 @@ mod tests {
             for l in 0..LANES {
                 let scalar = samplers[l].group(groups[l]);
                 assert_eq!(
-                    lanes[l].map(f32::to_bits),
+                    lanes.lane(l).map(f32::to_bits),
                     scalar.map(f32::to_bits),
                     "lane {l}: {:?} group {}",
                     samplers[l],
