@@ -46,7 +46,12 @@ impl Conductor {
         self.ggx.pdf(wo, wm) / (4.0 * wo.dot(wm).abs())
     }
 
-    #[inline]
+    // Inlined like the other BSDFs' samplers: called out of line, it
+    // returned its sample through memory, and the diffuse arm's sample,
+    // merged with it, went through the same stack slot, where an 8-byte
+    // load across a 16-byte store's halves missed store forwarding (3 % of
+    // the render loop's perf samples on that load).
+    #[inline(always)]
     pub(crate) fn sample(&self, wo: Vec3, u: Vec2) -> Option<BsdfSample> {
         if wo.z <= 0.0 {
             return None;

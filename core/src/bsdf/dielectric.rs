@@ -89,7 +89,8 @@ impl Dielectric {
         }
     }
 
-    #[inline]
+    // Inlined: see `Conductor::sample`.
+    #[inline(always)]
     pub(crate) fn sample(&self, wo: Vec3, uc: f32, u: Vec2) -> Option<BsdfSample> {
         if self.is_delta() {
             let r = fresnel_dielectric(wo.z, self.eta);
