@@ -66,6 +66,25 @@ fn main() {
         &samples,
         |&(x, y, i, g)| kernels::sampler_group(7, x, y, i, g)[0] < 0.5,
     );
+    // The same groups eight at a time in AVX2 lanes (the packet loop's way;
+    // the per-lane sampler set-up, a pixel hash per sample here, included).
+    let mut best = f64::INFINITY;
+    let mut below = None;
+    for _ in 0..5 {
+        let start = Instant::now();
+        below = kernels::sampler_groups_lanes(black_box(&samples));
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    match below {
+        Some(below) => println!(
+            "{:<44} {:>8.1} ns/call   ({:.1} M/s, {:.0} % true)",
+            "sampler: one group, eight lanes (AVX2)",
+            best * 1e9 / samples.len() as f64,
+            samples.len() as f64 / best / 1e6,
+            100.0 * below as f64 / samples.len() as f64
+        ),
+        None => println!("sampler: one group, eight lanes: needs AVX2"),
+    }
 
     let tri = PreparedTriangle::new([[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.0, 0.0]]);
     let tri_rays: Vec<([f32; 3], [f32; 3])> = (0..n)

@@ -18,6 +18,41 @@ pub fn sampler_group(seed: u64, x: u32, y: u32, index: u32, group: u32) -> [f32;
     Sampler::new(seed, x, y, index).group(group)
 }
 
+/// The groups of `samples` (x, y, index, group; seed 7) eight at a time in
+/// AVX2 lanes, as the packet loop draws them, in a copy compiled for AVX2;
+/// returns how many first dimensions are below ½ (to keep the work).
+/// `None` on a CPU without AVX2.
+#[cfg(target_arch = "x86_64")]
+pub fn sampler_groups_lanes(samples: &[(u32, u32, u32, u32)]) -> Option<usize> {
+    use crate::packet::{Avx2, LANES};
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn run(avx: Avx2, samples: &[(u32, u32, u32, u32)]) -> usize {
+        let mut below = 0;
+        for chunk in samples.chunks(LANES) {
+            let mut samplers = [Sampler::default(); LANES];
+            let mut groups = [0; LANES];
+            for (l, &(x, y, i, g)) in chunk.iter().enumerate() {
+                (samplers[l], groups[l]) = (Sampler::new(7, x, y, i), g);
+            }
+            let out = std::hint::black_box(crate::sampler::lanes::groups(avx, &samplers, &groups));
+            below += out.dims[0][..chunk.len()]
+                .iter()
+                .filter(|&&u| u < 0.5)
+                .count();
+        }
+        below
+    }
+    let avx = Avx2::detect()?;
+    // SAFETY: the CPU has the features (the token says so).
+    Some(unsafe { run(avx, samples) })
+}
+
+/// Lanes need AVX2 (x86-64 only).
+#[cfg(not(target_arch = "x86_64"))]
+pub fn sampler_groups_lanes(_samples: &[(u32, u32, u32, u32)]) -> Option<usize> {
+    None
+}
+
 /// A triangle prepared for [`triangle_hit`] (its geometric normal precomputed).
 pub struct PreparedTriangle(Triangle);
 
