@@ -10,9 +10,9 @@ use rayon::prelude::*;
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
 use crate::bvh::Scratch;
 use crate::camera::Camera;
-use crate::integrator::{Params, radiance};
 #[cfg(target_arch = "x86_64")]
-use crate::integrator::{Path, ShadowRay};
+use crate::integrator::Path;
+use crate::integrator::{Params, radiance};
 #[cfg(target_arch = "x86_64")]
 use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
 #[cfg(target_arch = "x86_64")]
@@ -198,12 +198,16 @@ impl Row<'_> {
         let mut lanes: [Option<(Path, usize)>; LANES] = Default::default();
         let mut packet = RayPacket::default();
         let mut shadows = RayPacket::default();
-        let mut pending: [Option<ShadowRay>; LANES] = [None; LANES];
         let mut pixel = (usize::MAX, PixelSampler::new(self.seed, self.x, self.y));
         let draw_second =
             self.scene.light_choice.is_choice() || self.scene.delta_light_choice.is_choice();
         loop {
             let mut busy = false;
+            // What the vertices these rays reach draw, gathered for all
+            // eight paths at once below.
+            let mut samplers = [Sampler::default(); LANES];
+            let mut firsts = [0u32; LANES];
+            let mut seconds = [0u32; LANES];
             for (l, lane) in lanes.iter_mut().enumerate() {
                 if lane.is_none() && next < total {
                     let col = next / per_pixel;
@@ -223,23 +227,17 @@ impl Row<'_> {
                     *lane = Some((Path::new_undrawn(org, dir, tmax, sampler), col));
                     packet.set(l, org, dir, tmax);
                 }
-                busy |= lane.is_some();
+                if let Some((path, _)) = lane {
+                    let (sampler, groups) = path.next_groups();
+                    (samplers[l], firsts[l], seconds[l]) = (sampler, groups[0], groups[1]);
+                    busy = true;
+                }
             }
             if !busy {
                 return rays;
             }
-            // The numbers of the vertices these rays reach, for all eight
-            // paths at once; the second group only where most vertices
-            // read it (the choice between several lights).
-            let mut samplers = [Sampler::default(); LANES];
-            let mut firsts = [0u32; LANES];
-            let mut seconds = [0u32; LANES];
-            for (l, lane) in lanes.iter().enumerate() {
-                if let Some((path, _)) = lane {
-                    let (sampler, groups) = path.next_groups();
-                    (samplers[l], firsts[l], seconds[l]) = (sampler, groups[0], groups[1]);
-                }
-            }
+            // The second group only where most vertices read it (the choice
+            // between several lights).
             let first = sampler::lanes::groups(avx, &samplers, &firsts);
             let second = draw_second.then(|| sampler::lanes::groups(avx, &samplers, &seconds));
             // The diffuse BSDF's direction for each lane's (BSDF) pair.
@@ -249,6 +247,10 @@ impl Row<'_> {
             x.store(&mut cosine[0]);
             y.store(&mut cosine[1]);
             z.store(&mut cosine[2]);
+            // Given in a loop of their own, before the packet: given in the
+            // step loop, just before the step reads them, the render was
+            // 10 % slower (192², 64 spp, 1 thread, medians of ten),
+            // presumably loads missing store forwarding.
             for (l, lane) in lanes.iter_mut().enumerate() {
                 if let Some((path, _)) = lane {
                     let c = Vec3::new(cosine[0][l], cosine[1][l], cosine[2][l]);
@@ -256,7 +258,9 @@ impl Row<'_> {
                 }
             }
             let hits = flat.closest_hits(avx, &packet);
-            let mut any_shadow = false;
+            // Each shadow ray's contribution, lane by lane (zero where none).
+            let mut direct = [[0f32; LANES]; 3];
+            let mut has_shadow = 0u32;
             for (l, lane) in lanes.iter_mut().enumerate() {
                 let Some((path, _)) = lane else { continue };
                 rays += 1;
@@ -264,11 +268,15 @@ impl Row<'_> {
                 match &shadow {
                     Some(s) => {
                         shadows.set(l, s.org, s.dir, s.tmax);
-                        any_shadow = true;
+                        let c = s.contribution();
+                        (direct[0][l], direct[1][l], direct[2][l]) = (c.x, c.y, c.z);
+                        has_shadow |= 1 << l;
                     }
-                    None => shadows.clear(l),
+                    None => {
+                        shadows.clear(l);
+                        (direct[0][l], direct[1][l], direct[2][l]) = (0.0, 0.0, 0.0);
+                    }
                 }
-                pending[l] = shadow;
                 if more {
                     let (org, dir, tmax) = path.ray();
                     packet.set(l, org, dir, tmax);
@@ -276,19 +284,26 @@ impl Row<'_> {
                     packet.clear(l);
                 }
             }
-            let blocked = if any_shadow {
+            let blocked = if has_shadow != 0 {
                 flat.occluded_packet(avx, &shadows)
             } else {
                 0
             };
+            rays += has_shadow.count_ones() as u64;
+            // Blocked lanes' contributions zeroed without a branch per lane
+            // (whether a shadow ray is blocked is a coin toss to the branch
+            // predictor); adding a zero changes no sum (radiance is never
+            // −0, and the sums are integers anyway).
+            let reaches = avx.mask(has_shadow & !blocked);
+            let zero = avx.splat(0.0);
+            for d in &mut direct {
+                reaches.select(avx.load(d), zero).store(d);
+            }
+            // Scalar code follows (see `Avx2::zero_upper`).
+            avx.zero_upper();
             for (l, lane) in lanes.iter_mut().enumerate() {
                 let Some((path, col)) = lane else { continue };
-                if let Some(s) = pending[l].take() {
-                    rays += 1;
-                    if blocked & (1 << l) == 0 {
-                        path.unblocked(&s);
-                    }
-                }
+                path.add_direct(Vec3::new(direct[0][l], direct[1][l], direct[2][l]));
                 if !packet.is_set(l) {
                     out[*col].add_sample(path.radiance().to_array());
                     *lane = None;

@@ -202,6 +202,15 @@ pub(crate) struct ShadowRay {
     contribution: Vec3,
 }
 
+impl ShadowRay {
+    /// What reaches the camera if nothing blocks the ray.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn contribution(&self) -> Vec3 {
+        self.contribution
+    }
+}
+
 /// One light-sampling estimate of direct light at a vertex (`wo` local),
 /// without its visibility: the shadow ray that decides it and its value
 /// times `beta`, or `None` where the estimate is zero whatever the ray finds.
@@ -386,6 +395,14 @@ impl Path {
     #[inline(always)]
     pub(crate) fn unblocked(&mut self, shadow: &ShadowRay) {
         self.l += shadow.contribution;
+    }
+
+    /// Adds `contribution`: a shadow ray's ([`ShadowRay::contribution`])
+    /// where nothing blocked it, else zero (which changes nothing).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn add_direct(&mut self, contribution: Vec3) {
+        self.l += contribution;
     }
 
     /// Takes the hit of [`ray`](Self::ray): adds what it sees, samples the
