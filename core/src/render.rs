@@ -272,10 +272,7 @@ impl Row<'_> {
                         (direct[0][l], direct[1][l], direct[2][l]) = (c.x, c.y, c.z);
                         has_shadow |= 1 << l;
                     }
-                    None => {
-                        shadows.clear(l);
-                        (direct[0][l], direct[1][l], direct[2][l]) = (0.0, 0.0, 0.0);
-                    }
+                    None => shadows.clear(l),
                 }
                 if more {
                     let (org, dir, tmax) = path.ray();

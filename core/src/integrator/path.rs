@@ -47,21 +47,12 @@ struct VertexSamples {
 impl VertexSamples {
     #[inline]
     fn new(sampler: Sampler, vertex: u32) -> VertexSamples {
-        let a = sampler.group(1 + 2 * vertex);
-        VertexSamples {
-            sampler,
-            vertex,
-            light: Vec2::new(a[0], a[1]),
-            bsdf: Vec2::new(a[2], a[3]),
-            second: std::cell::Cell::new(None),
-            cosine: None,
-        }
+        VertexSamples::given(sampler, vertex, sampler.group(1 + 2 * vertex), None, None)
     }
 
     /// The same values, drawn by the caller: `first` is group 1 + 2v,
     /// `second` group 2 + 2v if drawn, `cosine` the cosine-hemisphere
     /// direction of `first`'s BSDF pair if computed.
-    #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     fn given(
         sampler: Sampler,
