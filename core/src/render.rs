@@ -10,9 +10,9 @@ use rayon::prelude::*;
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
 use crate::bvh::Scratch;
 use crate::camera::Camera;
-use crate::integrator::{Params, radiance};
 #[cfg(target_arch = "x86_64")]
-use crate::integrator::{Path, ShadowLanes};
+use crate::integrator::Path;
+use crate::integrator::{Params, radiance};
 #[cfg(target_arch = "x86_64")]
 use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
 #[cfg(target_arch = "x86_64")]
@@ -258,20 +258,21 @@ impl Row<'_> {
                 }
             }
             let hits = flat.closest_hits(avx, &packet);
-            // Each shadow ray's ends and contribution, lane by lane (zero
-            // where none).
-            let mut ends = ShadowLanes::default();
+            // Each shadow ray's contribution, lane by lane (zero where none).
             let mut direct = [[0f32; LANES]; 3];
             let mut has_shadow = 0u32;
             for (l, lane) in lanes.iter_mut().enumerate() {
                 let Some((path, _)) = lane else { continue };
                 rays += 1;
                 let (shadow, more) = path.step_undrawn(self.scene, self.params, hits.get(l));
-                if let Some(s) = &shadow {
-                    ends.set(l, s);
-                    let c = s.contribution();
-                    (direct[0][l], direct[1][l], direct[2][l]) = (c.x, c.y, c.z);
-                    has_shadow |= 1 << l;
+                match &shadow {
+                    Some(s) => {
+                        shadows.set(l, s.org, s.dir, s.tmax);
+                        let c = s.contribution();
+                        (direct[0][l], direct[1][l], direct[2][l]) = (c.x, c.y, c.z);
+                        has_shadow |= 1 << l;
+                    }
+                    None => shadows.clear(l),
                 }
                 if more {
                     let (org, dir, tmax) = path.ray();
@@ -280,14 +281,9 @@ impl Row<'_> {
                     packet.clear(l);
                 }
             }
-            let (org, dir, tmax, valid) = ends.rays(avx);
-            has_shadow &= valid.bits();
-            shadows.set_lanes(avx, org, dir, tmax, avx.mask(has_shadow));
             let blocked = if has_shadow != 0 {
                 flat.occluded_packet(avx, &shadows)
             } else {
-                // Scalar code follows (see `Avx2::zero_upper`).
-                avx.zero_upper();
                 0
             };
             rays += has_shadow.count_ones() as u64;

@@ -5,9 +5,9 @@
 
 mod path;
 
-pub(crate) use path::radiance;
 #[cfg(target_arch = "x86_64")]
-pub(crate) use path::{Path, ShadowLanes};
+pub(crate) use path::Path;
+pub(crate) use path::radiance;
 
 use crate::settings::{IntegratorKind, RectLightSampling, RenderSettings};
 

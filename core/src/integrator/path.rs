@@ -18,8 +18,6 @@ use super::{Params, Strategy};
 use crate::bsdf::Material;
 use crate::bvh::{Hit, Scratch};
 use crate::light::LightDistribution;
-#[cfg(target_arch = "x86_64")]
-use crate::packet::{Avx2, F8, LANES, M8};
 use crate::sampler::Sampler;
 use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
@@ -185,156 +183,23 @@ fn shade(
 }
 
 /// A shadow ray a path asks for: where the light-sampling estimate of
-/// direct light at its vertex goes once nothing blocks the segment. It
-/// keeps the segment's ends, not the ray: the packet loop builds eight rays
-/// from them at once ([`ShadowLanes`]), the one-ray loop one
-/// ([`ray`](Self::ray)), by the same operations.
+/// direct light at its vertex goes once nothing blocks the segment.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct ShadowRay {
-    /// The vertex, and the normal its end is pulled off along.
-    p: Vec3,
-    n: Vec3,
-    /// Unit direction towards the light sample, and its distance (∞ for
-    /// lights at infinity).
-    wi: Vec3,
-    dist: f32,
-    /// The light's surface normal at the sample (zero for none), which
-    /// the far end is pulled off along.
-    light_n: Vec3,
+    pub org: Vec3,
+    pub dir: Vec3,
+    pub tmax: f32,
     /// β · f · Lᵢ · |cos θ| · w / p: what reaches the camera if unblocked.
     contribution: Vec3,
 }
 
 impl ShadowRay {
-    /// The ray: origin, unit direction, tmax; `None` where the segment's
-    /// two ends coincide (then the estimate is zero).
-    ///
-    /// The ray runs between the two surfaces, each end pulled off its
-    /// surface along its normal: otherwise, at grazing angles, rounding
-    /// lets the ray hit the light itself just before the sampled point and
-    /// light near the emitter's plane is lost (a bias of several per cent
-    /// seen on the Cornell box's walls just below the light).
-    #[inline(always)]
-    pub(crate) fn ray(&self) -> Option<(Vec3, Vec3, f32)> {
-        let origin = spawn_origin(self.p, self.n, self.wi);
-        if !self.dist.is_finite() {
-            return Some((origin, self.wi, f32::INFINITY));
-        }
-        let target = self.p + self.wi * self.dist;
-        let target = if self.light_n == Vec3::ZERO {
-            target
-        } else {
-            spawn_origin(target, self.light_n, -self.wi)
-        };
-        let d = target - origin;
-        let len = d.length();
-        if len.is_nan() || len <= 0.0 {
-            return None;
-        }
-        Some((origin, d / len, len * (1.0 - 1e-4)))
-    }
-
     /// What reaches the camera if nothing blocks the ray.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     pub(crate) fn contribution(&self) -> Vec3 {
         self.contribution
     }
-}
-
-/// The ends of up to eight shadow rays, one per AVX lane, made into rays
-/// at once: [`ShadowRay::ray`] lane by lane, both of its branches computed
-/// and blended, each the scalar code's operations (the same bits), without
-/// its data-dependent branches or a square root and division per ray on
-/// the scalar path.
-#[cfg(target_arch = "x86_64")]
-#[derive(Default)]
-pub(crate) struct ShadowLanes {
-    p: [[f32; LANES]; 3],
-    n: [[f32; LANES]; 3],
-    wi: [[f32; LANES]; 3],
-    dist: [f32; LANES],
-    light_n: [[f32; LANES]; 3],
-}
-
-#[cfg(target_arch = "x86_64")]
-impl ShadowLanes {
-    #[inline(always)]
-    pub(crate) fn set(&mut self, lane: usize, s: &ShadowRay) {
-        for axis in 0..3 {
-            self.p[axis][lane] = s.p[axis];
-            self.n[axis][lane] = s.n[axis];
-            self.wi[axis][lane] = s.wi[axis];
-            self.light_n[axis][lane] = s.light_n[axis];
-        }
-        self.dist[lane] = s.dist;
-    }
-
-    /// The lanes' rays (origins, directions, tmax) and where there is one.
-    #[inline(always)]
-    pub(crate) fn rays(&self, avx: Avx2) -> ([F8; 3], [F8; 3], F8, M8) {
-        // No closures or `map`s here: a closure would not inherit the
-        // render loop's target features.
-        let (p, n) = (load3(avx, &self.p), load3(avx, &self.n));
-        let (wi, light_n) = (load3(avx, &self.wi), load3(avx, &self.light_n));
-        let dist = avx.load(&self.dist);
-        let zero = avx.splat(0.0);
-        let origin = spawn_origin_lanes(avx, p, n, wi);
-        let target = [
-            p[0] + wi[0] * dist,
-            p[1] + wi[1] * dist,
-            p[2] + wi[2] * dist,
-        ];
-        let back = [-wi[0], -wi[1], -wi[2]];
-        let pulled = spawn_origin_lanes(avx, target, light_n, back);
-        let no_normal = light_n[0].eq(zero) & light_n[1].eq(zero) & light_n[2].eq(zero);
-        let target = [
-            no_normal.select(target[0], pulled[0]),
-            no_normal.select(target[1], pulled[1]),
-            no_normal.select(target[2], pulled[2]),
-        ];
-        let d = [
-            target[0] - origin[0],
-            target[1] - origin[1],
-            target[2] - origin[2],
-        ];
-        let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-        // `is_finite`: |dist| < ∞ (false for NaN).
-        let finite = dist.abs().lt(avx.splat(f32::INFINITY));
-        let dir = [
-            finite.select(d[0] / len, wi[0]),
-            finite.select(d[1] / len, wi[1]),
-            finite.select(d[2] / len, wi[2]),
-        ];
-        let tmax = finite.select(len * avx.splat(1.0 - 1e-4), avx.splat(f32::INFINITY));
-        // Not `len <= 0 || NaN`, i.e. `len > 0`, where the length counts.
-        let valid = !finite | len.gt(zero);
-        (origin, dir, tmax, valid)
-    }
-}
-
-/// [`spawn_origin`] per lane.
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn spawn_origin_lanes(avx: Avx2, p: [F8; 3], n: [F8; 3], dir: [F8; 3]) -> [F8; 3] {
-    let (ax, ay, az) = (p[0].abs(), p[1].abs(), p[2].abs());
-    // glam's `max_element`: max(max(x, y), z), each `if a > b { a } else { b }`.
-    let xy = ax.gt(ay).select(ax, ay);
-    let largest = xy.gt(az).select(xy, az);
-    let eps = avx.splat(1e-4) * (avx.splat(1.0) + largest);
-    let out = (dir[0] * n[0] + dir[1] * n[1] + dir[2] * n[2]).ge(avx.splat(0.0));
-    let step = [n[0] * eps, n[1] * eps, n[2] * eps];
-    [
-        out.select(p[0] + step[0], p[0] - step[0]),
-        out.select(p[1] + step[1], p[1] - step[1]),
-        out.select(p[2] + step[2], p[2] - step[2]),
-    ]
-}
-
-#[cfg(target_arch = "x86_64")]
-#[inline(always)]
-fn load3(avx: Avx2, v: &[[f32; LANES]; 3]) -> [F8; 3] {
-    [avx.load(&v[0]), avx.load(&v[1]), avx.load(&v[2])]
 }
 
 /// One light-sampling estimate of direct light at a vertex (`wo` local),
@@ -374,6 +239,28 @@ fn sample_direct(
     if f.max_element() <= 0.0 {
         return None;
     }
+    // The shadow ray runs between the two surfaces, each end pulled off its
+    // surface along its normal: otherwise, at grazing angles, rounding lets
+    // the ray hit the light itself just before the sampled point and light
+    // near the emitter's plane is lost (a bias of several per cent seen on
+    // the Cornell box's walls just below the light).
+    let origin = spawn_origin(p, ng.unwrap_or(frame.n), ls.wi);
+    let (shadow_dir, tmax) = if ls.dist.is_finite() {
+        let target = p + ls.wi * ls.dist;
+        let target = if ls.n == Vec3::ZERO {
+            target
+        } else {
+            spawn_origin(target, ls.n, -ls.wi)
+        };
+        let d = target - origin;
+        let len = d.length();
+        if len.is_nan() || len <= 0.0 {
+            return None;
+        }
+        (d / len, len * (1.0 - 1e-4))
+    } else {
+        (ls.wi, f32::INFINITY)
+    };
     let light_pdf = pmf * ls.pdf;
     let weight = if ls.delta || params.strategy != Strategy::Mis {
         1.0
@@ -381,11 +268,9 @@ fn sample_direct(
         power_heuristic(light_pdf, mat.pdf(wo, wi))
     };
     Some(ShadowRay {
-        p,
-        n: ng.unwrap_or(frame.n),
-        wi: ls.wi,
-        dist: ls.dist,
-        light_n: ls.n,
+        org: origin,
+        dir: shadow_dir,
+        tmax,
         contribution: beta * (f * ls.li * (wi.z.abs() * weight / light_pdf)),
     })
 }
@@ -687,88 +572,14 @@ pub(crate) fn radiance(
         let (org, dir, tmax) = path.ray();
         let hit = scene.geometry.intersect(org, dir, tmax, scratch);
         let (shadow, more) = path.step(scene, params, hit);
-        if let Some(s) = shadow
-            && let Some((org, dir, tmax)) = s.ray()
-        {
+        if let Some(s) = shadow {
             *rays += 1;
-            if !scene.geometry.occluded(org, dir, tmax, scratch) {
+            if !scene.geometry.occluded(s.org, s.dir, s.tmax, scratch) {
                 path.unblocked(&s);
             }
         }
         if !more {
             return path.radiance();
-        }
-    }
-}
-
-#[cfg(all(test, target_arch = "x86_64"))]
-mod tests {
-    use super::*;
-    use crate::packet::tests::avx2_or_say_why_not;
-
-    #[test]
-    fn eight_lanes_build_the_shadow_rays_one_ray_builds() {
-        let Some(avx) = avx2_or_say_why_not() else {
-            return;
-        };
-        let mut state = 0x2545_f491_4f6c_dd1du64;
-        let mut uniform = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 40) as f32 / (1u64 << 24) as f32
-        };
-        let unit = |u: &mut dyn FnMut() -> f32| {
-            Vec3::new(2.0 * u() - 1.0, 2.0 * u() - 1.0, 2.0 * u() - 1.0).normalize_or(Vec3::Z)
-        };
-        for round in 0..20_000 {
-            let mut ends = ShadowLanes::default();
-            let mut rays = [None; LANES];
-            for (l, ray) in rays.iter_mut().enumerate() {
-                let p = Vec3::new(uniform(), uniform(), uniform()) * 4.0 - 2.0;
-                let wi = unit(&mut uniform);
-                // Finite, zero, infinite and NaN distances; surface lights
-                // (a normal) and point lights (none).
-                let dist = match (round + l) % 7 {
-                    0 => f32::INFINITY,
-                    1 => 0.0,
-                    2 => f32::NAN,
-                    _ => 3.0 * uniform(),
-                };
-                let light_n = if l % 2 == 0 {
-                    Vec3::ZERO
-                } else {
-                    unit(&mut uniform)
-                };
-                let s = ShadowRay {
-                    p,
-                    n: unit(&mut uniform),
-                    wi,
-                    dist,
-                    light_n,
-                    contribution: Vec3::ONE,
-                };
-                ends.set(l, &s);
-                *ray = s.ray();
-            }
-            let (org, dir, tmax, valid) = ends.rays(avx);
-            let mut out = [[0f32; LANES]; 7];
-            for (a, v) in org.iter().chain(&dir).chain([&tmax]).enumerate() {
-                v.store(&mut out[a]);
-            }
-            let valid = valid.bits();
-            for (l, ray) in rays.iter().enumerate() {
-                assert_eq!(
-                    valid >> l & 1 == 1,
-                    ray.is_some(),
-                    "lane {l} of round {round}"
-                );
-                if let Some((o, d, t)) = ray {
-                    let lane: [u32; 7] = std::array::from_fn(|a| out[a][l].to_bits());
-                    let scalar = [o.x, o.y, o.z, d.x, d.y, d.z, *t].map(f32::to_bits);
-                    assert_eq!(lane, scalar, "lane {l} of round {round}");
-                }
-            }
         }
     }
 }

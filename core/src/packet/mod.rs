@@ -34,7 +34,9 @@ use crate::shape::{RayShear, intersect_triangle};
 use crate::shape::{intersect_parallelogram, intersect_sphere};
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use lanes::{Avx2, F8, LANES, M8};
+use lanes::M8;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use lanes::{Avx2, F8, LANES};
 
 /// Scenes of at most this many primitives are traced against a flat list
 /// of them ([`FlatGeometry`]); larger ones through the tree. Measured on
@@ -167,21 +169,6 @@ impl RayPacket {
             self.dir[axis][lane] = dir[axis];
         }
         self.tmax[lane] = tmax;
-    }
-
-    /// All eight lanes at once: the rays where `keep`, empty lanes
-    /// elsewhere (their origins and directions zeroed).
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    pub(crate) fn set_lanes(&mut self, avx: Avx2, org: [F8; 3], dir: [F8; 3], tmax: F8, keep: M8) {
-        let zero = avx.splat(0.0);
-        for axis in 0..3 {
-            keep.select(org[axis], zero).store(&mut self.org[axis]);
-            // −0 components made +0, as `set` does.
-            keep.select(dir[axis] + zero, zero)
-                .store(&mut self.dir[axis]);
-        }
-        keep.select(tmax, zero).store(&mut self.tmax);
     }
 
     /// Empties `lane`.
