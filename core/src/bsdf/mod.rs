@@ -87,7 +87,9 @@ impl Material {
 
     /// [`sample`](Self::sample) that draws the lobe choice only from
     /// materials with more than one lobe: the integrator then skips
-    /// computing a sample group nothing reads.
+    /// computing a sample group nothing reads. `cosine` is
+    /// `cosine_hemisphere(u)` where the caller computed it already (the
+    /// packet loop, eight lanes at once); only a diffuse BSDF uses it.
     #[inline(always)]
     pub(crate) fn sample_with(
         &self,
