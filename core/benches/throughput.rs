@@ -10,7 +10,8 @@
 //!    through Embree.
 //!
 //! Figures are printed, not asserted: timing goals live here, not in tests.
-//! Set `BENCH_QUICK=1` for a smaller run.
+//! Set `BENCH_QUICK=1` for a smaller run, `BENCH_SIZES` for other meshes
+//! (below) and `BENCH_RAYS` for another batch size.
 
 use std::time::Instant;
 
@@ -119,6 +120,34 @@ fn incoherent(i: u64, _rays: u64) -> ([f32; 3], [f32; 3]) {
     )
 }
 
+/// The hits among `rays` rays cast in batches through
+/// `RayQuery::intersect_many` / `occluded_many` (the rays made per batch,
+/// as the one-by-one loop makes them per ray).
+fn batches(scene: &Scene, make_ray: RayGen, rays: u64, shadow: bool) -> usize {
+    const BATCH: u64 = 4096;
+    (0..rays.div_ceil(BATCH))
+        .into_par_iter()
+        .map_init(
+            || (scene.ray_query(), Vec::new(), Vec::new(), Vec::new()),
+            |(q, list, hits, blocked), b| {
+                list.clear();
+                list.extend((b * BATCH..((b + 1) * BATCH).min(rays)).map(|i| make_ray(i, rays)));
+                if shadow {
+                    let with_tmax: Vec<_> =
+                        list.iter().map(|&(o, d)| (o, d, f32::INFINITY)).collect();
+                    blocked.resize(list.len(), false);
+                    q.occluded_many(&with_tmax, blocked);
+                    blocked.iter().filter(|&&b| b).count()
+                } else {
+                    hits.resize(list.len(), None);
+                    q.intersect_many(list, hits);
+                    hits.iter().filter(|h| h.is_some()).count()
+                }
+            },
+        )
+        .sum()
+}
+
 /// Rays/s of closest-hit and shadow (any-hit, unbounded) queries on one
 /// height field, coherent and incoherent, on each thread count.
 fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
@@ -143,8 +172,15 @@ fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
         ("coherent", &coherent as RayGen),
         ("incoherent", &incoherent as RayGen),
     ] {
-        for query in ["closest hit", "shadow"] {
-            let mut line = format!("  {query:11}, {name:10}:");
+        for (query, many) in [
+            ("closest hit", false),
+            ("shadow", false),
+            ("closest hit", true),
+            ("shadow", true),
+        ] {
+            // One query per ray, or batches through the interleaving calls.
+            let how = if many { " (batches of 4096)" } else { "" };
+            let mut line = format!("  {query:11}, {name:10}{how}:");
             for &t in threads {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(t)
@@ -152,21 +188,25 @@ fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
                     .unwrap();
                 let start = Instant::now();
                 let hits: usize = pool.install(|| {
-                    (0..rays)
-                        .into_par_iter()
-                        .map_init(
-                            || scene.ray_query(),
-                            |q, i| {
-                                let (o, d) = make_ray(i, rays);
-                                if query == "shadow" {
-                                    q.occluded(o, d, f32::INFINITY)
-                                } else {
-                                    q.intersect(o, d).is_some()
-                                }
-                            },
-                        )
-                        .filter(|&hit| hit)
-                        .count()
+                    if many {
+                        batches(&scene, make_ray, rays, query == "shadow")
+                    } else {
+                        (0..rays)
+                            .into_par_iter()
+                            .map_init(
+                                || scene.ray_query(),
+                                |q, i| {
+                                    let (o, d) = make_ray(i, rays);
+                                    if query == "shadow" {
+                                        q.occluded(o, d, f32::INFINITY)
+                                    } else {
+                                        q.intersect(o, d).is_some()
+                                    }
+                                },
+                            )
+                            .filter(|&hit| hit)
+                            .count()
+                    }
                 });
                 let rate = rays as f64 / start.elapsed().as_secs_f64() / 1e6;
                 line += &format!(
@@ -217,7 +257,11 @@ fn main() {
         Err(_) => vec![22, 224, 708, 1581],
     };
     for n in sizes {
-        let rays = if quick { 200_000 } else { 1_000_000 };
+        let rays = match std::env::var("BENCH_RAYS") {
+            Ok(n) => n.trim().parse().expect("BENCH_RAYS: a number of rays"),
+            Err(_) if quick => 200_000,
+            Err(_) => 1_000_000,
+        };
         mesh(n, rays, &threads, true);
     }
 }

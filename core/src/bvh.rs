@@ -33,7 +33,40 @@ const STACK_SIZE: usize = 128;
 /// The traversal's node stack, kept by the caller across rays: obvhs' own
 /// entry points build and zero a fresh 256-byte stack for every ray, which
 /// was 2.8 % of a cornell-box sample's instructions.
-pub(crate) struct Scratch(StackStack<UVec2, STACK_SIZE>);
+pub(crate) struct Scratch {
+    /// For obvhs' traversal (`traverse!`).
+    groups: StackStack<UVec2, STACK_SIZE>,
+    /// The walks through large geometry in progress ([`Walk`]), kept here
+    /// rather than set up for each packet of rays.
+    walks: [Slot; WALKS],
+}
+
+/// Room for one walk: the ray's id (from [`Geometry::walk_all`]'s
+/// caller), its state and its stack. The stack grows on first use: small
+/// scenes never touch it.
+struct Slot {
+    id: u32,
+    walk: Walk,
+    stack: Vec<Pending>,
+}
+
+/// How many rays' walks through a large tree [`Geometry::walk_all`]
+/// interleaves.
+const WALKS: usize = 8;
+
+/// Children of one node that a ray entered and has not visited yet, with
+/// the distance at which it enters each: a closest-hit ray that has found a
+/// hit nearer than a child's entry skips that child without reading it.
+/// On large meshes each skipped node is a cache miss saved.
+#[derive(Clone, Copy)]
+struct Pending {
+    /// obvhs' node group: the first child's index, and in the high byte the
+    /// children still to visit (by octant-ordered bit), the node's
+    /// internal-child mask below it.
+    group: UVec2,
+    /// Each child's entry distance, by child slot (as [`node_entries`] gives them).
+    entry: [f32; 8],
+}
 
 /// The ray's octant as obvhs' node test expects it (its private
 /// `ray_get_octant_inv4`): per byte, 4/2/1 where x/y/z are non-negative.
@@ -70,9 +103,9 @@ struct TraversalState<'a> {
 impl<'a> TraversalState<'a> {
     #[inline(always)]
     fn new(scratch: &'a mut Scratch, dir: glam::Vec3A) -> Self {
-        scratch.0.clear();
+        scratch.groups.clear();
         TraversalState {
-            stack: &mut scratch.0,
+            stack: &mut scratch.groups,
             current_group: UVec2::new(0, 0x8000_0000),
             primitive_group: UVec2::ZERO,
             oct_inv4: octant_inv4(dir),
@@ -168,14 +201,17 @@ fn prefetch_hits(bvh: &CwBvh, primitives: &[Primitive], node: &CwBvhNode, hitmas
     let _ = (bvh, primitives, node, hitmask);
 }
 
-/// Which children of `node` the ray enters: obvhs' CWBVH node test
-/// (`CwBvhNode::intersect_ray_simd`), the same arithmetic per child, with
-/// the hit mask assembled in SIMD instead of by a branch per child and a
-/// scalar extraction of its bits: on incoherent rays those eight branches
-/// mispredict. Equal masks are tested against obvhs' own test
-/// (`simd_node_test_hits_what_obvhs_hits`).
+/// Which children of `node` the ray enters, and the distance at which it
+/// enters each (by child slot; meaningful for the entered ones): the
+/// largest of the three slabs' near distances and obvhs' epsilon; a child
+/// is entered where that is at most the ray's `tmax`. On x86-64 this is
+/// obvhs' CWBVH node test (`CwBvhNode::intersect_ray_simd`), the same
+/// arithmetic per child, with the hit mask assembled in SIMD instead of by
+/// a branch per child and a scalar extraction of its bits: on incoherent
+/// rays those eight branches mispredict. Equal masks are tested against
+/// obvhs' own test (`simd_node_test_hits_what_obvhs_hits`).
 #[inline(always)]
-fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
+fn node_entries(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> (u32, [f32; 8]) {
     #[cfg(target_arch = "x86_64")]
     // SAFETY: SSE2 is part of x86-64; `get_unchecked` reads bytes 0..8 of 8-byte arrays.
     unsafe {
@@ -217,6 +253,7 @@ fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
             (&node.child_min_z, &node.child_max_z, rdz, diz, oz),
         ];
         let mut entered = [_mm_setzero_si128(); 2];
+        let mut entry = [0.0f32; 8];
         for (i, entered) in entered.iter_mut().enumerate() {
             let [(tmin_x, tmax_x), (tmin_y, tmax_y), (tmin_z, tmax_z)] =
                 axes.map(|(lo, hi, neg, inv, o)| slab(q(lo, i), q(hi, i), neg, inv, o));
@@ -224,6 +261,7 @@ fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
             let tmax = _mm_min_ps(tmax_x, _mm_min_ps(tmax_y, tmax_z));
             let tmin = _mm_max_ps(tmin, _mm_set1_ps(NODE_EPSILON));
             let tmax = _mm_min_ps(tmax, _mm_set1_ps(ray.tmax));
+            _mm_storeu_ps(entry.as_mut_ptr().add(4 * i), tmin);
             *entered = _mm_castps_si128(_mm_cmple_ps(tmin, tmax));
         }
         // Each entered child's bits shifted to their place (obvhs'
@@ -247,14 +285,34 @@ fn node_hits(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> u32 {
         let or = _mm_or_si128(lo, hi);
         let or = _mm_or_si128(or, _mm_shuffle_epi32::<0b01_00_11_10>(or));
         let or = _mm_or_si128(or, _mm_shuffle_epi32::<0b10_11_00_01>(or));
-        _mm_cvtsi128_si32(or) as u32
+        (_mm_cvtsi128_si32(or) as u32, entry)
     }
     #[cfg(not(target_arch = "x86_64"))]
-    node.intersect_ray(ray, oct_inv4)
+    {
+        // obvhs' portable test (`intersect_ray_basic`) per child, whose
+        // operations the SSE2 code above does four children at a time.
+        let dir_inv = node.compute_extent() * ray.inv_direction;
+        let org = (glam::Vec3A::from(node.p) - ray.origin) * ray.inv_direction;
+        let neg = ray.direction.cmplt(glam::Vec3A::ZERO);
+        let entry = std::array::from_fn(|child| {
+            let lo = glam::Vec3A::new(
+                node.child_min_x[child] as f32,
+                node.child_min_y[child] as f32,
+                node.child_min_z[child] as f32,
+            );
+            let hi = glam::Vec3A::new(
+                node.child_max_x[child] as f32,
+                node.child_max_y[child] as f32,
+                node.child_max_z[child] as f32,
+            );
+            let near = glam::Vec3A::select(neg, hi, lo);
+            (near * dir_inv + org).max_element().max(NODE_EPSILON)
+        });
+        (node.intersect_ray(ray, oct_inv4), entry)
+    }
 }
 
 /// obvhs' node test's lower bound on a child's entry distance (its private `EPSILON`).
-#[cfg(target_arch = "x86_64")]
 const NODE_EPSILON: f32 = 0.0001;
 
 /// Up to this many primitives, the BVH is built with obvhs' slow preset.
@@ -265,8 +323,8 @@ pub(crate) struct Geometry {
     /// In BVH order.
     primitives: Vec<Primitive>,
     /// Whether the tree and its primitives outgrow the caches
-    /// ([`LARGE_GEOMETRY_BYTES`]). Traversal then uses our node test and
-    /// prefetches what it hits, and both arrays sit in huge pages; on the
+    /// ([`LARGE_GEOMETRY_BYTES`]). Traversal then walks ([`Walk`]): our
+    /// node test, prefetching what it hits, and both arrays sit in huge pages; on the
     /// Cornell box, whose tree sits in L1, the prefetches were 4.5 % more
     /// instructions for nothing and obvhs' node test is faster.
     large: bool,
@@ -274,8 +332,8 @@ pub(crate) struct Geometry {
     flat: Option<FlatGeometry>,
 }
 
-/// Trees and primitives of more bytes than this are traversed with our node
-/// test ([`node_hits`]) and prefetching ([`prefetch_hits`]) and kept in huge pages
+/// Trees and primitives of more bytes than this are traversed by [`Walk`]s,
+/// with our node test ([`node_entries`]) and prefetching ([`prefetch_hits`]) and kept in huge pages
 /// ([`collect_in_huge_pages`]). Measured on height fields (2-core Xeon VM,
 /// 2 MiB of L2 per core): at 100k triangles (~10 MB) neither gained
 /// (prefetching lost a little on coherent rays); at 1M (~70 MB) prefetching
@@ -318,6 +376,151 @@ fn collect_in_huge_pages<T: Send>(
     // most of the cost.
     out.par_extend(items);
     out
+}
+
+/// One ray's walk through a large tree, a node at a time: obvhs' traversal
+/// order and node test (`traverse!`, [`node_entries`]), with two changes.
+///
+/// - A child that a node test found entered is skipped, unread, if the ray
+///   has since found a hit nearer than the child's entry distance (as
+///   Embree's traversal does). obvhs' instead fetches and tests such
+///   children against the shortened ray. A skipped child holds no nearer
+///   hit: any hit inside its box lies beyond the entry distance.
+/// - It stops after each node test, having prefetched what the test found,
+///   so that other rays' walks can run while those loads are on their way
+///   ([`Geometry::walk_all`]). Alone, a ray walks on at once.
+///
+/// A ray's hit does not depend on which other rays walk beside it, or
+/// whether any do: each walk is the same operations in the same order.
+struct Walk {
+    org: Vec3,
+    /// Unit length, −0 made +0 ([`positive_zeros`]).
+    dir: Vec3,
+    /// obvhs' form of the ray; its `tmax` shrinks to each nearer hit.
+    ray: Ray,
+    /// The ray's extent when it started: what counts as a hit.
+    tmax: f32,
+    /// See [`intersect_primitive`].
+    shear: Option<RayShear>,
+    oct_inv4: u32,
+    /// The node group being visited.
+    current: Pending,
+    /// Primitives of the last node's entered leaves, still to test.
+    primitives: UVec2,
+    /// The nearest hit so far.
+    hit: RayHit,
+    bary: (f32, f32),
+}
+
+/// The root, as obvhs starts: child bit 31 of a group based at node 0,
+/// entered at any distance.
+const ROOT: Pending = Pending {
+    group: UVec2::new(0, 0x8000_0000),
+    entry: [f32::NEG_INFINITY; 8],
+};
+
+impl Walk {
+    /// A walk along `org + t·dir`, t in (0, tmax), `dir` unit length, that
+    /// will push onto `stack` (emptied here).
+    #[inline(always)]
+    fn new(org: Vec3, dir: Vec3, tmax: f32, stack: &mut Vec<Pending>) -> Walk {
+        stack.clear();
+        let dir = positive_zeros(dir);
+        let ray = Ray::new(to_a(org), to_a(dir), 0.0, tmax);
+        Walk {
+            org,
+            dir,
+            oct_inv4: octant_inv4(ray.direction),
+            ray,
+            tmax,
+            shear: None,
+            current: ROOT,
+            primitives: UVec2::ZERO,
+            hit: RayHit::none(),
+            bary: (0.0, 0.0),
+        }
+    }
+
+    /// Tests the primitives the last node test found, then the next node
+    /// the ray enters, and prefetches what that test found. With `ANY` (a
+    /// shadow ray) the walk ends at the first hit, which is all it needs.
+    /// False once the walk is over.
+    #[inline(always)]
+    fn step<const ANY: bool>(
+        &mut self,
+        geometry: &Geometry,
+        bvh: &CwBvh,
+        stack: &mut Vec<Pending>,
+    ) -> bool {
+        while self.primitives.y != 0 {
+            let local = obvhs::cwbvh::firstbithigh(self.primitives.y);
+            self.primitives.y &= !(1u32 << local);
+            let id = self.primitives.x + local;
+            let prim = &geometry.primitives[id as usize];
+            if let Some((t, b1, b2)) = intersect_primitive(
+                prim,
+                self.org,
+                self.dir,
+                &mut self.shear,
+                self.ray.tmin,
+                self.ray.tmax,
+            ) {
+                // A reported hit is nearer than the current one.
+                self.hit.primitive_id = id;
+                self.hit.t = t;
+                self.bary = (b1, b2);
+                self.ray.tmax = t;
+                if ANY {
+                    return false;
+                }
+            }
+        }
+        // The next child to visit, from the current group or the stack.
+        loop {
+            if self.current.group.y & 0xff00_0000 == 0 {
+                match stack.pop() {
+                    Some(pending) => self.current = pending,
+                    None => return false,
+                }
+                continue;
+            }
+            let hits_imask = self.current.group.y;
+            let offset = obvhs::cwbvh::firstbithigh(hits_imask);
+            self.current.group.y &= !(1u32 << offset);
+            let slot = (offset - 24) ^ (self.oct_inv4 & 0xff);
+            // A shadow ray's extent never shrinks: nothing to skip.
+            if !ANY && self.current.entry[slot as usize] > self.ray.tmax {
+                continue;
+            }
+            if self.current.group.y & 0xff00_0000 != 0 {
+                stack.push(self.current);
+            }
+            let rank = (hits_imask & !(0xffff_ffffu32 << slot)).count_ones();
+            let node = &bvh.nodes[(self.current.group.x + rank) as usize];
+            let (mask, entry) = node_entries(node, &self.ray, self.oct_inv4);
+            prefetch_hits(bvh, &geometry.primitives, node, mask);
+            self.current = Pending {
+                group: UVec2::new(
+                    node.child_base_idx,
+                    (mask & 0xff00_0000) | node.imask as u32,
+                ),
+                entry,
+            };
+            self.primitives = UVec2::new(node.primitive_base_idx, mask & 0x00ff_ffff);
+            return true;
+        }
+    }
+
+    /// The nearest hit found (with `ANY`: a hit, if any).
+    #[inline(always)]
+    fn hit(&self) -> Option<Hit> {
+        (self.hit.t < self.tmax).then_some(Hit {
+            t: self.hit.t,
+            prim: self.hit.primitive_id,
+            b1: self.bary.0,
+            b2: self.bary.1,
+        })
+    }
 }
 
 impl Geometry {
@@ -397,7 +600,14 @@ impl Geometry {
 
     /// Traversal state to reuse across the rays one thread traces.
     pub(crate) fn scratch(&self) -> Scratch {
-        Scratch(StackStack::default())
+        Scratch {
+            groups: StackStack::default(),
+            walks: std::array::from_fn(|_| Slot {
+                id: 0,
+                walk: Walk::new(Vec3::ZERO, Vec3::X, 0.0, &mut Vec::new()),
+                stack: Vec::new(),
+            }),
+        }
     }
 
     /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit length.
@@ -410,11 +620,15 @@ impl Geometry {
         scratch: &mut Scratch,
     ) -> Option<Hit> {
         if self.large {
-            self.closest_hit::<true, false>(org, dir, tmax, scratch)
+            let bvh = self.bvh.as_ref()?;
+            let stack = &mut scratch.walks[0].stack;
+            let mut walk = Walk::new(org, dir, tmax, stack);
+            while walk.step::<false>(self, bvh, stack) {}
+            walk.hit()
         } else if self.flat.is_some() {
-            self.closest_hit::<false, true>(org, dir, tmax, scratch)
+            self.closest_hit::<true>(org, dir, tmax, scratch)
         } else {
-            self.closest_hit::<false, false>(org, dir, tmax, scratch)
+            self.closest_hit::<false>(org, dir, tmax, scratch)
         }
     }
 
@@ -422,41 +636,85 @@ impl Geometry {
     #[inline(always)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
         if self.large {
-            self.any_hit::<true>(org, dir, tmax, scratch)
+            let Some(bvh) = self.bvh.as_ref() else {
+                return false;
+            };
+            let stack = &mut scratch.walks[0].stack;
+            let mut walk = Walk::new(org, dir, tmax, stack);
+            while walk.step::<true>(self, bvh, stack) {}
+            walk.hit().is_some()
         } else {
-            self.any_hit::<false>(org, dir, tmax, scratch)
+            self.any_hit(org, dir, tmax, scratch)
         }
     }
 
-    /// The node test: on large geometry ours ([`node_hits`]), followed by
-    /// the prefetches of what it hit ([`prefetch_hits`]); on small scenes,
-    /// whose tree sits in L1 and whose rays branch alike, obvhs' own, whose
-    /// branches there predict well (the kernel bench's Cornell-box rays
-    /// took 90–94 ns with it against 103–107 ns with ours). Same masks.
+    /// Traces many rays, up to [`WALKS`] of them at a time: a step of each
+    /// walk in turn ([`Walk::step`]), so that while one ray's nodes and
+    /// primitives are on their way from memory the others compute.
+    /// `next` gives the rays (an id, origin, unit direction and extent;
+    /// none left: `None`), `done` gets each ray's id and closest hit (with
+    /// `ANY`, its first hit: a shadow ray's answer) in the order they end.
+    /// Each ray's hit is what [`intersect`](Self::intersect) (or
+    /// [`occluded`](Self::occluded)) gives it. On large geometry only,
+    /// where traversal waits on memory; elsewhere it traces one ray at a time.
     #[inline(always)]
-    fn node_test<const LARGE: bool>(
+    pub(crate) fn walk_all<const ANY: bool>(
         &self,
-        bvh: &CwBvh,
-        node: &CwBvhNode,
-        ray: &Ray,
-        oct_inv4: u32,
-    ) -> u32 {
-        if LARGE {
-            let mask = node_hits(node, ray, oct_inv4);
-            prefetch_hits(bvh, &self.primitives, node, mask);
-            mask
-        } else {
-            node.intersect_ray(ray, oct_inv4)
+        scratch: &mut Scratch,
+        mut next: impl FnMut() -> Option<(u32, Vec3, Vec3, f32)>,
+        mut done: impl FnMut(u32, Option<Hit>),
+    ) {
+        let bvh = match &self.bvh {
+            Some(bvh) if self.large => bvh,
+            _ => {
+                while let Some((id, org, dir, tmax)) = next() {
+                    let hit = if ANY {
+                        self.occluded(org, dir, tmax, scratch).then_some(Hit {
+                            t: 0.0,
+                            prim: 0,
+                            b1: 0.0,
+                            b2: 0.0,
+                        })
+                    } else {
+                        self.intersect(org, dir, tmax, scratch)
+                    };
+                    done(id, hit);
+                }
+                return;
+            }
+        };
+        let mut active = 0u32;
+        let mut more = true;
+        while more || active != 0 {
+            for (l, Slot { id, walk, stack }) in scratch.walks.iter_mut().enumerate() {
+                if active & (1 << l) == 0 {
+                    let Some((ray, org, dir, tmax)) = more.then(&mut next).flatten() else {
+                        more = false;
+                        continue;
+                    };
+                    (*id, *walk) = (ray, Walk::new(org, dir, tmax, stack));
+                    active |= 1 << l;
+                }
+                if !walk.step::<ANY>(self, bvh, stack) {
+                    done(*id, walk.hit());
+                    active &= !(1 << l);
+                }
+            }
         }
     }
 
+    /// Trees within the caches use obvhs' own node test
+    /// (`CwBvhNode::intersect_ray`): the Cornell box's sits in L1 and their rays branch alike, so its branches
+    /// predict well (the kernel bench's Cornell-box rays took 90–94 ns with
+    /// it against 103–107 ns with ours, [`node_entries`]). Same masks.
+    ///
     /// With `FLAT_ORDER` (scenes that also have a flat list), of equally
     /// near hits the one first in the flat list's order wins
     /// ([`FlatGeometry`]), so that a packet on an AVX2 CPU and this
     /// traversal on any other CPU return the same hit; otherwise the first
     /// found.
     #[inline(always)]
-    fn closest_hit<const LARGE: bool, const FLAT_ORDER: bool>(
+    fn closest_hit<const FLAT_ORDER: bool>(
         &self,
         org: Vec3,
         dir: Vec3,
@@ -476,7 +734,7 @@ impl Geometry {
             bvh,
             node,
             state,
-            self.node_test::<LARGE>(bvh, node, &ray, state.oct_inv4),
+            node.intersect_ray(&ray, state.oct_inv4),
             {
                 let id = state.primitive_id;
                 let prim = &self.primitives[id as usize];
@@ -511,13 +769,7 @@ impl Geometry {
     }
 
     #[inline(always)]
-    fn any_hit<const LARGE: bool>(
-        &self,
-        org: Vec3,
-        dir: Vec3,
-        tmax: f32,
-        scratch: &mut Scratch,
-    ) -> bool {
+    fn any_hit(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
         let Some(bvh) = self.bvh.as_ref() else {
             return false;
         };
@@ -533,7 +785,7 @@ impl Geometry {
                 bvh,
                 node,
                 state,
-                self.node_test::<LARGE>(bvh, node, &ray, state.oct_inv4),
+                node.intersect_ray(&ray, state.oct_inv4),
                 {
                     let prim = &self.primitives[state.primitive_id as usize];
                     let t = intersect_primitive(prim, org, dir, &mut shear, ray.tmin, ray.tmax)
@@ -640,7 +892,7 @@ mod tests {
             let oct = octant_inv4(ray.direction);
             for node in &bvh.nodes {
                 let mask = node.intersect_ray(&ray, oct);
-                assert_eq!(node_hits(node, &ray, oct), mask);
+                assert_eq!(node_entries(node, &ray, oct).0, mask);
                 hits += (mask != 0) as usize;
             }
         }
@@ -678,6 +930,77 @@ mod tests {
         assert!(
             hits > 2_000,
             "{hits} hits: the rays should meet the soup often"
+        );
+    }
+
+    #[test]
+    fn interleaved_walks_find_what_each_ray_finds_alone() {
+        let (prims, mut uniform) = soup(20_000);
+        let mut geometry = Geometry::build(prims);
+        geometry.large = true;
+        let rays: Vec<(Vec3, Vec3, f32)> = (0..5_000)
+            .map(|_| {
+                let org = Vec3::new(uniform(), uniform(), uniform()) * 1.4 - 0.2;
+                let dir = (Vec3::new(uniform(), uniform(), uniform()) - 0.5).normalize();
+                let tmax = if uniform() < 0.3 {
+                    f32::INFINITY
+                } else {
+                    2.0 * uniform()
+                };
+                (org, dir, tmax)
+            })
+            .collect();
+        let key =
+            |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()));
+        let mut scratch = geometry.scratch();
+        let alone: Vec<_> = rays
+            .iter()
+            .map(|&(o, d, t)| key(geometry.intersect(o, d, t, &mut scratch)))
+            .collect();
+        let blocked_alone: Vec<bool> = rays
+            .iter()
+            .map(|&(o, d, t)| geometry.occluded(o, d, t, &mut scratch))
+            .collect();
+        // Whole lists, and lists shorter than the number of walks.
+        for chunk in [rays.len(), 3] {
+            let (mut together, mut blocked) = (vec![None; rays.len()], vec![None; rays.len()]);
+            for (c, part) in rays.chunks(chunk).enumerate() {
+                let base = c * chunk;
+                let mut todo = part.iter().enumerate();
+                let mut next = || {
+                    todo.next()
+                        .map(|(i, &(o, d, t))| ((base + i) as u32, o, d, t))
+                };
+                geometry.walk_all::<false>(&mut scratch, &mut next, |i, hit| {
+                    assert!(
+                        together[i as usize].replace(key(hit)).is_none(),
+                        "ray {i} ended twice"
+                    );
+                });
+                let mut todo = part.iter().enumerate();
+                let next = || {
+                    todo.next()
+                        .map(|(i, &(o, d, t))| ((base + i) as u32, o, d, t))
+                };
+                geometry.walk_all::<true>(&mut scratch, next, |i, hit| {
+                    blocked[i as usize] = Some(hit.is_some());
+                });
+            }
+            let together: Vec<_> = together
+                .into_iter()
+                .map(|h| h.expect("every ray ends"))
+                .collect();
+            assert_eq!(together, alone);
+            let blocked: Vec<bool> = blocked
+                .into_iter()
+                .map(|b| b.expect("every ray ends"))
+                .collect();
+            assert_eq!(blocked, blocked_alone);
+        }
+        let hits = alone.iter().filter(|h| h.is_some()).count();
+        assert!(
+            hits > 500 && hits < 4_500,
+            "{hits} hits: too few or too many to test anything"
         );
     }
 

@@ -1014,3 +1014,87 @@ fn rays_with_negative_zero_components_hit_what_they_point_at() {
         );
     }
 }
+
+/// A wavy height field of `2·n²` triangles over [−1, 1]² (the throughput
+/// bench's).
+fn height_field(n: usize) -> SceneDesc {
+    let mut positions = Vec::with_capacity((n + 1) * (n + 1));
+    for j in 0..=n {
+        for i in 0..=n {
+            let (x, z) = (
+                i as f32 / n as f32 * 2.0 - 1.0,
+                j as f32 / n as f32 * 2.0 - 1.0,
+            );
+            positions.push([x, 0.1 * (7.0 * x).sin() * (5.0 * z).cos(), z]);
+        }
+    }
+    let mut triangles = Vec::with_capacity(2 * n * n);
+    for j in 0..n {
+        for i in 0..n {
+            let a = (j * (n + 1) + i) as u32;
+            let (b, c, d) = (a + 1, a + (n + 1) as u32, a + (n + 2) as u32);
+            triangles.extend([[a, c, b], [b, c, d]]);
+        }
+    }
+    let mut desc = furnace(0.5);
+    desc.shapes = vec![ShapeDesc::Mesh {
+        normals: None,
+        uvs: None,
+        positions,
+        triangles,
+        material: "white".into(),
+        emission: None,
+        transform: None,
+    }];
+    desc
+}
+
+#[test]
+fn casting_many_rays_answers_as_casting_them_one_by_one() {
+    // 583k triangles: beyond the size (32 MiB of tree and primitives) from
+    // which the rays' walks are interleaved; and the Cornell box, traced
+    // one ray at a time either way.
+    let large = Scene::build(&height_field(540)).unwrap();
+    let small = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
+    let mut state = 0x2545_f491u32;
+    let mut uniform = move || {
+        state = state.wrapping_mul(747_796_405).wrapping_add(2_891_336_453);
+        (state >> 8) as f32 / (1u32 << 24) as f32
+    };
+    // Origins just above the field, or inside the box ([−1, 1]³), from
+    // (u, v) in [0, 1)²; shadow rays' reach.
+    type Origin = fn(f32, f32) -> [f32; 3];
+    let over_the_field: Origin = |u, v| [2.0 * u - 1.0, 0.15, 2.0 * v - 1.0];
+    let in_the_box: Origin = |u, v| [1.9 * u - 0.95, 0.0, 1.9 * v - 0.95];
+    for (scene, origin, reach) in [(&large, over_the_field, 0.5), (&small, in_the_box, 1.0)] {
+        let mut rays: Vec<([f32; 3], [f32; 3])> = (0..20_000)
+            .map(|_| {
+                let o = origin(uniform(), uniform());
+                (o, [uniform() - 0.5, uniform() - 0.5, uniform() - 0.5])
+            })
+            .collect();
+        // Rays without a direction hit nothing, alone or in a batch.
+        rays[7].1 = [0.0; 3];
+        rays[12_345].1 = [f32::NAN, 0.0, 1.0];
+        let mut query = scene.ray_query();
+        let alone: Vec<Option<u32>> = rays
+            .iter()
+            .map(|&(o, d)| query.intersect(o, d).map(f32::to_bits))
+            .collect();
+        let mut many = vec![Some(-1.0); rays.len()];
+        query.intersect_many(&rays, &mut many);
+        let many: Vec<Option<u32>> = many.into_iter().map(|h| h.map(f32::to_bits)).collect();
+        assert_eq!(many, alone);
+        let hits = alone.iter().filter(|h| h.is_some()).count();
+        assert!(hits > 2_000, "{hits} hits: the rays test too little");
+        let shadow: Vec<_> = rays.iter().map(|&(o, d)| (o, d, reach)).collect();
+        let blocked_alone: Vec<bool> = shadow
+            .iter()
+            .map(|&(o, d, t)| query.occluded(o, d, t))
+            .collect();
+        let mut blocked = vec![true; rays.len()];
+        query.occluded_many(&shadow, &mut blocked);
+        assert_eq!(blocked, blocked_alone);
+        assert!(blocked.contains(&true) && blocked.contains(&false));
+    }
+}

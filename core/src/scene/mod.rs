@@ -600,14 +600,10 @@ impl RayQuery<'_> {
 
     #[inline(always)]
     fn intersect_portable(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
-        let d = Vec3::from(dir);
-        let len = d.length();
-        if !(len > 0.0 && len.is_finite()) {
-            return None;
-        }
+        let d = unit(dir)?;
         self.scene
             .geometry
-            .intersect(org.into(), d / len, f32::INFINITY, &mut self.scratch)
+            .intersect(org.into(), d, f32::INFINITY, &mut self.scratch)
             .map(|h| h.t)
     }
 
@@ -627,17 +623,104 @@ impl RayQuery<'_> {
         self.occluded_portable(org, dir, tmax)
     }
 
+    /// [`intersect`](Self::intersect) for each of `rays` (origin,
+    /// direction), into `hits` (as many), the same answers. On large meshes
+    /// it interleaves the rays' traversals, so that one ray's memory
+    /// latency overlaps the others' work: the faster way to cast many.
+    pub fn intersect_many(&mut self, rays: &[([f32; 3], [f32; 3])], hits: &mut [Option<f32>]) {
+        assert_eq!(rays.len(), hits.len(), "one hit per ray");
+        #[cfg(target_arch = "x86_64")]
+        if crate::render::cpu_is_x86_64_v2() {
+            // SAFETY: the CPU has the features the copy is compiled for.
+            return unsafe { self.intersect_many_x86_64_v2(rays, hits) };
+        }
+        self.intersect_many_portable(rays, hits)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
+    fn intersect_many_x86_64_v2(
+        &mut self,
+        rays: &[([f32; 3], [f32; 3])],
+        hits: &mut [Option<f32>],
+    ) {
+        self.intersect_many_portable(rays, hits)
+    }
+
+    #[inline(always)]
+    fn intersect_many_portable(&mut self, rays: &[([f32; 3], [f32; 3])], hits: &mut [Option<f32>]) {
+        let mut todo = rays.iter().enumerate();
+        self.scene.geometry.walk_all::<false>(
+            &mut self.scratch,
+            || {
+                todo.by_ref().find_map(|(i, &(org, dir))| {
+                    unit(dir).map(|d| (i as u32, org.into(), d, f32::INFINITY))
+                })
+            },
+            |i, hit| hits[i as usize] = hit.map(|h| h.t),
+        );
+        // Rays without a direction hit nothing.
+        for (hit, (_, dir)) in hits.iter_mut().zip(rays) {
+            if unit(*dir).is_none() {
+                *hit = None;
+            }
+        }
+    }
+
+    /// [`occluded`](Self::occluded) for each of `rays` (origin, direction,
+    /// extent), into `blocked` (as many), the same answers, interleaved as
+    /// [`intersect_many`](Self::intersect_many).
+    pub fn occluded_many(&mut self, rays: &[([f32; 3], [f32; 3], f32)], blocked: &mut [bool]) {
+        assert_eq!(rays.len(), blocked.len(), "one answer per ray");
+        #[cfg(target_arch = "x86_64")]
+        if crate::render::cpu_is_x86_64_v2() {
+            // SAFETY: the CPU has the features the copy is compiled for.
+            return unsafe { self.occluded_many_x86_64_v2(rays, blocked) };
+        }
+        self.occluded_many_portable(rays, blocked)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
+    fn occluded_many_x86_64_v2(
+        &mut self,
+        rays: &[([f32; 3], [f32; 3], f32)],
+        blocked: &mut [bool],
+    ) {
+        self.occluded_many_portable(rays, blocked)
+    }
+
+    #[inline(always)]
+    fn occluded_many_portable(&mut self, rays: &[([f32; 3], [f32; 3], f32)], blocked: &mut [bool]) {
+        blocked.fill(false);
+        let mut todo = rays.iter().enumerate();
+        self.scene.geometry.walk_all::<true>(
+            &mut self.scratch,
+            || {
+                todo.by_ref().find_map(|(i, &(org, dir, tmax))| {
+                    unit(dir).map(|d| (i as u32, org.into(), d, tmax))
+                })
+            },
+            |i, hit| blocked[i as usize] = hit.is_some(),
+        );
+    }
+
     #[inline(always)]
     fn occluded_portable(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
-        let d = Vec3::from(dir);
-        let len = d.length();
-        if !(len > 0.0 && len.is_finite()) {
-            return false;
-        }
+        let Some(d) = unit(dir) else { return false };
         self.scene
             .geometry
-            .occluded(org.into(), d / len, tmax, &mut self.scratch)
+            .occluded(org.into(), d, tmax, &mut self.scratch)
     }
+}
+
+/// A query's direction made unit length; `None` if it has none (zero,
+/// infinite or NaN), and such a ray hits nothing.
+#[inline(always)]
+fn unit(dir: [f32; 3]) -> Option<Vec3> {
+    let d = Vec3::from(dir);
+    let len = d.length();
+    (len > 0.0 && len.is_finite()).then(|| d / len)
 }
 
 /// The renderer's form of a texture description.
