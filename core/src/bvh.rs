@@ -333,13 +333,17 @@ pub(crate) struct Geometry {
 }
 
 /// Trees and primitives of more bytes than this are traversed by [`Walk`]s,
-/// with our node test ([`node_entries`]) and prefetching ([`prefetch_hits`]) and kept in huge pages
-/// ([`collect_in_huge_pages`]). Measured on height fields (2-core Xeon VM,
-/// 2 MiB of L2 per core): at 100k triangles (~10 MB) neither gained
-/// (prefetching lost a little on coherent rays); at 1M (~70 MB) prefetching
-/// gained 7–22 % on incoherent closest-hit and 13–23 % on incoherent
-/// shadow rays, huge pages another 9–14 % (5M: 13–15 %).
-const LARGE_GEOMETRY_BYTES: usize = 32 << 20;
+/// with our node test ([`node_entries`]) and prefetching ([`prefetch_hits`]),
+/// and kept in huge pages ([`collect_in_huge_pages`]). Measured on height
+/// fields (2-core Xeon VM, 2 MiB of L2 per core): at 1M triangles (~70 MB)
+/// prefetching gained 7–22 % on incoherent closest-hit and 13–23 % on
+/// incoherent shadow rays, huge pages another 9–14 % (5M: 13–15 %). At 100k
+/// (~7 MB) prefetching alone gained nothing, but the walks did (2026-12-16,
+/// three alternations of the throughput bench, M rays/s, one thread,
+/// incoherent closest hit 2.77–3.07 vs 2.59–2.90, shadow 3.50–3.68 vs
+/// 2.79–3.06; a render of two facing 50k-triangle fields 0.242 vs 0.214 M
+/// samples/s, medians of five), hence 4 MiB, about 60k triangles.
+const LARGE_GEOMETRY_BYTES: usize = 4 << 20;
 
 /// `items` collected into a vector whose memory the kernel is asked to
 /// back with 2 MiB pages (Linux's transparent huge pages, `madvise` mode,
@@ -1008,8 +1012,8 @@ mod tests {
     fn only_geometry_beyond_the_caches_counts_as_large() {
         let (small, _) = soup(1_000);
         assert!(!Geometry::build(small).large);
-        // 64-byte primitives: 600k of them alone are over 32 MiB.
-        let (large, _) = soup(600_000);
+        // 64-byte primitives: 80k of them alone are over 4 MiB.
+        let (large, _) = soup(80_000);
         assert!(Geometry::build(large).large);
     }
 }

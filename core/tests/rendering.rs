@@ -1051,10 +1051,10 @@ fn height_field(n: usize) -> SceneDesc {
 
 #[test]
 fn casting_many_rays_answers_as_casting_them_one_by_one() {
-    // 583k triangles: beyond the size (32 MiB of tree and primitives) from
+    // 97k triangles: beyond the size (4 MiB of tree and primitives) from
     // which the rays' walks are interleaved; and the Cornell box, traced
     // one ray at a time either way.
-    let large = Scene::build(&height_field(540)).unwrap();
+    let large = Scene::build(&height_field(220)).unwrap();
     let small = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
     let mut state = 0x2545_f491u32;
     let mut uniform = move || {
