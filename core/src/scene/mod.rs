@@ -649,6 +649,8 @@ impl RayQuery<'_> {
 
     #[inline(always)]
     fn intersect_many_portable(&mut self, rays: &[([f32; 3], [f32; 3])], hits: &mut [Option<f32>]) {
+        // Rays without a direction are never walked, and hit nothing.
+        hits.fill(None);
         let mut todo = rays.iter().enumerate();
         self.scene.geometry.walk_all::<false>(
             &mut self.scratch,
@@ -659,12 +661,6 @@ impl RayQuery<'_> {
             },
             |i, hit| hits[i as usize] = hit.map(|h| h.t),
         );
-        // Rays without a direction hit nothing.
-        for (hit, (_, dir)) in hits.iter_mut().zip(rays) {
-            if unit(*dir).is_none() {
-                *hit = None;
-            }
-        }
     }
 
     /// [`occluded`](Self::occluded) for each of `rays` (origin, direction,
@@ -692,6 +688,7 @@ impl RayQuery<'_> {
 
     #[inline(always)]
     fn occluded_many_portable(&mut self, rays: &[([f32; 3], [f32; 3], f32)], blocked: &mut [bool]) {
+        // As in `intersect_many_portable`.
         blocked.fill(false);
         let mut todo = rays.iter().enumerate();
         self.scene.geometry.walk_all::<true>(
