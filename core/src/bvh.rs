@@ -656,11 +656,13 @@ impl Geometry {
     /// walk in turn ([`Walk::step`]), so that while one ray's nodes and
     /// primitives are on their way from memory the others compute.
     /// `next` gives the rays (an id, origin, unit direction and extent;
-    /// none left: `None`), `done` gets each ray's id and closest hit (with
-    /// `ANY`, its first hit: a shadow ray's answer) in the order they end.
-    /// Each ray's hit is what [`intersect`](Self::intersect) (or
-    /// [`occluded`](Self::occluded)) gives it. On large geometry only,
-    /// where traversal waits on memory; elsewhere it traces one ray at a time.
+    /// none left: `None`), `done` gets each ray's id and closest hit in the
+    /// order they end; with `ANY` (shadow rays) only whether there is a hit
+    /// counts, and which one it is is unspecified (on geometry within the
+    /// caches, where [`occluded`](Self::occluded) reports none, a
+    /// placeholder). Each ray's answer is what [`intersect`](Self::intersect)
+    /// (or `occluded`) gives it. Interleaved on large geometry only, where
+    /// traversal waits on memory; elsewhere it traces one ray at a time.
     #[inline(always)]
     pub(crate) fn walk_all<const ANY: bool>(
         &self,
@@ -673,6 +675,7 @@ impl Geometry {
             _ => {
                 while let Some((id, org, dir, tmax)) = next() {
                     let hit = if ANY {
+                        // The placeholder: whether, not which.
                         self.occluded(org, dir, tmax, scratch).then_some(Hit {
                             t: 0.0,
                             prim: 0,
