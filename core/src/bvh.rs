@@ -624,11 +624,7 @@ impl Geometry {
         scratch: &mut Scratch,
     ) -> Option<Hit> {
         if self.large {
-            let bvh = self.bvh.as_ref()?;
-            let stack = &mut scratch.walks[0].stack;
-            let mut walk = Walk::new(org, dir, tmax, stack);
-            while walk.step::<false>(self, bvh, stack) {}
-            walk.hit()
+            self.walk_alone::<false>(org, dir, tmax, scratch)
         } else if self.flat.is_some() {
             self.closest_hit::<true>(org, dir, tmax, scratch)
         } else {
@@ -640,16 +636,27 @@ impl Geometry {
     #[inline(always)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
         if self.large {
-            let Some(bvh) = self.bvh.as_ref() else {
-                return false;
-            };
-            let stack = &mut scratch.walks[0].stack;
-            let mut walk = Walk::new(org, dir, tmax, stack);
-            while walk.step::<true>(self, bvh, stack) {}
-            walk.hit().is_some()
+            self.walk_alone::<true>(org, dir, tmax, scratch).is_some()
         } else {
             self.any_hit(org, dir, tmax, scratch)
         }
+    }
+
+    /// One ray's walk from start to end, in the first walk slot: a large
+    /// tree's traversal of one ray ([`Walk`]; with `ANY`, a shadow ray's).
+    #[inline(always)]
+    fn walk_alone<const ANY: bool>(
+        &self,
+        org: Vec3,
+        dir: Vec3,
+        tmax: f32,
+        scratch: &mut Scratch,
+    ) -> Option<Hit> {
+        let bvh = self.bvh.as_ref()?;
+        let stack = &mut scratch.walks[0].stack;
+        let mut walk = Walk::new(org, dir, tmax, stack);
+        while walk.step::<ANY>(self, bvh, stack) {}
+        walk.hit()
     }
 
     /// Traces many rays, up to [`WALKS`] of them at a time: a step of each
@@ -711,9 +718,10 @@ impl Geometry {
     }
 
     /// Trees within the caches use obvhs' own node test
-    /// (`CwBvhNode::intersect_ray`): the Cornell box's sits in L1 and their rays branch alike, so its branches
-    /// predict well (the kernel bench's Cornell-box rays took 90–94 ns with
-    /// it against 103–107 ns with ours, [`node_entries`]). Same masks.
+    /// (`CwBvhNode::intersect_ray`): where a tree sits in L1, as the
+    /// Cornell box's does, and rays branch alike, its branches predict well
+    /// (the kernel bench's Cornell-box rays took 90–94 ns with it against
+    /// 103–107 ns with ours, [`node_entries`]). Same masks.
     ///
     /// With `FLAT_ORDER` (scenes that also have a flat list), of equally
     /// near hits the one first in the flat list's order wins
