@@ -217,9 +217,12 @@ impl PacketHits {
     }
 }
 
-/// A packet's rays and nearest hits so far, in registers.
+/// A packet's rays and nearest hits so far, in registers. `ANY`: only
+/// whether each ray hits something is wanted (shadow rays), so a hit is
+/// recorded in `found` alone and `t` stays the ray's tmax: a lane's first
+/// hit below tmax decides it, whatever later primitives would find.
 #[cfg(target_arch = "x86_64")]
-struct Lanes {
+struct Lanes<const ANY: bool> {
     avx: Avx2,
     org: [F8; 3],
     dir: [F8; 3],
@@ -234,9 +237,9 @@ struct Lanes {
 }
 
 #[cfg(target_arch = "x86_64")]
-impl Lanes {
+impl<const ANY: bool> Lanes<ANY> {
     #[inline(always)]
-    fn new(avx: Avx2, rays: &RayPacket) -> Lanes {
+    fn new(avx: Avx2, rays: &RayPacket) -> Lanes<ANY> {
         let load = |v: &[[f32; LANES]; 3]| [avx.load(&v[0]), avx.load(&v[1]), avx.load(&v[2])];
         Lanes {
             avx,
@@ -253,6 +256,10 @@ impl Lanes {
     /// Keeps the new hits where `hit`.
     #[inline(always)]
     fn keep(&mut self, hit: M8, t: F8, prim: u32, b1: F8, b2: F8) {
+        if ANY {
+            self.found = self.found | hit;
+            return;
+        }
         self.t = hit.select(t, self.t);
         self.prim = hit.select_bits(prim, self.prim);
         self.b1 = hit.select(b1, self.b1);
@@ -395,7 +402,7 @@ impl Shear {
     /// each entry computed as glam computes `e(kx) − sx·e(kz)` and
     /// `sz·e(kz)`, so that zeros keep their signs.
     #[inline(always)]
-    fn new(lanes: &Lanes) -> Shear {
+    fn new<const ANY: bool>(lanes: &Lanes<ANY>) -> Shear {
         let avx = lanes.avx;
         let d = lanes.dir;
         let a = [d[0].abs(), d[1].abs(), d[2].abs()];
@@ -436,7 +443,7 @@ impl Shear {
     /// `shear · (p − org)` per lane, as glam's `Mat3A * Vec3A` rounds it:
     /// ((m₀·x + m₁·y) + m₂·z) per row.
     #[inline(always)]
-    fn transform(&self, lanes: &Lanes, p: Vec3) -> [F8; 3] {
+    fn transform<const ANY: bool>(&self, lanes: &Lanes<ANY>, p: Vec3) -> [F8; 3] {
         let avx = lanes.avx;
         let d = [
             avx.splat(p.x) - lanes.org[0],
@@ -455,7 +462,7 @@ impl FlatGeometry {
     /// The closest hit of each ray of the packet.
     #[inline(always)]
     pub(crate) fn closest_hits(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
-        let mut lanes = Lanes::new(avx, rays);
+        let mut lanes = Lanes::<false>::new(avx, rays);
         self.trace(&mut lanes, rays, u32::MAX);
         let hits = lanes.hits();
         avx.zero_upper();
@@ -466,7 +473,7 @@ impl FlatGeometry {
     /// lanes are not blocked).
     #[inline(always)]
     pub(crate) fn occluded_packet(&self, avx: Avx2, rays: &RayPacket) -> u32 {
-        let mut lanes = Lanes::new(avx, rays);
+        let mut lanes = Lanes::<true>::new(avx, rays);
         let wanted = lanes.t.gt(avx.splat(0.0)).bits();
         self.trace(&mut lanes, rays, wanted);
         let blocked = lanes.found.bits();
@@ -478,7 +485,7 @@ impl FlatGeometry {
     /// [`closest_hit`](Self::closest_hit); stops once the lanes with a hit
     /// are `enough`.
     #[inline(always)]
-    fn trace(&self, lanes: &mut Lanes, rays: &RayPacket, enough: u32) {
+    fn trace<const ANY: bool>(&self, lanes: &mut Lanes<ANY>, rays: &RayPacket, enough: u32) {
         for (q, index) in &self.parallelograms {
             lanes.parallelogram(q, *index);
             if lanes.found.bits() == enough {
