@@ -60,8 +60,20 @@ impl Material {
         !matches!(self, Material::Dielectric(_))
     }
 
-    #[inline]
+    /// Diffuse, the common case and a few instructions, inline; the
+    /// glossy materials out of line ([`eval_glossy`](Self::eval_glossy)).
+    /// Inlined whole, LLVM kept the call out of line, compiled for the
+    /// baseline CPU rather than the render loop's copy.
+    #[inline(always)]
     pub(crate) fn eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
+        match self {
+            Material::Diffuse(m) => m.eval(wo, wi),
+            _ => self.eval_glossy(wo, wi),
+        }
+    }
+
+    #[inline(never)]
+    fn eval_glossy(&self, wo: Vec3, wi: Vec3) -> Vec3 {
         match self {
             Material::Diffuse(m) => m.eval(wo, wi),
             Material::Conductor(m) => m.eval(wo, wi),
@@ -69,8 +81,17 @@ impl Material {
         }
     }
 
-    #[inline]
+    /// As [`eval`](Self::eval): diffuse inline, the rest out of line.
+    #[inline(always)]
     pub(crate) fn pdf(&self, wo: Vec3, wi: Vec3) -> f32 {
+        match self {
+            Material::Diffuse(m) => m.pdf(wo, wi),
+            _ => self.pdf_glossy(wo, wi),
+        }
+    }
+
+    #[inline(never)]
+    fn pdf_glossy(&self, wo: Vec3, wi: Vec3) -> f32 {
         match self {
             Material::Diffuse(m) => m.pdf(wo, wi),
             Material::Conductor(m) => m.pdf(wo, wi),
