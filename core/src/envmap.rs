@@ -228,7 +228,10 @@ mod tests {
         for c in 0..3 {
             data[(w as usize + 5) * 3 + c] = 20.0; // a bright texel above it
         }
-        EnvMap::new(Texture::linear(w, h, data), Mat3::from_rotation_y(0.7))
+        // A test's rotation may take the platform's trigonometry.
+        #[allow(clippy::disallowed_methods)]
+        let rotation = Mat3::from_rotation_y(0.7);
+        EnvMap::new(Texture::linear(w, h, data), rotation)
     }
 
     #[test]

@@ -1318,8 +1318,17 @@ fn import_stage(
     };
     let up = match up_axis.as_str() {
         "Y" => DMat4::IDENTITY,
-        // Z-up → Y-up: (x, y, z) ↦ (x, z, −y).
-        "Z" => DMat4::from_rotation_x(-std::f64::consts::FRAC_PI_2),
+        // Z-up → Y-up: (x, y, z) ↦ (x, z, −y). glam's `from_rotation_x`,
+        // with libm's sine and cosine (as everywhere in the core).
+        "Z" => {
+            let (sin, cos) = libm::sincos(-std::f64::consts::FRAC_PI_2);
+            DMat4::from_cols(
+                glam::DVec4::X,
+                glam::DVec4::new(0.0, cos, sin, 0.0),
+                glam::DVec4::new(0.0, -sin, cos, 0.0),
+                glam::DVec4::W,
+            )
+        }
         other => return Err(malformed(name, format!("upAxis `{other}` must be Y or Z"))),
     };
     let root = DMat4::from_scale(DVec3::splat(meters_per_unit)) * up;

@@ -701,10 +701,7 @@ impl TransformDesc {
         let t = glam::Mat4::from_translation(self.translate.unwrap_or([0.0; 3]).into());
         let r = match &self.rotate {
             Some(r) if glam::Vec3::from(r.axis).length_squared() > 1e-12 => {
-                glam::Mat4::from_axis_angle(
-                    glam::Vec3::from(r.axis).normalize(),
-                    r.degrees.to_radians(),
-                )
+                axis_angle(glam::Vec3::from(r.axis).normalize(), r.degrees.to_radians())
             }
             _ => glam::Mat4::IDENTITY,
         };
@@ -793,4 +790,39 @@ impl LightDesc {
             }
         }
     }
+}
+
+/// glam's `Mat4::from_axis_angle` (`axis` unit length), term for term, with
+/// libm's sine and cosine: the platform's would make a scene's bits depend
+/// on the machine that builds it.
+fn axis_angle(axis: glam::Vec3, angle: f32) -> glam::Mat4 {
+    use glam::Vec4;
+    let (sin, cos) = libm::sincosf(angle);
+    let axis_sin = axis * sin;
+    let axis_sq = axis * axis;
+    let omc = 1.0 - cos;
+    let xyomc = axis.x * axis.y * omc;
+    let xzomc = axis.x * axis.z * omc;
+    let yzomc = axis.y * axis.z * omc;
+    glam::Mat4::from_cols(
+        Vec4::new(
+            axis_sq.x * omc + cos,
+            xyomc + axis_sin.z,
+            xzomc - axis_sin.y,
+            0.0,
+        ),
+        Vec4::new(
+            xyomc - axis_sin.z,
+            axis_sq.y * omc + cos,
+            yzomc + axis_sin.x,
+            0.0,
+        ),
+        Vec4::new(
+            xzomc + axis_sin.y,
+            yzomc - axis_sin.x,
+            axis_sq.z * omc + cos,
+            0.0,
+        ),
+        Vec4::W,
+    )
 }
