@@ -7,6 +7,9 @@
 //! code (`farm_core::kernels` wraps it); inputs are precomputed so only the
 //! kernel is timed. Figures are printed, not asserted.
 
+// A benchmark's inputs may take the platform's maths library (clippy.toml).
+#![allow(clippy::disallowed_methods)]
+
 use std::hint::black_box;
 use std::time::Instant;
 

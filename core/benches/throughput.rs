@@ -13,6 +13,9 @@
 //! Set `BENCH_QUICK=1` for a smaller run, `BENCH_SIZES` for other meshes
 //! (below) and `BENCH_RAYS` for another batch size.
 
+// A benchmark's inputs may take the platform's maths library (clippy.toml).
+#![allow(clippy::disallowed_methods)]
+
 use std::time::Instant;
 
 use farm_core::scene::{CameraDesc, MaterialDesc, ShapeDesc};

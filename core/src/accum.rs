@@ -560,6 +560,8 @@ impl TileSums {
 }
 
 #[cfg(test)]
+// Tests may take the platform's maths library (clippy.toml).
+#[allow(clippy::disallowed_methods)]
 mod tests {
     use super::*;
 

@@ -609,6 +609,8 @@ impl LightDistribution {
 }
 
 #[cfg(test)]
+// Tests may take the platform's maths library (clippy.toml).
+#[allow(clippy::disallowed_methods)]
 mod tests {
     use super::*;
     use crate::stats_test::{TestRng, chi2_directions};

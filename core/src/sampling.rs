@@ -166,6 +166,8 @@ impl Frame {
 }
 
 #[cfg(test)]
+// Tests may take the platform's maths library (clippy.toml).
+#[allow(clippy::disallowed_methods)]
 mod tests {
     use super::*;
 

@@ -2,6 +2,8 @@
 //! Pearson χ² test of sampled directions against the density the sampler
 //! claims, on an equal-area (cos θ, φ) grid — the approach of Mitsuba's
 //! `chi2.py` and pbrt-v3's `bsdfs` test.
+// Tests may take the platform's maths library (clippy.toml).
+#![allow(clippy::disallowed_methods)]
 
 use std::f64::consts::PI;
 

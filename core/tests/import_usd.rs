@@ -2,6 +2,9 @@
 //! the course framework renders as a Cornell box, and the same box built by
 //! hand in our JSON format renders to the same image within noise.
 
+// Tests may take the platform's maths library (clippy.toml).
+#![allow(clippy::disallowed_methods)]
+
 mod common;
 
 use common::bundle;

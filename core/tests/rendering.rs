@@ -2,6 +2,9 @@
 //! white furnaces, analytic direct lighting, agreement between integrators,
 //! watertightness, and the determinism contract (bit-identical splits).
 
+// Tests may take the platform's maths library (clippy.toml).
+#![allow(clippy::disallowed_methods)]
+
 use farm_core::scene::{CameraDesc, LightDesc, MaterialDesc, RotateDesc, ShapeDesc, TransformDesc};
 use farm_core::{
     ImageJob, IntegratorKind, PixelSums, RectLightSampling, RenderSettings, SampleRange, Scene,

@@ -1,5 +1,7 @@
 //! Every BSDF sampler against its own pdf (χ²), eval/pdf consistency of the
 //! sample records, reciprocity, and energy conservation.
+// Tests may take the platform's maths library (clippy.toml).
+#![allow(clippy::disallowed_methods)]
 
 use glam::{Vec2, Vec3};
 

@@ -68,7 +68,7 @@ pub(crate) fn framing_camera(min: glam::Vec3, max: glam::Vec3) -> crate::scene::
     let center = (min + max) * 0.5;
     let radius = ((max - min).length() * 0.5).max(1e-3);
     let fov = 40.0f32;
-    let distance = radius / (fov.to_radians() * 0.5).sin();
+    let distance = radius / libm::sinf(fov.to_radians() * 0.5);
     crate::scene::CameraDesc::pinhole(
         (center + glam::Vec3::new(0.0, 0.0, distance)).to_array(),
         center.to_array(),

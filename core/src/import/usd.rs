@@ -957,7 +957,7 @@ impl Reader<'_> {
         if !(focal > 0.0 && vertical > 0.0) {
             return Err(self.err(prim, "focalLength and verticalAperture must be > 0"));
         }
-        let fov = (2.0 * (vertical / (2.0 * focal)).atan()).to_degrees() as f32;
+        let fov = (2.0 * libm::atan(vertical / (2.0 * focal))).to_degrees() as f32;
         // An orthographic camera's aperture is its view window, in tenths
         // of a scene unit like every filmback size (GfCamera::GetFrustum).
         let orthographic_height = orthographic.then(|| {
@@ -1032,7 +1032,7 @@ impl Reader<'_> {
                 .or(self.value(prim, "normalize")?),
             Some(Value::Bool(true))
         );
-        let radiance = color * intensity * 2f64.powf(exposure);
+        let radiance = color * intensity * libm::pow(2.0, exposure);
         if radiance.min_element() < 0.0 || !radiance.is_finite() {
             return Err(self.err(
                 prim,
@@ -1073,8 +1073,8 @@ impl Reader<'_> {
                     // Clockwise seen from +Z, so the disk faces −Z.
                     let a = -(i as f64) * std::f64::consts::TAU / DISK_SEGMENTS as f64;
                     positions.push(world.transform_point3(DVec3::new(
-                        r * a.cos(),
-                        r * a.sin(),
+                        r * libm::cos(a),
+                        r * libm::sin(a),
                         0.0,
                     )));
                 }
@@ -1146,7 +1146,8 @@ impl Reader<'_> {
                 if direction == DVec3::ZERO {
                     return Err(self.err(prim, "DistantLight transform is singular"));
                 }
-                let solid_angle = std::f64::consts::TAU * (1.0 - (angle.to_radians() * 0.5).cos());
+                let solid_angle =
+                    std::f64::consts::TAU * (1.0 - libm::cos(angle.to_radians() * 0.5));
                 let irradiance = if normalize {
                     radiance
                 } else {

@@ -11,13 +11,13 @@ fn srgb(linear: f32) -> f32 {
     if linear <= 0.0031308 {
         12.92 * linear
     } else {
-        1.055 * linear.powf(1.0 / 2.4) - 0.055
+        1.055 * libm::powf(linear, 1.0 / 2.4) - 0.055
     }
 }
 
 /// 8-bit sRGB bytes of the mean image, row-major RGB.
 pub fn tonemap(sums: &TileSums, exposure: f32) -> Vec<u8> {
-    let scale = exposure.exp2();
+    let scale = libm::exp2f(exposure);
     sums.mean_rgb()
         .into_iter()
         .map(|v| {

@@ -511,6 +511,8 @@ impl FlatGeometry {
 }
 
 #[cfg(test)]
+// Tests may take the platform's maths library (clippy.toml).
+#[allow(clippy::disallowed_methods)]
 pub(crate) mod tests {
     use super::*;
     use crate::bvh::Geometry;

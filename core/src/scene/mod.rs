@@ -448,9 +448,9 @@ impl Scene {
                     position: position.into(),
                     direction: Vec3::from(direction).normalize(),
                     intensity: intensity.into(),
-                    // In f64, rounded once: the same f32 whichever libm variant runs.
-                    cos_inner: (inner_angle_degrees as f64).to_radians().cos() as f32,
-                    cos_outer: (outer_angle_degrees as f64).to_radians().cos() as f32,
+                    // In f64, rounded once.
+                    cos_inner: libm::cos((inner_angle_degrees as f64).to_radians()) as f32,
+                    cos_outer: libm::cos((outer_angle_degrees as f64).to_radians()) as f32,
                 },
                 LightDesc::Distant {
                     direction,
