@@ -62,8 +62,9 @@ impl Material {
 
     /// Diffuse, the common case and a few instructions, inline; the
     /// glossy materials out of line ([`eval_glossy`](Self::eval_glossy)).
-    /// Inlined whole, LLVM kept the call out of line, compiled for the
-    /// baseline CPU rather than the render loop's copy.
+    /// With the whole match merely `#[inline]`, LLVM kept it a call,
+    /// compiled for the baseline CPU rather than into the render loop's
+    /// copy (cornell-box: −2.6 % instructions this way).
     #[inline(always)]
     pub(crate) fn eval(&self, wo: Vec3, wi: Vec3) -> Vec3 {
         match self {
