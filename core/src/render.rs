@@ -485,11 +485,14 @@ mod tests {
             // (On a CPU without AVX2 that copy never runs, so there is
             // nothing to compare.)
             if let Some(avx) = crate::packet::tests::avx2_or_say_why_not() {
-                // SAFETY: the CPU has the features (the token says so).
-                let packets = render_rows(&scene, &settings, |row, out| unsafe {
-                    row.render_avx2(flat, avx, out)
-                });
-                assert_eq!(portable, packets);
+                // With and without the AVX-512 packet tests, where the CPU has them.
+                for avx in [avx, avx.without_avx512()] {
+                    // SAFETY: the CPU has the features (the token says so).
+                    let packets = render_rows(&scene, &settings, |row, out| unsafe {
+                        row.render_avx2(flat, avx, out)
+                    });
+                    assert_eq!(portable, packets);
+                }
             }
         }
     }

@@ -15,12 +15,34 @@ pub(crate) const LANES: usize = 8;
 
 /// Proof that the CPU runs AVX and AVX2 instructions.
 #[derive(Clone, Copy, Debug)]
-pub(crate) struct Avx2(());
+pub(crate) struct Avx2 {
+    /// Whether it runs AVX-512 F, VL, BW and DQ too: the packet tests then
+    /// run in a copy compiled for them ([`crate::packet`]).
+    avx512: bool,
+}
 
 impl Avx2 {
     #[inline]
     pub(crate) fn detect() -> Option<Avx2> {
-        (is_x86_feature_detected!("avx") && is_x86_feature_detected!("avx2")).then_some(Avx2(()))
+        (is_x86_feature_detected!("avx") && is_x86_feature_detected!("avx2")).then(|| Avx2 {
+            avx512: is_x86_feature_detected!("avx512f")
+                && is_x86_feature_detected!("avx512vl")
+                && is_x86_feature_detected!("avx512bw")
+                && is_x86_feature_detected!("avx512dq"),
+        })
+    }
+
+    /// Whether the CPU has the AVX-512 subsets [`Avx2::avx512`] names.
+    #[inline(always)]
+    pub(crate) fn has_avx512(self) -> bool {
+        self.avx512
+    }
+
+    /// The same token, its AVX-512 unused: for tests of the AVX2 copies on
+    /// a CPU that has both.
+    #[cfg(test)]
+    pub(crate) fn without_avx512(self) -> Avx2 {
+        Avx2 { avx512: false }
     }
 }
 

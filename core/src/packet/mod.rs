@@ -459,9 +459,38 @@ impl Shear {
 
 #[cfg(target_arch = "x86_64")]
 impl FlatGeometry {
-    /// The closest hit of each ray of the packet.
+    /// The closest hit of each ray of the packet. On CPUs with AVX-512 the
+    /// tests run in a copy compiled for it ([`closest_hits_avx512`]).
+    ///
+    /// [`closest_hits_avx512`]: Self::closest_hits_avx512
     #[inline(always)]
     pub(crate) fn closest_hits(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
+        if avx.has_avx512() {
+            // SAFETY: the token says the CPU has these AVX-512 subsets.
+            return unsafe { self.closest_hits_avx512(avx, rays) };
+        }
+        self.closest_hits_avx2(avx, rays)
+    }
+
+    /// [`closest_hits`](Self::closest_hits) with AVX-512 F, VL, BW and DQ
+    /// enabled: the same eight-lane operations, but LLVM then has 32
+    /// vector registers, compares into mask registers and three-input
+    /// logic (`vpternlogd`), so each primitive's test takes fewer
+    /// instructions. The same IEEE operations (no FMA), so the same bits.
+    /// Out of line: a function with more features cannot be inlined into
+    /// the render loop's AVX2 copy (the call costs nothing measurable: the
+    /// AVX2 tests out of line were level with them inline). The whole
+    /// render loop compiled with AVX-512 was 4 % slower.
+    #[inline(never)]
+    #[target_feature(
+        enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2,avx512f,avx512vl,avx512bw,avx512dq"
+    )]
+    fn closest_hits_avx512(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
+        self.closest_hits_avx2(avx, rays)
+    }
+
+    #[inline(always)]
+    fn closest_hits_avx2(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
         let mut lanes = Lanes::<false>::new(avx, rays);
         self.trace(&mut lanes, rays, u32::MAX);
         let hits = lanes.hits();
@@ -470,9 +499,27 @@ impl FlatGeometry {
     }
 
     /// Which rays of the packet something blocks, as a bit per lane (empty
-    /// lanes are not blocked).
+    /// lanes are not blocked). Dispatched as [`closest_hits`](Self::closest_hits).
     #[inline(always)]
     pub(crate) fn occluded_packet(&self, avx: Avx2, rays: &RayPacket) -> u32 {
+        if avx.has_avx512() {
+            // SAFETY: the token says the CPU has these AVX-512 subsets.
+            return unsafe { self.occluded_packet_avx512(avx, rays) };
+        }
+        self.occluded_packet_avx2(avx, rays)
+    }
+
+    /// See [`closest_hits_avx512`](Self::closest_hits_avx512).
+    #[inline(never)]
+    #[target_feature(
+        enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2,avx512f,avx512vl,avx512bw,avx512dq"
+    )]
+    fn occluded_packet_avx512(&self, avx: Avx2, rays: &RayPacket) -> u32 {
+        self.occluded_packet_avx2(avx, rays)
+    }
+
+    #[inline(always)]
+    fn occluded_packet_avx2(&self, avx: Avx2, rays: &RayPacket) -> u32 {
         let mut lanes = Lanes::<true>::new(avx, rays);
         let wanted = lanes.t.gt(avx.splat(0.0)).bits();
         self.trace(&mut lanes, rays, wanted);
@@ -656,6 +703,14 @@ pub(crate) mod tests {
         let Some(avx) = avx2_or_say_why_not() else {
             return;
         };
+        // Both copies of the tests where the CPU has AVX-512.
+        for avx in [avx, avx.without_avx512()] {
+            hits_alone(avx);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn hits_alone(avx: Avx2) {
         for geometry in scenes() {
             let flat = FlatGeometry::new(geometry.primitives()).unwrap();
             for chunk in rays(20_000).chunks(LANES) {
@@ -688,11 +743,13 @@ pub(crate) mod tests {
         let flat = FlatGeometry::new(geometry.primitives()).unwrap();
         let mut packet = RayPacket::default();
         packet.set(3, Vec3::new(0.0, 0.0, 3.9), Vec3::NEG_Z, f32::INFINITY);
-        let hits = flat.closest_hits(avx, &packet);
-        for l in 0..LANES {
-            assert_eq!(hits.get(l).is_some(), l == 3);
+        for avx in [avx, avx.without_avx512()] {
+            let hits = flat.closest_hits(avx, &packet);
+            for l in 0..LANES {
+                assert_eq!(hits.get(l).is_some(), l == 3);
+            }
+            assert_eq!(flat.occluded_packet(avx, &packet), 1 << 3);
         }
-        assert_eq!(flat.occluded_packet(avx, &packet), 1 << 3);
     }
 
     #[test]
