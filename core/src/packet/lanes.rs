@@ -86,11 +86,13 @@ impl Avx2 {
 
 impl Avx2 {
     /// Clears the upper halves of the AVX registers (`vzeroupper`). Call
-    /// when the packet work is done: the scalar code after it runs
-    /// non-VEX SSE instructions too (libm's `sqrtf` is an inline-asm
-    /// `sqrtss`, out of LLVM's sight), and each of those, with the upper
-    /// halves dirty, pays a state transition — 14 % of the render's time
-    /// before this call.
+    /// when the packet work is done. It was needed while glam took its
+    /// square roots from libm, an inline-asm legacy `sqrtss` out of LLVM's
+    /// sight that, with the upper halves dirty, paid a state transition
+    /// each time (14 % of the render's time before this call). glam no
+    /// longer does (core/Cargo.toml); the call stays as a guard for libm
+    /// code inlined into the scalar steps, whose own `sqrt` is the same
+    /// assembly.
     #[inline(always)]
     pub(crate) fn zero_upper(self) {
         unsafe { _mm256_zeroupper() }
