@@ -17,7 +17,7 @@ use glam::{Vec2, Vec3};
 use super::{Params, Strategy};
 use crate::bsdf::Material;
 use crate::bvh::{Hit, Scratch};
-use crate::light::LightDistribution;
+use crate::light::LightSample;
 use crate::sampler::Sampler;
 use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
@@ -202,6 +202,30 @@ impl ShadowRay {
     }
 }
 
+/// A light chosen and sampled from `p` for next-event estimation, with
+/// the probability of the choice; `None` where the sample contributes
+/// nothing (no light, a zero or invalid density, no radiance).
+#[inline(always)]
+fn sample_light(
+    scene: &Scene,
+    params: &Params,
+    p: Vec3,
+    u: &VertexSamples,
+) -> Option<(LightSample, f32)> {
+    let choice = if params.strategy == Strategy::Bsdf {
+        &scene.delta_light_choice
+    } else {
+        &scene.light_choice
+    };
+    let (index, pmf) = choice.sample_with(|| u.light_choice())?;
+    let light = &scene.lights[index as usize];
+    let ls = light.sample(p, u.light, params.rect)?;
+    if ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite() {
+        return None;
+    }
+    Some((ls, pmf))
+}
+
 /// One light-sampling estimate of direct light at a vertex (`wo` local),
 /// without its visibility: the shadow ray that decides it and its value
 /// times `beta`, or `None` where the estimate is zero whatever the ray finds.
@@ -210,7 +234,6 @@ impl ShadowRay {
 fn sample_direct(
     scene: &Scene,
     params: &Params,
-    choice: &LightDistribution,
     mat: &Material,
     frame: &Frame,
     // The geometric normal when the frame is about a shading normal.
@@ -220,12 +243,7 @@ fn sample_direct(
     u: &VertexSamples,
     beta: Vec3,
 ) -> Option<ShadowRay> {
-    let (index, pmf) = choice.sample_with(|| u.light_choice())?;
-    let light = &scene.lights[index as usize];
-    let ls = light.sample(p, u.light, params.rect)?;
-    if ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite() {
-        return None;
-    }
+    let (ls, pmf) = sample_light(scene, params, p, u)?;
     let wi = frame.to_local(ls.wi);
     // With a shading normal, the geometric normal still decides whether
     // light arrives from the side the BSDF lobe is on; otherwise light
@@ -431,6 +449,22 @@ impl Path {
         params: &Params,
         hit: Option<Hit>,
     ) -> (Option<ShadowRay>, bool) {
+        match self.arrive(scene, params, hit) {
+            Some(at) => self.scatter::<DRAW>(scene, params, &at),
+            None => (None, false),
+        }
+    }
+
+    /// The first half of a step: adds what the ray sees at `hit` (an
+    /// emitter or the environment) and returns the vertex the path
+    /// scatters at, or `None` where it ends there.
+    #[inline(always)]
+    fn arrive<'s>(
+        &mut self,
+        scene: &'s Scene,
+        params: &Params,
+        hit: Option<Hit>,
+    ) -> Option<Arrival<'s>> {
         debug_assert_eq!(
             self.u.vertex, self.vertex,
             "the vertex's samples were not given"
@@ -463,7 +497,7 @@ impl Path {
                 });
                 self.l += self.beta * light.radiance(dir) * w;
             }
-            return (None, false);
+            return None;
         };
         let prim = &scene.geometry.primitives()[hit.prim as usize];
         let (p, n) = surface(prim, hit.t, hit.b1, hit.b2, org, dir);
@@ -476,35 +510,44 @@ impl Path {
             self.l += self.beta * light.radiance(dir) * w;
         }
         if self.depth >= params.max_depth || self.last_segment {
-            return (None, false);
+            return None;
         }
+        // (Shading changes a material's parameters, never its kind.)
+        if scene.materials[prim.material as usize].one_sided() && !front {
+            return None; // the back of a one-sided surface is a black absorber
+        }
+        Some(Arrival { prim, hit, p, n })
+    }
+
+    /// The second half of a step, at the vertex [`arrive`](Self::arrive)
+    /// found: samples the light (the shadow ray returned, if any) and the
+    /// BSDF (the next ray). Returns whether the path goes on.
+    #[inline(always)]
+    fn scatter<const DRAW: bool>(
+        &mut self,
+        scene: &Scene,
+        params: &Params,
+        at: &Arrival,
+    ) -> (Option<ShadowRay>, bool) {
+        let Arrival { prim, hit, p, n } = *at;
         // Only primitives with attributes (or textured materials) need
         // shading work; the rest use their material as it is.
         let shaded;
         let (mat, shading_normal) = if prim.attributes == NO_ATTRIBUTES {
             (&scene.materials[prim.material as usize], None)
         } else {
-            let (m, ns) = shade(scene, prim, &hit, p, n, -dir);
+            let (m, ns) = shade(scene, prim, &hit, p, n, -self.dir);
             shaded = m;
             (&shaded, ns)
         };
-        if mat.one_sided() && !front {
-            return (None, false); // the back of a one-sided surface is a black absorber
-        }
         let frame = Frame::new(shading_normal.unwrap_or(n));
-        let wo = frame.to_local(-dir);
+        let wo = frame.to_local(-self.dir);
         let u = &self.u;
         let mut shadow = None;
         if !mat.is_delta() {
-            let choice = if params.strategy == Strategy::Bsdf {
-                &scene.delta_light_choice
-            } else {
-                &scene.light_choice
-            };
             shadow = sample_direct(
                 scene,
                 params,
-                choice,
                 mat,
                 &frame,
                 shading_normal.map(|_| n),
@@ -547,6 +590,16 @@ impl Path {
         }
         (shadow, true)
     }
+}
+
+/// A vertex a path scatters at: the primitive its ray hit and where.
+#[derive(Clone, Copy)]
+struct Arrival<'s> {
+    prim: &'s Primitive,
+    hit: Hit,
+    /// The surface point and geometric normal (see [`surface`]).
+    p: Vec3,
+    n: Vec3,
 }
 
 /// Radiance arriving at the camera along `org + t·dir`, t < `tmax` (the
