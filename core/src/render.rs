@@ -10,9 +10,9 @@ use rayon::prelude::*;
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
 use crate::bvh::Scratch;
 use crate::camera::Camera;
-#[cfg(target_arch = "x86_64")]
-use crate::integrator::Path;
 use crate::integrator::{Params, radiance};
+#[cfg(target_arch = "x86_64")]
+use crate::integrator::{Path, step_lanes};
 #[cfg(target_arch = "x86_64")]
 use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
 #[cfg(target_arch = "x86_64")]
@@ -186,7 +186,9 @@ impl Row<'_> {
     /// The row's samples as paths eight at a time, one per lane: the
     /// closest-hit rays of all eight traced as one packet, then their shadow
     /// rays as another; a lane whose path ends takes the row's next sample.
-    /// A path computes what it would alone ([`Path`]), and the sums are
+    /// The paths step together too, one per lane where they scatter at a
+    /// diffuse surface ([`step_lanes`]). A path computes what it would
+    /// alone ([`Path`]), and the sums are
     /// exact integers (order-free), so the bits are those of the loop above.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
@@ -258,29 +260,17 @@ impl Row<'_> {
                 }
             }
             let hits = flat.closest_hits(avx, &packet);
-            // Each shadow ray's contribution, lane by lane (zero where none).
-            let mut direct = [[0f32; LANES]; 3];
-            let mut has_shadow = 0u32;
-            for (l, lane) in lanes.iter_mut().enumerate() {
-                let Some((path, _)) = lane else { continue };
-                rays += 1;
-                let (shadow, more) = path.step_undrawn(self.scene, self.params, hits.get(l));
-                match &shadow {
-                    Some(s) => {
-                        shadows.set(l, s.org, s.dir, s.tmax);
-                        let c = s.contribution();
-                        (direct[0][l], direct[1][l], direct[2][l]) = (c.x, c.y, c.z);
-                        has_shadow |= 1 << l;
-                    }
-                    None => shadows.clear(l),
-                }
-                if more {
-                    let (org, dir, tmax) = path.ray();
-                    packet.set(l, org, dir, tmax);
-                } else {
-                    packet.clear(l);
-                }
-            }
+            rays += lanes.iter().flatten().count() as u64;
+            let (mut direct, has_shadow) = step_lanes(
+                avx,
+                self.scene,
+                self.params,
+                lanes.each_mut().map(|l| l.as_mut().map(|(path, _)| path)),
+                &hits,
+                &cosine,
+                &mut packet,
+                &mut shadows,
+            );
             let blocked = if has_shadow != 0 {
                 flat.occluded_packet(avx, &shadows)
             } else {
@@ -407,7 +397,8 @@ const _: () = {
 #[cfg(all(test, target_arch = "x86_64"))]
 mod tests {
     use super::*;
-    use crate::scene::{MaterialDesc, SceneDesc, ShapeDesc};
+    use crate::scene::{LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
+    use crate::settings::IntegratorKind;
 
     /// Every pixel of a `width × height` image through one compiled copy.
     fn render_rows(
@@ -464,34 +455,66 @@ mod tests {
                 _ => {}
             }
         }
-        for desc in [SceneDesc::builtin("cornell-box").unwrap(), desc] {
+        // Lights of every kind the lanes' shadow rays handle: at a point,
+        // on a surface, at infinity.
+        let mut lit = SceneDesc::builtin("cornell-seed").unwrap();
+        lit.lights.extend([
+            LightDesc::Distant {
+                direction: [0.3, -1.0, 0.2],
+                irradiance: [0.5, 0.4, 0.3],
+            },
+            LightDesc::Spot {
+                position: [0.0, 1.5, 0.5],
+                direction: [0.1, -1.0, 0.0],
+                intensity: [2.0, 2.0, 2.0],
+                inner_angle_degrees: 20.0,
+                outer_angle_degrees: 35.0,
+            },
+            LightDesc::Environment {
+                radiance: [0.1, 0.2, 0.3],
+            },
+        ]);
+        let cases = [
+            (
+                SceneDesc::builtin("cornell-box").unwrap(),
+                IntegratorKind::ALL.to_vec(),
+            ),
+            (desc, vec![IntegratorKind::Path]),
+            (lit, IntegratorKind::ALL.to_vec()),
+        ];
+        for (desc, integrators) in cases {
             let scene = Scene::build(&desc).unwrap();
-            let settings = RenderSettings {
-                seed: 3,
-                ..RenderSettings::new(24, 20)
-            };
-            let portable = render_rows(&scene, &settings, |row, out| row.render_portable(out));
-            // SAFETY: the CPU has the features (asserted above).
-            let v2 = render_rows(&scene, &settings, |row, out| unsafe {
-                row.render_x86_64_v2(out)
-            });
-            assert!(portable.1 > 0);
-            assert_eq!(portable, v2);
-            // Both scenes are small enough for packets; rays counted alike too.
-            let flat = scene
-                .geometry
-                .flat()
-                .expect("a flat list for the Cornell box");
-            // (On a CPU without AVX2 that copy never runs, so there is
-            // nothing to compare.)
-            if let Some(avx) = crate::packet::tests::avx2_or_say_why_not() {
-                // With and without the AVX-512 packet tests, where the CPU has them.
-                for avx in [avx, avx.without_avx512()] {
-                    // SAFETY: the CPU has the features (the token says so).
-                    let packets = render_rows(&scene, &settings, |row, out| unsafe {
-                        row.render_avx2(flat, avx, out)
-                    });
-                    assert_eq!(portable, packets);
+            for integrator in integrators {
+                // Roulette from the first bounce, so that it decides paths.
+                let settings = RenderSettings {
+                    seed: 3,
+                    integrator,
+                    rr_depth: 1,
+                    ..RenderSettings::new(24, 20)
+                };
+                let portable = render_rows(&scene, &settings, |row, out| row.render_portable(out));
+                // SAFETY: the CPU has the features (asserted above).
+                let v2 = render_rows(&scene, &settings, |row, out| unsafe {
+                    row.render_x86_64_v2(out)
+                });
+                assert!(portable.1 > 0);
+                assert_eq!(portable, v2);
+                // Both scenes are small enough for packets; rays counted alike too.
+                let flat = scene
+                    .geometry
+                    .flat()
+                    .expect("a flat list for the Cornell box");
+                // (On a CPU without AVX2 that copy never runs, so there is
+                // nothing to compare.)
+                if let Some(avx) = crate::packet::tests::avx2_or_say_why_not() {
+                    // With and without the AVX-512 packet tests, where the CPU has them.
+                    for avx in [avx, avx.without_avx512()] {
+                        // SAFETY: the CPU has the features (the token says so).
+                        let packets = render_rows(&scene, &settings, |row, out| unsafe {
+                            row.render_avx2(flat, avx, out)
+                        });
+                        assert_eq!(portable, packets, "{integrator:?}");
+                    }
                 }
             }
         }

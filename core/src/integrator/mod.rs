@@ -5,9 +5,9 @@
 
 mod path;
 
-#[cfg(target_arch = "x86_64")]
-pub(crate) use path::Path;
 pub(crate) use path::radiance;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use path::{Path, step_lanes};
 
 use crate::settings::{IntegratorKind, RectLightSampling, RenderSettings};
 

@@ -23,6 +23,11 @@ use crate::sampling::{Frame, power_heuristic};
 use crate::scene::Scene;
 use crate::shape::{NO_ATTRIBUTES, NO_LIGHT, Primitive, Shape};
 
+#[cfg(target_arch = "x86_64")]
+mod lanes;
+#[cfg(target_arch = "x86_64")]
+pub(crate) use lanes::step_lanes;
+
 /// The random numbers one path vertex consumes: group 1 + 2v (light
 /// position, BSDF direction) at once, group 2 + 2v (light choice, BSDF
 /// lobe, roulette) only when something reads it. With one light, a
@@ -191,15 +196,6 @@ pub(crate) struct ShadowRay {
     pub tmax: f32,
     /// β · f · Lᵢ · |cos θ| · w / p: what reaches the camera if unblocked.
     contribution: Vec3,
-}
-
-impl ShadowRay {
-    /// What reaches the camera if nothing blocks the ray.
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    pub(crate) fn contribution(&self) -> Vec3 {
-        self.contribution
-    }
 }
 
 /// A light chosen and sampled from `p` for next-event estimation, with
@@ -377,7 +373,7 @@ impl Path {
     /// The groups [`next_groups`](Self::next_groups) names, drawn by the
     /// driver (`second` may be left to the path, which then draws it if it
     /// reads it), and `cosine_hemisphere` of `first`'s BSDF pair (dimensions
-    /// 2 and 3). Call before each [`step_undrawn`](Self::step_undrawn).
+    /// 2 and 3). Call before each [`step_lanes`].
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     pub(crate) fn give_samples(&mut self, first: [f32; 4], second: Option<[f32; 4]>, cosine: Vec3) {
@@ -424,33 +420,19 @@ impl Path {
         params: &Params,
         hit: Option<Hit>,
     ) -> (Option<ShadowRay>, bool) {
-        self.advance::<true>(scene, params, hit)
+        self.advance(scene, params, hit)
     }
 
-    /// As [`step`](Self::step), but the next vertex's samples are left to
-    /// the driver ([`give_samples`](Self::give_samples)).
-    #[cfg(target_arch = "x86_64")]
+    /// [`step`](Self::step), its two halves.
     #[inline(always)]
-    pub(crate) fn step_undrawn(
-        &mut self,
-        scene: &Scene,
-        params: &Params,
-        hit: Option<Hit>,
-    ) -> (Option<ShadowRay>, bool) {
-        self.advance::<false>(scene, params, hit)
-    }
-
-    /// [`step`](Self::step); `DRAW` says whether it draws the next
-    /// vertex's samples itself.
-    #[inline(always)]
-    fn advance<const DRAW: bool>(
+    fn advance(
         &mut self,
         scene: &Scene,
         params: &Params,
         hit: Option<Hit>,
     ) -> (Option<ShadowRay>, bool) {
         match self.arrive(scene, params, hit) {
-            Some(at) => self.scatter::<DRAW>(scene, params, &at),
+            Some(at) => self.scatter::<true>(scene, params, &at),
             None => (None, false),
         }
     }
@@ -521,7 +503,9 @@ impl Path {
 
     /// The second half of a step, at the vertex [`arrive`](Self::arrive)
     /// found: samples the light (the shadow ray returned, if any) and the
-    /// BSDF (the next ray). Returns whether the path goes on.
+    /// BSDF (the next ray). Returns whether the path goes on. `DRAW` says
+    /// whether it draws the next vertex's samples itself (else the driver
+    /// gives them, [`give_samples`](Self::give_samples)).
     #[inline(always)]
     fn scatter<const DRAW: bool>(
         &mut self,

@@ -124,6 +124,27 @@ impl F8 {
         }
     }
 
+    /// `if self > o { self } else { o }` in each lane (`maxps`), which is
+    /// what glam's `max_element` computes, NaNs included.
+    #[inline(always)]
+    pub(crate) fn max(self, o: F8) -> F8 {
+        F8(unsafe { _mm256_max_ps(self.0, o.0) })
+    }
+
+    /// `if self < o { self } else { o }` in each lane (`minps`): `f32::min`
+    /// wherever `self` is not NaN and the two are not zeros of opposite
+    /// signs (of which `f32::min` may return either).
+    #[inline(always)]
+    pub(crate) fn min(self, o: F8) -> F8 {
+        F8(unsafe { _mm256_min_ps(self.0, o.0) })
+    }
+
+    /// `f32::is_finite` in each lane.
+    #[inline(always)]
+    pub(crate) fn is_finite(self) -> M8 {
+        self.abs().lt(F8(unsafe { _mm256_set1_ps(f32::INFINITY) }))
+    }
+
     #[inline(always)]
     fn cmp<const OP: i32>(self, o: F8) -> M8 {
         M8(unsafe { _mm256_cmp_ps::<OP>(self.0, o.0) })
@@ -252,6 +273,12 @@ mod tests {
             assert!(same(out(a / b)[l], x / y));
             assert!(same(out(a * b - a)[l], x * y - x));
             assert!(same(out(a + b)[l], x + y));
+            assert!(same(out(a.max(b))[l], if x > y { x } else { y }));
+            assert!(same(out(a.min(b))[l], if x < y { x } else { y }));
+            if !x.is_nan() && x != 0.0 {
+                assert!(same(out(a.min(b))[l], x.min(y)));
+            }
+            assert_eq!(a.is_finite().bits() >> l & 1 == 1, x.is_finite());
             assert!(same(out(-a)[l], -x));
             assert!(same(out(a.abs().sqrt())[l], x.abs().sqrt()));
             assert_eq!(a.lt(b).bits() >> l & 1 == 1, x < y);

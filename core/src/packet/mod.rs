@@ -34,9 +34,7 @@ use crate::shape::{RayShear, intersect_triangle};
 use crate::shape::{intersect_parallelogram, intersect_sphere};
 
 #[cfg(target_arch = "x86_64")]
-use lanes::M8;
-#[cfg(target_arch = "x86_64")]
-pub(crate) use lanes::{Avx2, F8, LANES};
+pub(crate) use lanes::{Avx2, F8, LANES, M8};
 
 /// Scenes of at most this many primitives are traced against a flat list
 /// of them ([`FlatGeometry`]); larger ones through the tree. Measured on
@@ -169,6 +167,24 @@ impl RayPacket {
             self.dir[axis][lane] = dir[axis];
         }
         self.tmax[lane] = tmax;
+    }
+
+    /// Puts the rays `org + t·dir`, t in (0, tmax), into the lanes `which`
+    /// (a `tmax` of 0 empties one), as [`set`](Self::set) does lane by lane.
+    #[inline(always)]
+    pub(crate) fn put(&mut self, avx: Avx2, which: M8, org: [F8; 3], dir: [F8; 3], tmax: F8) {
+        let zero = avx.splat(0.0);
+        for axis in 0..3 {
+            which
+                .select(org[axis], avx.load(&self.org[axis]))
+                .store(&mut self.org[axis]);
+            which
+                .select(dir[axis] + zero, avx.load(&self.dir[axis]))
+                .store(&mut self.dir[axis]);
+        }
+        which
+            .select(tmax, avx.load(&self.tmax))
+            .store(&mut self.tmax);
     }
 
     /// Empties `lane`.
