@@ -14,6 +14,9 @@ use crate::accum::LUMINANCE;
 use crate::sampling::{Frame, uniform_cone, uniform_sphere, uniform_triangle};
 use crate::settings::RectLightSampling;
 
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod lanes;
+
 #[derive(Clone, Debug)]
 pub(crate) enum Light {
     /// Radiant intensity `intensity` from a point.

@@ -398,7 +398,7 @@ const _: () = {
 mod tests {
     use super::*;
     use crate::scene::{LightDesc, MaterialDesc, SceneDesc, ShapeDesc};
-    use crate::settings::IntegratorKind;
+    use crate::settings::{IntegratorKind, RectLightSampling};
 
     /// Every pixel of a `width × height` image through one compiled copy.
     fn render_rows(
@@ -484,12 +484,15 @@ mod tests {
         ];
         for (desc, integrators) in cases {
             let scene = Scene::build(&desc).unwrap();
-            for integrator in integrators {
+            // Rectangle lights sampled by solid angle (where it pays) and by area.
+            let modes = [RectLightSampling::SolidAngle, RectLightSampling::Area];
+            for (integrator, rect) in integrators.iter().flat_map(|&i| modes.map(|m| (i, m))) {
                 // Roulette from the first bounce, so that it decides paths.
                 let settings = RenderSettings {
                     seed: 3,
                     integrator,
                     rr_depth: 1,
+                    rect_light_sampling: rect,
                     ..RenderSettings::new(24, 20)
                 };
                 let portable = render_rows(&scene, &settings, |row, out| row.render_portable(out));
@@ -513,7 +516,7 @@ mod tests {
                         let packets = render_rows(&scene, &settings, |row, out| unsafe {
                             row.render_avx2(flat, avx, out)
                         });
-                        assert_eq!(portable, packets, "{integrator:?}");
+                        assert_eq!(portable, packets, "{integrator:?}, {rect:?}");
                     }
                 }
             }

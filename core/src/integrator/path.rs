@@ -208,18 +208,28 @@ fn sample_light(
     p: Vec3,
     u: &VertexSamples,
 ) -> Option<(LightSample, f32)> {
+    let (index, pmf) = choose_light(scene, params, u)?;
+    let ls = scene.lights[index as usize].sample(p, u.light, params.rect)?;
+    usable(&ls).then_some((ls, pmf))
+}
+
+/// The light next-event estimation samples at a vertex, and the
+/// probability of the choice.
+#[inline(always)]
+fn choose_light(scene: &Scene, params: &Params, u: &VertexSamples) -> Option<(u32, f32)> {
     let choice = if params.strategy == Strategy::Bsdf {
         &scene.delta_light_choice
     } else {
         &scene.light_choice
     };
-    let (index, pmf) = choice.sample_with(|| u.light_choice())?;
-    let light = &scene.lights[index as usize];
-    let ls = light.sample(p, u.light, params.rect)?;
-    if ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite() {
-        return None;
-    }
-    Some((ls, pmf))
+    choice.sample_with(|| u.light_choice())
+}
+
+/// Whether a light sample can contribute: radiance, a positive density, a
+/// finite direction.
+#[inline(always)]
+fn usable(ls: &LightSample) -> bool {
+    !(ls.li.max_element() <= 0.0 || ls.pdf.is_nan() || ls.pdf <= 0.0 || !ls.wi.is_finite())
 }
 
 /// One light-sampling estimate of direct light at a vertex (`wo` local),

@@ -250,6 +250,129 @@ impl Not for M8 {
     }
 }
 
+/// Three coordinates of eight lanes, in memory.
+pub(crate) type Lanes3 = [[f32; LANES]; 3];
+
+/// Eight 3-vectors, one per lane, with glam's `Vec3` operations in its
+/// order of IEEE operations. Methods, not closures or `array::map`: those
+/// are functions of their own, which LLVM did not always inline into the
+/// AVX2 copy of the loop, leaving each intrinsic a call (the first draft
+/// of the integrator's lane step ran at 60 % of the speed of the scalar one).
+#[derive(Clone, Copy)]
+pub(crate) struct F8x3(pub(crate) [F8; 3]);
+
+impl F8x3 {
+    #[inline(always)]
+    pub(crate) fn load(avx: Avx2, v: &Lanes3) -> F8x3 {
+        F8x3([avx.load(&v[0]), avx.load(&v[1]), avx.load(&v[2])])
+    }
+
+    #[inline(always)]
+    pub(crate) fn store(self, out: &mut Lanes3) {
+        self.0[0].store(&mut out[0]);
+        self.0[1].store(&mut out[1]);
+        self.0[2].store(&mut out[2]);
+    }
+
+    #[inline(always)]
+    pub(crate) fn x(self) -> F8 {
+        self.0[0]
+    }
+
+    #[inline(always)]
+    pub(crate) fn y(self) -> F8 {
+        self.0[1]
+    }
+
+    #[inline(always)]
+    pub(crate) fn z(self) -> F8 {
+        self.0[2]
+    }
+
+    /// `Vec3::dot`: (x·x' + y·y') + z·z'.
+    #[inline(always)]
+    pub(crate) fn dot(self, o: F8x3) -> F8 {
+        self.x() * o.x() + self.y() * o.y() + self.z() * o.z()
+    }
+
+    /// glam's `max_element`: max(max(x, y), z), `if a > b { a } else { b }`.
+    #[inline(always)]
+    pub(crate) fn max_element(self) -> F8 {
+        self.x().max(self.y()).max(self.z())
+    }
+
+    #[inline(always)]
+    pub(crate) fn abs(self) -> F8x3 {
+        F8x3([self.x().abs(), self.y().abs(), self.z().abs()])
+    }
+
+    #[inline(always)]
+    pub(crate) fn is_finite(self) -> M8 {
+        self.x().is_finite() & self.y().is_finite() & self.z().is_finite()
+    }
+
+    /// `self == Vec3::ZERO` (−0 included).
+    #[inline(always)]
+    pub(crate) fn is_zero(self, zero: F8) -> M8 {
+        self.x().eq(zero) & self.y().eq(zero) & self.z().eq(zero)
+    }
+
+    /// `self * k`.
+    #[inline(always)]
+    pub(crate) fn scale(self, k: F8) -> F8x3 {
+        F8x3([self.x() * k, self.y() * k, self.z() * k])
+    }
+
+    /// `self / k`.
+    #[inline(always)]
+    pub(crate) fn div(self, k: F8) -> F8x3 {
+        F8x3([self.x() / k, self.y() / k, self.z() / k])
+    }
+
+    /// `a` where `m`, else `b`.
+    #[inline(always)]
+    pub(crate) fn select(m: M8, a: F8x3, b: F8x3) -> F8x3 {
+        F8x3([
+            m.select(a.x(), b.x()),
+            m.select(a.y(), b.y()),
+            m.select(a.z(), b.z()),
+        ])
+    }
+}
+
+impl Add for F8x3 {
+    type Output = F8x3;
+    #[inline(always)]
+    fn add(self, o: F8x3) -> F8x3 {
+        F8x3([self.x() + o.x(), self.y() + o.y(), self.z() + o.z()])
+    }
+}
+
+impl Sub for F8x3 {
+    type Output = F8x3;
+    #[inline(always)]
+    fn sub(self, o: F8x3) -> F8x3 {
+        F8x3([self.x() - o.x(), self.y() - o.y(), self.z() - o.z()])
+    }
+}
+
+/// Component by component.
+impl Mul for F8x3 {
+    type Output = F8x3;
+    #[inline(always)]
+    fn mul(self, o: F8x3) -> F8x3 {
+        F8x3([self.x() * o.x(), self.y() * o.y(), self.z() * o.z()])
+    }
+}
+
+impl Neg for F8x3 {
+    type Output = F8x3;
+    #[inline(always)]
+    fn neg(self) -> F8x3 {
+        F8x3([-self.x(), -self.y(), -self.z()])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

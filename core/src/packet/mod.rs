@@ -34,7 +34,7 @@ use crate::shape::{RayShear, intersect_triangle};
 use crate::shape::{intersect_parallelogram, intersect_sphere};
 
 #[cfg(target_arch = "x86_64")]
-pub(crate) use lanes::{Avx2, F8, LANES, M8};
+pub(crate) use lanes::{Avx2, F8, F8x3, LANES, Lanes3, M8};
 
 /// Scenes of at most this many primitives are traced against a flat list
 /// of them ([`FlatGeometry`]); larger ones through the tree. Measured on

@@ -15,15 +15,15 @@ use std::f32::consts::FRAC_1_PI;
 
 use glam::Vec3;
 
-use super::{Arrival, Path, sample_light};
+use super::{Arrival, Path, choose_light, usable};
 use crate::bsdf::Material;
 use crate::integrator::{Params, Strategy};
-use crate::packet::{Avx2, F8, LANES, M8, PacketHits, RayPacket};
+use crate::light::lanes::LaneLights;
+use crate::packet::{Avx2, F8, F8x3, LANES, M8, PacketHits, RayPacket};
 use crate::scene::Scene;
 use crate::shape::NO_ATTRIBUTES;
 
-/// Three coordinates of eight lanes.
-type Lanes3 = [[f32; LANES]; 3];
+use crate::packet::Lanes3;
 
 /// What the lanes read, gathered from the paths scattering in them.
 #[derive(Default)]
@@ -79,9 +79,13 @@ pub(crate) fn step_lanes(
     let mut direct = [[0f32; LANES]; 3];
     let mut has_shadow = 0u32;
     let mut g = Gathered::default();
+    let mut lights = LaneLights::default();
+    // The light each lane samples; lanes that sample it alone.
+    let mut light_index = [0u32; LANES];
+    let mut alone = 0u32;
     // Lanes scattering in lanes; of them, those with a light sample, a
     // delta light's, and those playing roulette.
-    let (mut fast, mut lit, mut delta, mut rr) = (0u32, 0u32, 0u32, 0u32);
+    let (mut fast, mut rr) = (0u32, 0u32);
     for (l, lane) in paths.iter_mut().enumerate() {
         let Some(path) = lane else { continue };
         let Some(at) = path.arrive(scene, params, hits.get(l)) else {
@@ -118,15 +122,14 @@ pub(crate) fn step_lanes(
         put3(&mut g.beta, l, path.beta);
         put3(&mut g.albedo, l, albedo);
         g.eta_scale[l] = path.eta_scale;
-        // A diffuse BSDF is not a delta: light sampling applies.
-        if let Some((ls, pmf)) = sample_light(scene, params, p, &path.u) {
-            lit |= 1 << l;
-            delta |= (ls.delta as u32) << l;
-            put3(&mut g.light_wi, l, ls.wi);
-            put3(&mut g.light_li, l, ls.li);
-            put3(&mut g.light_n, l, ls.n);
-            (g.light_dist[l], g.light_pdf[l]) = (ls.dist, ls.pdf);
+        // A diffuse BSDF is not a delta: light sampling applies, in lanes
+        // where the lanes sample the light chosen.
+        if let Some((index, pmf)) = choose_light(scene, params, &path.u) {
             g.light_pmf[l] = pmf;
+            light_index[l] = index;
+            if !lights.gather(l, &scene.lights[index as usize], path.u.light) {
+                alone |= 1 << l;
+            }
         }
         path.last_segment = params.first_vertex_only;
         // The vertex count after this vertex (see `Path::scatter`).
@@ -138,16 +141,50 @@ pub(crate) fn step_lanes(
     if fast == 0 {
         return (direct, has_shadow);
     }
+    // The light samples: in lanes, then alone where the lanes leave them.
+    let ls = lights.sample(avx, F8x3::load(avx, &g.p), params.rect);
+    // `usable`.
+    let zero = avx.splat(0.0);
+    let usable_lanes = !ls.li.max_element().le(zero) & ls.pdf.gt(zero) & ls.wi.is_finite();
+    let mut lit = (ls.valid & usable_lanes).bits();
+    let mut delta = ls.delta.bits();
+    ls.wi.store(&mut g.light_wi);
+    ls.li.store(&mut g.light_li);
+    ls.n.store(&mut g.light_n);
+    ls.dist.store(&mut g.light_dist);
+    ls.pdf.store(&mut g.light_pdf);
+    alone |= ls.spherical.bits();
+    if alone != 0 {
+        // Scalar code follows (see `Avx2::zero_upper`).
+        avx.zero_upper();
+        for (l, lane) in paths.iter_mut().enumerate() {
+            let Some(path) = lane else { continue };
+            if alone >> l & 1 == 0 {
+                continue;
+            }
+            let light = &scene.lights[light_index[l] as usize];
+            let p = get3(&g.p, l);
+            if let Some(ls) = light.sample(p, path.u.light, params.rect)
+                && usable(&ls)
+            {
+                lit |= 1 << l;
+                delta = delta & !(1 << l) | (ls.delta as u32) << l;
+                put3(&mut g.light_wi, l, ls.wi);
+                put3(&mut g.light_li, l, ls.li);
+                put3(&mut g.light_n, l, ls.n);
+                (g.light_dist[l], g.light_pdf[l]) = (ls.dist, ls.pdf);
+            }
+        }
+    }
     let out = scatter_lanes(
         avx,
         params,
         &g,
         cosine,
-        [fast, lit, delta, rr].map(|b| avx.mask(b)),
+        [avx.mask(fast), avx.mask(lit), avx.mask(delta), avx.mask(rr)],
     );
     // Back into the paths and packets.
     let fast_mask = avx.mask(fast);
-    let zero = avx.splat(0.0);
     shadows.put(
         avx,
         fast_mask,
@@ -155,7 +192,7 @@ pub(crate) fn step_lanes(
         out.shadow_dir.0,
         out.shadow.select(out.shadow_tmax, zero),
     );
-    V3::select(fast_mask, out.contribution, V3::load(avx, &direct)).store(&mut direct);
+    F8x3::select(fast_mask, out.contribution, F8x3::load(avx, &direct)).store(&mut direct);
     has_shadow |= out.shadow.bits() & fast;
     let inf = avx.splat(f32::INFINITY);
     rays.put(
@@ -192,149 +229,29 @@ pub(crate) fn step_lanes(
     (direct, has_shadow)
 }
 
-/// Eight 3-vectors, one per lane, with glam's `Vec3` operations in its
-/// order of IEEE operations. Methods, not closures or `array::map`: those
-/// are functions of their own, which LLVM did not always inline into the
-/// AVX2 copy of the loop, leaving each intrinsic a call (the first draft
-/// of this module ran at 60 % of the speed of the scalar step).
-#[derive(Clone, Copy)]
-struct V3([F8; 3]);
-
-impl V3 {
-    #[inline(always)]
-    fn load(avx: Avx2, v: &Lanes3) -> V3 {
-        V3([avx.load(&v[0]), avx.load(&v[1]), avx.load(&v[2])])
-    }
-
-    #[inline(always)]
-    fn store(self, out: &mut Lanes3) {
-        self.0[0].store(&mut out[0]);
-        self.0[1].store(&mut out[1]);
-        self.0[2].store(&mut out[2]);
-    }
-
-    #[inline(always)]
-    fn x(self) -> F8 {
-        self.0[0]
-    }
-
-    #[inline(always)]
-    fn y(self) -> F8 {
-        self.0[1]
-    }
-
-    #[inline(always)]
-    fn z(self) -> F8 {
-        self.0[2]
-    }
-
-    /// `Vec3::dot`: (x·x' + y·y') + z·z'.
-    #[inline(always)]
-    fn dot(self, o: V3) -> F8 {
-        self.x() * o.x() + self.y() * o.y() + self.z() * o.z()
-    }
-
-    /// glam's `max_element`: max(max(x, y), z), `if a > b { a } else { b }`.
-    #[inline(always)]
-    fn max_element(self) -> F8 {
-        self.x().max(self.y()).max(self.z())
-    }
-
-    #[inline(always)]
-    fn abs(self) -> V3 {
-        V3([self.x().abs(), self.y().abs(), self.z().abs()])
-    }
-
-    #[inline(always)]
-    fn is_finite(self) -> M8 {
-        self.x().is_finite() & self.y().is_finite() & self.z().is_finite()
-    }
-
-    /// `self == Vec3::ZERO` (−0 included).
-    #[inline(always)]
-    fn is_zero(self, zero: F8) -> M8 {
-        self.x().eq(zero) & self.y().eq(zero) & self.z().eq(zero)
-    }
-
-    /// `self * k`.
-    #[inline(always)]
-    fn scale(self, k: F8) -> V3 {
-        V3([self.x() * k, self.y() * k, self.z() * k])
-    }
-
-    /// `self / k`.
-    #[inline(always)]
-    fn div(self, k: F8) -> V3 {
-        V3([self.x() / k, self.y() / k, self.z() / k])
-    }
-
-    /// `a` where `m`, else `b`.
-    #[inline(always)]
-    fn select(m: M8, a: V3, b: V3) -> V3 {
-        V3([
-            m.select(a.x(), b.x()),
-            m.select(a.y(), b.y()),
-            m.select(a.z(), b.z()),
-        ])
-    }
-}
-
-impl std::ops::Add for V3 {
-    type Output = V3;
-    #[inline(always)]
-    fn add(self, o: V3) -> V3 {
-        V3([self.x() + o.x(), self.y() + o.y(), self.z() + o.z()])
-    }
-}
-
-impl std::ops::Sub for V3 {
-    type Output = V3;
-    #[inline(always)]
-    fn sub(self, o: V3) -> V3 {
-        V3([self.x() - o.x(), self.y() - o.y(), self.z() - o.z()])
-    }
-}
-
-/// Component by component.
-impl std::ops::Mul for V3 {
-    type Output = V3;
-    #[inline(always)]
-    fn mul(self, o: V3) -> V3 {
-        V3([self.x() * o.x(), self.y() * o.y(), self.z() * o.z()])
-    }
-}
-
-impl std::ops::Neg for V3 {
-    type Output = V3;
-    #[inline(always)]
-    fn neg(self) -> V3 {
-        V3([-self.x(), -self.y(), -self.z()])
-    }
-}
-
 /// `spawn_origin(p, n, dir)` in lanes.
 #[inline(always)]
-fn spawn(avx: Avx2, p: V3, n: V3, dir: V3) -> V3 {
+fn spawn(avx: Avx2, p: F8x3, n: F8x3, dir: F8x3) -> F8x3 {
     let eps = avx.splat(1e-4) * (avx.splat(1.0) + p.abs().max_element());
     let ne = n.scale(eps);
-    V3::select(dir.dot(n).ge(avx.splat(0.0)), p + ne, p - ne)
+    F8x3::select(dir.dot(n).ge(avx.splat(0.0)), p + ne, p - ne)
 }
 
 /// What [`scatter_lanes`] computes.
 struct Scattered {
     /// Lanes with a shadow ray, and the ray.
     shadow: M8,
-    shadow_org: V3,
-    shadow_dir: V3,
+    shadow_org: F8x3,
+    shadow_dir: F8x3,
     shadow_tmax: F8,
     /// What the shadow ray adds if unblocked.
-    contribution: V3,
+    contribution: F8x3,
     /// Lanes whose path goes on, and its next ray.
     more: M8,
-    org: V3,
-    dir: V3,
+    org: F8x3,
+    dir: F8x3,
     /// The path's throughput after the vertex, and the BSDF sample's density.
-    beta: V3,
+    beta: F8x3,
     bsdf_pdf: F8,
 }
 
@@ -350,36 +267,36 @@ fn scatter_lanes(
     [fast, lit, delta, rr]: [M8; 4],
 ) -> Scattered {
     let (zero, one) = (avx.splat(0.0), avx.splat(1.0));
-    let (p, n) = (V3::load(avx, &g.p), V3::load(avx, &g.n));
-    let (dir, beta) = (V3::load(avx, &g.dir), V3::load(avx, &g.beta));
+    let (p, n) = (F8x3::load(avx, &g.p), F8x3::load(avx, &g.n));
+    let (dir, beta) = (F8x3::load(avx, &g.dir), F8x3::load(avx, &g.beta));
     // `Frame::new(n)` (Duff et al. 2017).
     let sign = n.z().sign();
     let a = avx.splat(-1.0) / (sign + n.z());
     let b = n.x() * n.y() * a;
-    let s = V3([one + sign * n.x() * n.x() * a, sign * b, -sign * n.x()]);
-    let t = V3([b, sign + n.y() * n.y() * a, -n.y()]);
+    let s = F8x3([one + sign * n.x() * n.x() * a, sign * b, -sign * n.x()]);
+    let t = F8x3([b, sign + n.y() * n.y() * a, -n.y()]);
     // `Frame::to_local`.
-    let wo = V3([(-dir).dot(s), (-dir).dot(t), (-dir).dot(n)]);
-    let albedo_pi = V3::load(avx, &g.albedo).scale(avx.splat(FRAC_1_PI));
+    let wo = F8x3([(-dir).dot(s), (-dir).dot(t), (-dir).dot(n)]);
+    let albedo_pi = F8x3::load(avx, &g.albedo).scale(avx.splat(FRAC_1_PI));
 
     // `sample_direct`: the BSDF towards the light sample and its density.
-    let light_wi = V3::load(avx, &g.light_wi);
-    let wi = V3([light_wi.dot(s), light_wi.dot(t), light_wi.dot(n)]);
+    let light_wi = F8x3::load(avx, &g.light_wi);
+    let wi = F8x3([light_wi.dot(s), light_wi.dot(t), light_wi.dot(n)]);
     let lobe = wo.z().gt(zero) & wi.z().gt(zero);
-    let f = V3::select(lobe, albedo_pi, V3([zero; 3]));
+    let f = F8x3::select(lobe, albedo_pi, F8x3([zero; 3]));
     let mut shadow = lit & !f.max_element().le(zero);
     let origin = spawn(avx, p, n, light_wi);
     let dist = avx.load(&g.light_dist);
-    let light_n = V3::load(avx, &g.light_n);
+    let light_n = F8x3::load(avx, &g.light_n);
     let target = p + light_wi.scale(dist);
     let pulled = spawn(avx, target, light_n, -light_wi);
-    let target = V3::select(light_n.is_zero(zero), target, pulled);
+    let target = F8x3::select(light_n.is_zero(zero), target, pulled);
     let d = target - origin;
     let len = d.dot(d).sqrt();
     let finite_dist = dist.is_finite();
     // A zero or NaN length: no shadow ray (and no estimate).
     shadow = shadow & (!finite_dist | len.gt(zero));
-    let shadow_dir = V3::select(finite_dist, d.div(len), light_wi);
+    let shadow_dir = F8x3::select(finite_dist, d.div(len), light_wi);
     let inf = avx.splat(f32::INFINITY);
     let shadow_tmax = finite_dist.select(len * avx.splat(1.0 - 1e-4), inf);
     let light_pdf = avx.load(&g.light_pmf) * avx.load(&g.light_pdf);
@@ -397,11 +314,11 @@ fn scatter_lanes(
         });
     let weight = no_mis.select(one, heuristic);
     let k = wi.z().abs() * weight / light_pdf;
-    let li = V3::load(avx, &g.light_li);
+    let li = F8x3::load(avx, &g.light_li);
     let contribution = beta * (f * li).scale(k);
 
     // `Diffuse::sample` with `Material::sample_with`'s guard.
-    let c = V3::load(avx, cosine);
+    let c = F8x3::load(avx, cosine);
     let bsdf_pdf = c.z() * avx.splat(FRAC_1_PI);
     let sampled = !wo.z().le(zero)
         & bsdf_pdf.gt(zero)
@@ -415,7 +332,7 @@ fn scatter_lanes(
     // Russian roulette; a diffuse bounce leaves η_scale as it is (η = 1).
     let q = (beta.max_element() * avx.load(&g.eta_scale)).min(avx.splat(0.95));
     let survives = !rr | !avx.load(&g.roulette).ge(q);
-    let beta = V3::select(rr, beta.div(q), beta);
+    let beta = F8x3::select(rr, beta.div(q), beta);
     // The next ray: `Frame::to_world`, `spawn_origin`, `normalize`.
     let wi = s.scale(c.x()) + t.scale(c.y()) + n.scale(c.z());
     let org = spawn(avx, p, n, wi);
