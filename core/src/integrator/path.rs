@@ -12,7 +12,7 @@
 //! (light position 2, BSDF direction 2) and 2 + 2v (light choice, BSDF
 //! lobe, roulette, spare).
 
-use glam::{Vec2, Vec3};
+use glam::{Vec2, Vec3, Vec3A};
 
 use super::{Params, Strategy};
 use crate::bsdf::Material;
@@ -119,24 +119,32 @@ fn spawn_origin(p: Vec3, n: Vec3, dir: Vec3) -> Vec3 {
 }
 
 /// The surface point and geometric normal of a hit.
-#[inline]
+#[inline(always)]
 fn surface(prim: &Primitive, t: f32, b1: f32, b2: f32, org: Vec3, dir: Vec3) -> (Vec3, Vec3) {
-    match prim.shape {
+    // Each arm's result goes through a 16-byte `Vec3A` (the same numbers):
+    // with `Vec3`s, LLVM merged the arms through the stack in 4-byte stores
+    // that an 8-byte load then read back, a store-forwarding stall (9 % of
+    // the packet loop's samples, at the load).
+    let (p, n) = match prim.shape {
         Shape::Triangle(tri) => {
             let p = (1.0 - b1 - b2) * tri.p[0] + b1 * tri.p[1] + b2 * tri.p[2];
-            (p, tri.n)
+            (Vec3A::from(p), Vec3A::from(tri.n))
         }
         Shape::Parallelogram(q) => {
             // Back onto the plane: the hit distance carries rounding error.
             let p = org + t * dir;
-            (p - q.n * q.n.dot(p - q.corner), q.n)
+            (
+                Vec3A::from(p - q.n * q.n.dot(p - q.corner)),
+                Vec3A::from(q.n),
+            )
         }
         Shape::Sphere(s) => {
             let n = (org + t * dir - s.center).normalize();
             // Re-project onto the surface: the hit distance carries rounding error.
-            (s.center + n * s.radius, n)
+            (Vec3A::from(s.center + n * s.radius), Vec3A::from(n))
         }
-    }
+    };
+    (Vec3::from(p), Vec3::from(n))
 }
 
 /// Texture coordinates on the unit sphere: u the longitude about +y from
@@ -159,21 +167,22 @@ fn sphere_uv(d: Vec3) -> Vec2 {
 fn shade(
     scene: &Scene,
     prim: &Primitive,
-    hit: &Hit,
+    // The hit's surface parameters (`Hit::b1`, `Hit::b2`).
+    (b1, b2): (f32, f32),
     p: Vec3,
     ng: Vec3,
     wo: Vec3,
 ) -> (Material, Option<Vec3>) {
     let mut mat = scene.materials[prim.material as usize];
     let attributes = &scene.attributes[prim.attributes as usize];
-    let b0 = 1.0 - hit.b1 - hit.b2;
+    let b0 = 1.0 - b1 - b2;
     if let Some(texture) = scene.albedo_textures[prim.material as usize] {
         let uv = match prim.shape {
-            Shape::Triangle(_) => attributes.uvs.map_or(Vec2::ZERO, |uv| {
-                b0 * uv[0] + hit.b1 * uv[1] + hit.b2 * uv[2]
-            }),
+            Shape::Triangle(_) => attributes
+                .uvs
+                .map_or(Vec2::ZERO, |uv| b0 * uv[0] + b1 * uv[1] + b2 * uv[2]),
             // (u, v) across the quad: corner 0 → 1 is u, corner 0 → 3 is v.
-            Shape::Parallelogram(_) => Vec2::new(hit.b1, hit.b2),
+            Shape::Parallelogram(_) => Vec2::new(b1, b2),
             Shape::Sphere(s) => sphere_uv((p - s.center) / s.radius),
         };
         if let Material::Diffuse(d) = &mut mat {
@@ -181,7 +190,7 @@ fn shade(
         }
     }
     let shading_normal = attributes.normals.and_then(|ns| {
-        let s = (b0 * ns[0] + hit.b1 * ns[1] + hit.b2 * ns[2]).normalize_or_zero();
+        let s = (b0 * ns[0] + b1 * ns[1] + b2 * ns[2]).normalize_or_zero();
         (s.dot(wo) * ng.dot(wo) > 0.0).then_some(s)
     });
     (mat, shading_normal)
@@ -508,7 +517,13 @@ impl Path {
         if scene.materials[prim.material as usize].one_sided() && !front {
             return None; // the back of a one-sided surface is a black absorber
         }
-        Some(Arrival { prim, hit, p, n })
+        Some(Arrival {
+            prim,
+            b1: hit.b1,
+            b2: hit.b2,
+            p,
+            n,
+        })
     }
 
     /// The second half of a step, at the vertex [`arrive`](Self::arrive)
@@ -523,14 +538,14 @@ impl Path {
         params: &Params,
         at: &Arrival,
     ) -> (Option<ShadowRay>, bool) {
-        let Arrival { prim, hit, p, n } = *at;
+        let Arrival { prim, b1, b2, p, n } = *at;
         // Only primitives with attributes (or textured materials) need
         // shading work; the rest use their material as it is.
         let shaded;
         let (mat, shading_normal) = if prim.attributes == NO_ATTRIBUTES {
             (&scene.materials[prim.material as usize], None)
         } else {
-            let (m, ns) = shade(scene, prim, &hit, p, n, -self.dir);
+            let (m, ns) = shade(scene, prim, (b1, b2), p, n, -self.dir);
             shaded = m;
             (&shaded, ns)
         };
@@ -590,7 +605,11 @@ impl Path {
 #[derive(Clone, Copy)]
 struct Arrival<'s> {
     prim: &'s Primitive,
-    hit: Hit,
+    /// The hit's surface parameters ([`Hit::b1`], [`Hit::b2`]): not the
+    /// whole `Hit`, which LLVM copied with one 16-byte load of four 4-byte
+    /// stores, a store-forwarding stall (6 % of the render's time).
+    b1: f32,
+    b2: f32,
     /// The surface point and geometric normal (see [`surface`]).
     p: Vec3,
     n: Vec3,
