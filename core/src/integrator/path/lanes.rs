@@ -7,9 +7,11 @@
 //! ray, the BSDF sample, the throughput, Russian roulette and the next ray
 //! — runs in lanes: [`Path::scatter`]'s IEEE operations in its order, both
 //! sides of each of its branches computed and blended, so every lane gets
-//! the bits of the path stepped alone. What the ray sees
-//! ([`Path::arrive`]), the light's choice and sample ([`sample_light`]) and
-//! the other materials stay scalar, lane by lane.
+//! the bits of the path stepped alone. Point lights and rectangles are
+//! sampled in lanes too ([`LaneLights`]). What the ray sees
+//! ([`Path::arrive`]), the choice of light, the other lights (and
+//! rectangles sampled in solid angle) and the other materials stay
+//! scalar, lane by lane.
 
 use std::f32::consts::FRAC_1_PI;
 
@@ -19,11 +21,9 @@ use super::{Arrival, Path, choose_light, usable};
 use crate::bsdf::Material;
 use crate::integrator::{Params, Strategy};
 use crate::light::lanes::LaneLights;
-use crate::packet::{Avx2, F8, F8x3, LANES, M8, PacketHits, RayPacket};
+use crate::packet::{Avx2, F8, F8x3, LANES, Lanes3, M8, PacketHits, RayPacket};
 use crate::scene::Scene;
 use crate::shape::NO_ATTRIBUTES;
-
-use crate::packet::Lanes3;
 
 /// What the lanes read, gathered from the paths scattering in them.
 #[derive(Default)]
@@ -35,7 +35,8 @@ struct Gathered {
     beta: Lanes3,
     eta_scale: [f32; LANES],
     albedo: Lanes3,
-    /// The light sample ([`sample_light`]), in lanes where there is one.
+    /// The light sample (as [`super::sample_light`] draws it) and the
+    /// choice's probability, in lanes where there is one.
     light_wi: Lanes3,
     light_dist: [f32; LANES],
     light_li: Lanes3,
@@ -83,8 +84,7 @@ pub(crate) fn step_lanes(
     // The light each lane samples; lanes that sample it alone.
     let mut light_index = [0u32; LANES];
     let mut alone = 0u32;
-    // Lanes scattering in lanes; of them, those with a light sample, a
-    // delta light's, and those playing roulette.
+    // Lanes scattering in lanes, and of them those playing roulette.
     let (mut fast, mut rr) = (0u32, 0u32);
     for (l, lane) in paths.iter_mut().enumerate() {
         let Some(path) = lane else { continue };
