@@ -172,14 +172,14 @@ impl RayPacket {
     /// Puts the rays `org + t·dir`, t in (0, tmax), into the lanes `which`
     /// (a `tmax` of 0 empties one), as [`set`](Self::set) does lane by lane.
     #[inline(always)]
-    pub(crate) fn put(&mut self, avx: Avx2, which: M8, org: [F8; 3], dir: [F8; 3], tmax: F8) {
+    pub(crate) fn put(&mut self, avx: Avx2, which: M8, org: F8x3, dir: F8x3, tmax: F8) {
         let zero = avx.splat(0.0);
         for axis in 0..3 {
             which
-                .select(org[axis], avx.load(&self.org[axis]))
+                .select(org.0[axis], avx.load(&self.org[axis]))
                 .store(&mut self.org[axis]);
             which
-                .select(dir[axis] + zero, avx.load(&self.dir[axis]))
+                .select(dir.0[axis] + zero, avx.load(&self.dir[axis]))
                 .store(&mut self.dir[axis]);
         }
         which

@@ -188,20 +188,14 @@ pub(crate) fn step_lanes(
     shadows.put(
         avx,
         fast_mask,
-        out.shadow_org.0,
-        out.shadow_dir.0,
+        out.shadow_org,
+        out.shadow_dir,
         out.shadow.select(out.shadow_tmax, zero),
     );
     F8x3::select(fast_mask, out.contribution, F8x3::load(avx, &direct)).store(&mut direct);
     has_shadow |= out.shadow.bits() & fast;
     let inf = avx.splat(f32::INFINITY);
-    rays.put(
-        avx,
-        fast_mask,
-        out.org.0,
-        out.dir.0,
-        out.more.select(inf, zero),
-    );
+    rays.put(avx, fast_mask, out.org, out.dir, out.more.select(inf, zero));
     let (mut beta, mut org, mut dir) = ([[0f32; LANES]; 3], [[0f32; LANES]; 3], [[0f32; LANES]; 3]);
     out.beta.store(&mut beta);
     out.org.store(&mut org);
