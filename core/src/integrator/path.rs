@@ -439,17 +439,6 @@ impl Path {
         params: &Params,
         hit: Option<Hit>,
     ) -> (Option<ShadowRay>, bool) {
-        self.advance(scene, params, hit)
-    }
-
-    /// [`step`](Self::step), its two halves.
-    #[inline(always)]
-    fn advance(
-        &mut self,
-        scene: &Scene,
-        params: &Params,
-        hit: Option<Hit>,
-    ) -> (Option<ShadowRay>, bool) {
         match self.arrive(scene, params, hit) {
             Some(at) => self.scatter::<true>(scene, params, &at),
             None => (None, false),
