@@ -18,6 +18,7 @@ pub mod kernels;
 mod light;
 pub mod output;
 mod packet;
+mod real;
 pub mod render;
 mod sampler;
 mod sampling;

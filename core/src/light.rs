@@ -6,7 +6,7 @@ use std::f32::consts::PI;
 
 use std::sync::Arc;
 
-use glam::{DVec3, Vec2, Vec3};
+use glam::{Vec2, Vec3};
 
 use crate::envmap::EnvMap;
 
@@ -16,6 +16,9 @@ use crate::settings::RectLightSampling;
 
 #[cfg(target_arch = "x86_64")]
 pub(crate) mod lanes;
+mod spherical;
+
+use spherical::SphericalRect;
 
 #[derive(Clone, Debug)]
 pub(crate) enum Light {
@@ -98,28 +101,6 @@ fn area_to_solid_angle(pdf_area: f32, dist: f32, cos_light: f32) -> f32 {
     pdf_area * dist * dist / cos_light
 }
 
-/// Spherical rectangle seen from a point (Ureña, Fajardo & King 2013,
-/// "An Area-Preserving Parametrization for Spherical Rectangles"). Computed
-/// in double precision: the solid angle is a difference of nearly equal
-/// angles, and in f32 a rectangle seen at a grazing angle was sampled
-/// ~0.6 % too bright (measured against the analytic irradiance).
-struct SphericalRect {
-    o: DVec3,
-    x: DVec3,
-    y: DVec3,
-    z: DVec3,
-    z0: f64,
-    x0: f64,
-    y0: f64,
-    x1: f64,
-    y1: f64,
-    b0: f64,
-    b1: f64,
-    k: f64,
-    /// Solid angle.
-    s: f64,
-}
-
 /// Whether sampling the rectangle in solid angle is worth its cost from `p`:
 /// only where the rectangle subtends more than [`SPHERICAL_MIN_SOLID_ANGLE`]
 /// (estimated as A·cos θ'/d² from its centre). Further away, area sampling's
@@ -139,78 +120,9 @@ fn spherical_pays(corner: Vec3, ex: Vec3, ey: Vec3, normal: Vec3, area: f32, p: 
 const SPHERICAL_MIN_SOLID_ANGLE: f32 = 0.1;
 
 /// Below this solid angle the spherical-rectangle map loses precision and
-/// area sampling is used instead (the pdf follows the same rule).
-const MIN_SOLID_ANGLE: f64 = 1e-5;
-
-impl SphericalRect {
-    fn new(corner: Vec3, ex: Vec3, ey: Vec3, o: Vec3) -> SphericalRect {
-        let (corner, ex, ey, o) = (
-            corner.as_dvec3(),
-            ex.as_dvec3(),
-            ey.as_dvec3(),
-            o.as_dvec3(),
-        );
-        let exl = ex.length();
-        let eyl = ey.length();
-        let x = ex / exl;
-        let y = ey / eyl;
-        let mut z = x.cross(y);
-        let d = corner - o;
-        let mut z0 = d.dot(z);
-        if z0 > 0.0 {
-            z = -z;
-            z0 = -z0;
-        }
-        let x0 = d.dot(x);
-        let y0 = d.dot(y);
-        let x1 = x0 + exl;
-        let y1 = y0 + eyl;
-        let n0 = DVec3::new(0.0, z0, -y0).normalize();
-        let n1 = DVec3::new(-z0, 0.0, x1).normalize();
-        let n2 = DVec3::new(0.0, -z0, y1).normalize();
-        let n3 = DVec3::new(z0, 0.0, -x0).normalize();
-        let g0 = libm::acos((-n0.dot(n1)).clamp(-1.0, 1.0));
-        let g1 = libm::acos((-n1.dot(n2)).clamp(-1.0, 1.0));
-        let g2 = libm::acos((-n2.dot(n3)).clamp(-1.0, 1.0));
-        let g3 = libm::acos((-n3.dot(n0)).clamp(-1.0, 1.0));
-        let k = 2.0 * std::f64::consts::PI - g2 - g3;
-        SphericalRect {
-            o,
-            x,
-            y,
-            z,
-            z0,
-            x0,
-            y0,
-            x1,
-            y1,
-            b0: n0.z,
-            b1: n2.z,
-            k,
-            s: g0 + g1 - k,
-        }
-    }
-
-    fn sample(&self, u: Vec2) -> Vec3 {
-        let (u, v) = (u.x as f64, u.y as f64);
-        let au = u * self.s + self.k;
-        let (sin_au, cos_au) = libm::sincos(au);
-        let fu = (cos_au * self.b0 - self.b1) / sin_au;
-        let cu = ((1.0 / (fu * fu + self.b0 * self.b0).sqrt()).copysign(fu)).clamp(-1.0, 1.0);
-        let xu = (-(cu * self.z0) / (1.0 - cu * cu).max(1e-300).sqrt()).clamp(self.x0, self.x1);
-        let d = (xu * xu + self.z0 * self.z0).sqrt();
-        let h0 = self.y0 / (d * d + self.y0 * self.y0).sqrt();
-        let h1 = self.y1 / (d * d + self.y1 * self.y1).sqrt();
-        let hv = h0 + v * (h1 - h0);
-        let hv2 = hv * hv;
-        let yv = if hv2 < 1.0 - 1e-12 {
-            (hv * d) / (1.0 - hv2).sqrt()
-        } else {
-            self.y1
-        };
-        (self.o + xu * self.x + yv.clamp(self.y0, self.y1) * self.y + self.z0 * self.z).as_vec3()
-    }
-}
+/// area sampling is used instead (the pdf follows the same rule). Only a
+/// guard (and NaN's exit): [`spherical_pays`] asks for 10⁴ times more.
+const MIN_SOLID_ANGLE: f32 = 1e-5;
 
 impl Light {
     /// The one-sided rectangle `corner + s·ex + t·ey`, s, t ∈ [0, 1]
@@ -368,12 +280,23 @@ impl Light {
                 }
                 let sph = (rect == RectLightSampling::SolidAngle
                     && spherical_pays(corner, ex, ey, normal, area, p))
-                .then(|| SphericalRect::new(corner, ex, ey, p))
+                .then(|| {
+                    SphericalRect::new(
+                        corner.to_array(),
+                        ex.to_array(),
+                        ey.to_array(),
+                        p.to_array(),
+                    )
+                })
                 .filter(|s| s.s > MIN_SOLID_ANGLE);
                 match sph {
-                    Some(s) => {
-                        towards_surface(p, s.sample(u), normal, radiance, |_, _| (1.0 / s.s) as f32)
-                    }
+                    Some(s) => towards_surface(
+                        p,
+                        Vec3::from_array(s.sample(u.x, u.y)),
+                        normal,
+                        radiance,
+                        |_, _| 1.0 / s.s,
+                    ),
                     None => towards_surface(
                         p,
                         corner + u.x * ex + u.y * ey,
@@ -456,9 +379,14 @@ impl Light {
                 if rect == RectLightSampling::SolidAngle
                     && spherical_pays(corner, ex, ey, normal, area, p)
                 {
-                    let s = SphericalRect::new(corner, ex, ey, p);
+                    let s = SphericalRect::new(
+                        corner.to_array(),
+                        ex.to_array(),
+                        ey.to_array(),
+                        p.to_array(),
+                    );
                     if s.s > MIN_SOLID_ANGLE {
-                        return (1.0 / s.s) as f32;
+                        return 1.0 / s.s;
                     }
                 }
                 area_to_solid_angle(1.0 / area, dist, -wi.dot(normal))
@@ -692,22 +620,6 @@ mod tests {
                 }
             },
         );
-    }
-
-    #[test]
-    fn spherical_rectangle_has_the_solid_angle_of_the_rectangle() {
-        // A unit square at distance 1 along its axis subtends 4·asin(1/3)... for
-        // a square of side 2a centred on the axis at distance d:
-        // Ω = 4·asin(a² / (a² + d²)).
-        let (a, d) = (0.5f32, 1.0f32);
-        let s = SphericalRect::new(
-            Vec3::new(-a, -a, d),
-            Vec3::new(2.0 * a, 0.0, 0.0),
-            Vec3::new(0.0, 2.0 * a, 0.0),
-            Vec3::ZERO,
-        );
-        let want = 4.0 * (a * a / (a * a + d * d)).asin();
-        assert!((s.s as f32 - want).abs() < 1e-5, "{} vs {want}", s.s);
     }
 
     #[test]

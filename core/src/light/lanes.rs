@@ -4,12 +4,12 @@
 //! bits of the point sampled alone (and the branches on the light's kind
 //! and on the sample's validity, coin tosses to the branch predictor, are
 //! gone). A rectangle whose solid-angle sampling pays at a lane's point
-//! ([`spherical_pays`]) is left to [`Light::sample`]: its f64 set-up with
-//! libm's `acos` and `sincos` has no lane form here.
+//! ([`spherical_pays`]) is sampled by [`SphericalRect`] in lanes, the code
+//! [`Light::sample`] runs for one point.
 
 use glam::Vec2;
 
-use super::{Light, SPHERICAL_MIN_SOLID_ANGLE};
+use super::{Light, MIN_SOLID_ANGLE, SPHERICAL_MIN_SOLID_ANGLE, SphericalRect};
 use crate::packet::{Avx2, F8, F8x3, LANES, Lanes3, M8};
 use crate::settings::RectLightSampling;
 
@@ -36,8 +36,6 @@ pub(crate) struct LaneLights {
 pub(crate) struct LaneSamples {
     /// Lanes where [`Light::sample`] returns a sample.
     pub valid: M8,
-    /// Lanes left to [`Light::sample`] (a rectangle sampled in solid angle).
-    pub spherical: M8,
     pub wi: F8x3,
     pub dist: F8,
     pub li: F8x3,
@@ -120,20 +118,29 @@ impl LaneLights {
                 0
             });
         let (ux, uy) = (avx.load(&self.u[0]), avx.load(&self.u[1]));
-        let target = at + ex.scale(ux) + ey.scale(uy);
+        let mut target = at + ex.scale(ux) + ey.scale(uy);
+        // Solid-angle sampling where it pays and the guard lets it.
+        let mut spherical = is_rect & facing & pays;
+        let mut spherical_pdf = zero;
+        if spherical.bits() != 0 {
+            let sph = SphericalRect::new(at.0, ex.0, ey.0, p.0);
+            spherical = spherical & sph.s.gt(avx.splat(MIN_SOLID_ANGLE));
+            target = F8x3::select(spherical, F8x3(sph.sample(ux, uy)), target);
+            spherical_pdf = one / sph.s;
+        }
         let d = target - p;
         let dist = d.dot(d).sqrt();
         let wi = d.div(dist);
         let cos_l = -wi.dot(normal);
-        // `area_to_solid_angle(1 / area, dist, cos_l)`.
-        let pdf = cos_l
+        // `area_to_solid_angle(1 / area, dist, cos_l)`, or 1 / S.
+        let area_pdf = cos_l
             .le(zero)
             .select(zero, one / area * dist * dist / cos_l);
-        let rect_valid = is_rect & facing & !pays & !dist.eq(zero) & cos_l.gt(zero) & pdf.gt(zero);
+        let pdf = spherical.select(spherical_pdf, area_pdf);
+        let rect_valid = is_rect & facing & !dist.eq(zero) & cos_l.gt(zero) & pdf.gt(zero);
 
         LaneSamples {
             valid: point_valid | rect_valid,
-            spherical: is_rect & facing & pays,
             wi: F8x3::select(point, point_wi, wi),
             dist: point.select(point_dist, dist),
             li: F8x3::select(point, point_li, emits),

@@ -11,6 +11,8 @@
 use std::arch::x86_64::*;
 use std::ops::{Add, BitAnd, BitOr, Div, Mul, Neg, Not, Sub};
 
+use crate::real::Real;
+
 pub(crate) const LANES: usize = 8;
 
 /// Proof that the CPU runs AVX and AVX2 instructions.
@@ -247,6 +249,53 @@ impl Not for M8 {
     #[inline(always)]
     fn not(self) -> M8 {
         M8(unsafe { _mm256_xor_ps(self.0, _mm256_castsi256_ps(_mm256_set1_epi32(-1))) })
+    }
+}
+
+/// Eight lanes as a [`Real`]: code written over it computes, lane by lane,
+/// what it computes for one `f32`.
+impl Real for F8 {
+    type Mask = M8;
+
+    #[inline(always)]
+    fn constant(self, x: f32) -> F8 {
+        F8(unsafe { _mm256_set1_ps(x) })
+    }
+
+    #[inline(always)]
+    fn sqrt(self) -> F8 {
+        F8::sqrt(self)
+    }
+
+    #[inline(always)]
+    fn abs(self) -> F8 {
+        F8::abs(self)
+    }
+
+    #[inline(always)]
+    fn copysign(self, sign: F8) -> F8 {
+        unsafe {
+            let bit = _mm256_set1_ps(-0.0);
+            F8(_mm256_or_ps(
+                _mm256_andnot_ps(bit, self.0),
+                _mm256_and_ps(bit, sign.0),
+            ))
+        }
+    }
+
+    #[inline(always)]
+    fn lt(self, o: F8) -> M8 {
+        F8::lt(self, o)
+    }
+
+    #[inline(always)]
+    fn gt(self, o: F8) -> M8 {
+        F8::gt(self, o)
+    }
+
+    #[inline(always)]
+    fn select(m: M8, a: F8, b: F8) -> F8 {
+        m.select(a, b)
     }
 }
 

@@ -153,7 +153,6 @@ pub(crate) fn step_lanes(
     ls.n.store(&mut g.light_n);
     ls.dist.store(&mut g.light_dist);
     ls.pdf.store(&mut g.light_pdf);
-    alone |= ls.spherical.bits();
     if alone != 0 {
         // Scalar code follows (see `Avx2::zero_upper`).
         avx.zero_upper();
