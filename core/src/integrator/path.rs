@@ -338,6 +338,40 @@ pub(crate) struct Path {
     u: VertexSamples,
 }
 
+/// The weight of emission that a path reaches by BSDF sampling, after a
+/// vertex sampled with density `prev_pdf` (`specular`: a delta lobe).
+/// `light_pdf` is the density light sampling gives the same direction,
+/// read only where [`weighs_by_light_pdf`] (Veach 1997, §9.2: the power
+/// heuristic). A value, not a closure: the closure was not inlined, and
+/// its reference to the surface normal it captured made the normal live in
+/// memory, where the lane step's reads stalled on store forwarding.
+#[inline(always)]
+fn emitter_weight(strategy: Strategy, specular: bool, prev_pdf: f32, light_pdf: f32) -> f32 {
+    match strategy {
+        Strategy::Bsdf => 1.0,
+        Strategy::Nee => {
+            if specular {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        Strategy::Mis => {
+            if specular {
+                1.0
+            } else {
+                power_heuristic(prev_pdf, light_pdf)
+            }
+        }
+    }
+}
+
+/// Whether [`emitter_weight`] reads its `light_pdf`.
+#[inline(always)]
+fn weighs_by_light_pdf(strategy: Strategy, specular: bool) -> bool {
+    strategy == Strategy::Mis && !specular
+}
+
 impl Path {
     /// A path starting with the camera ray `org + t·dir`, t < `tmax` (the
     /// far clipping distance), drawing its numbers from `sampler`.
@@ -461,30 +495,16 @@ impl Path {
         );
         let (org, dir) = (self.org, self.dir);
         let (specular, prev_pdf, prev_p) = (self.specular, self.prev_pdf, self.prev_p);
-        let emitter_weight = |light_pdf: &dyn Fn() -> f32| match params.strategy {
-            Strategy::Bsdf => 1.0,
-            Strategy::Nee => {
-                if specular {
-                    1.0
-                } else {
-                    0.0
-                }
-            }
-            Strategy::Mis => {
-                if specular {
-                    1.0
-                } else {
-                    power_heuristic(prev_pdf, light_pdf())
-                }
-            }
-        };
         let Some(hit) = hit else {
             if let Some(env) = scene.environment {
                 let light = &scene.lights[env as usize];
-                let w = emitter_weight(&|| {
+                let light_pdf = if weighs_by_light_pdf(params.strategy, specular) {
                     scene.light_choice.pmf(env)
                         * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
-                });
+                } else {
+                    0.0
+                };
+                let w = emitter_weight(params.strategy, specular, prev_pdf, light_pdf);
                 self.l += self.beta * light.radiance(dir) * w;
             }
             return None;
@@ -494,9 +514,12 @@ impl Path {
         let front = dir.dot(n) < 0.0;
         if prim.light != NO_LIGHT && front {
             let light = &scene.lights[prim.light as usize];
-            let w = emitter_weight(&|| {
+            let light_pdf = if weighs_by_light_pdf(params.strategy, specular) {
                 scene.light_choice.pmf(prim.light) * light.pdf(prev_p, dir, hit.t, n, params.rect)
-            });
+            } else {
+                0.0
+            };
+            let w = emitter_weight(params.strategy, specular, prev_pdf, light_pdf);
             self.l += self.beta * light.radiance(dir) * w;
         }
         if self.depth >= params.max_depth || self.last_segment {
