@@ -105,9 +105,11 @@ fn area_to_solid_angle(pdf_area: f32, dist: f32, cos_light: f32) -> f32 {
 /// only where the rectangle subtends more than [`SPHERICAL_MIN_SOLID_ANGLE`]
 /// (estimated as A·cos θ'/d² from its centre). Further away, area sampling's
 /// density varies little over the rectangle, so its variance is nearly the
-/// same, for a fifth of the instructions (cornell-box: RMSE +0.9…2.3 % per
-/// sample with area sampling everywhere, −16 % instructions per sample).
-/// Sampling and [`Light::pdf`] decide alike from `p`, so MIS stays exact.
+/// same, for less work (cornell-box: RMSE +0.9…2.3 % per sample with area
+/// sampling everywhere; with the f32 lanes of [`SphericalRect`] area
+/// sampling everywhere renders ~7 % faster, with the earlier scalar f64
+/// form 15–20 %). Sampling and [`Light::pdf`] decide alike from `p`, so MIS
+/// stays exact.
 #[inline]
 fn spherical_pays(corner: Vec3, ex: Vec3, ey: Vec3, normal: Vec3, area: f32, p: Vec3) -> bool {
     let v = corner + 0.5 * (ex + ey) - p;

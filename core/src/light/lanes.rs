@@ -4,8 +4,9 @@
 //! bits of the point sampled alone (and the branches on the light's kind
 //! and on the sample's validity, coin tosses to the branch predictor, are
 //! gone). A rectangle whose solid-angle sampling pays at a lane's point
-//! ([`spherical_pays`]) is sampled by [`SphericalRect`] in lanes, the code
-//! [`Light::sample`] runs for one point.
+//! ([`spherical_pays`](super::spherical_pays)) is sampled by
+//! [`SphericalRect`] in lanes, the code [`Light::sample`] runs for one
+//! point.
 
 use glam::Vec2;
 
