@@ -126,6 +126,33 @@ const SPHERICAL_MIN_SOLID_ANGLE: f32 = 0.1;
 /// guard (and NaN's exit): [`spherical_pays`] asks for 10⁴ times more.
 const MIN_SOLID_ANGLE: f32 = 1e-5;
 
+/// The spherical rectangle from `p` where a rectangle light is sampled in
+/// solid angle: where `rect` asks for it, it [pays](spherical_pays) and
+/// [`MIN_SOLID_ANGLE`] lets it; else `None`, and the light is sampled by
+/// area. [`Light::sample`] and [`Light::pdf`] both ask here, so they
+/// decide alike and MIS stays exact.
+#[inline(always)]
+fn solid_angle_sampling(
+    rect: RectLightSampling,
+    corner: Vec3,
+    ex: Vec3,
+    ey: Vec3,
+    normal: Vec3,
+    area: f32,
+    p: Vec3,
+) -> Option<SphericalRect<f32>> {
+    if rect != RectLightSampling::SolidAngle || !spherical_pays(corner, ex, ey, normal, area, p) {
+        return None;
+    }
+    let s = SphericalRect::new(
+        corner.to_array(),
+        ex.to_array(),
+        ey.to_array(),
+        p.to_array(),
+    );
+    (s.s > MIN_SOLID_ANGLE).then_some(s)
+}
+
 impl Light {
     /// The one-sided rectangle `corner + s·ex + t·ey`, s, t ∈ [0, 1]
     /// (ex ⟂ ey), emitting `radiance` along ex × ey.
@@ -280,18 +307,7 @@ impl Light {
                 if (p - corner).dot(normal) <= 0.0 {
                     return None; // behind a one-sided emitter
                 }
-                let sph = (rect == RectLightSampling::SolidAngle
-                    && spherical_pays(corner, ex, ey, normal, area, p))
-                .then(|| {
-                    SphericalRect::new(
-                        corner.to_array(),
-                        ex.to_array(),
-                        ey.to_array(),
-                        p.to_array(),
-                    )
-                })
-                .filter(|s| s.s > MIN_SOLID_ANGLE);
-                match sph {
+                match solid_angle_sampling(rect, corner, ex, ey, normal, area, p) {
                     Some(s) => towards_surface(
                         p,
                         Vec3::from_array(s.sample(u.x, u.y)),
@@ -378,18 +394,8 @@ impl Light {
                 if (p - corner).dot(normal) <= 0.0 {
                     return 0.0;
                 }
-                if rect == RectLightSampling::SolidAngle
-                    && spherical_pays(corner, ex, ey, normal, area, p)
-                {
-                    let s = SphericalRect::new(
-                        corner.to_array(),
-                        ex.to_array(),
-                        ey.to_array(),
-                        p.to_array(),
-                    );
-                    if s.s > MIN_SOLID_ANGLE {
-                        return 1.0 / s.s;
-                    }
+                if let Some(s) = solid_angle_sampling(rect, corner, ex, ey, normal, area, p) {
+                    return 1.0 / s.s;
                 }
                 area_to_solid_angle(1.0 / area, dist, -wi.dot(normal))
             }
