@@ -338,41 +338,39 @@ pub(crate) struct Path {
     u: VertexSamples,
 }
 
-/// The weight of emission that a path reaches by BSDF sampling, after a
-/// vertex sampled with density `prev_pdf` (`specular`: a delta lobe).
-/// `light_pdf` is the density light sampling gives the same direction,
-/// read only where [`weighs_by_light_pdf`] (Veach 1997, §9.2: the power
-/// heuristic). A value, not a closure: the closure was not inlined, and
-/// its reference to the surface normal it captured made the normal live in
-/// memory, where the lane step's reads stalled on store forwarding.
-#[inline(always)]
-fn emitter_weight(strategy: Strategy, specular: bool, prev_pdf: f32, light_pdf: f32) -> f32 {
-    match strategy {
-        Strategy::Bsdf => 1.0,
-        Strategy::Nee => {
-            if specular {
-                1.0
-            } else {
-                0.0
-            }
-        }
-        Strategy::Mis => {
-            if specular {
-                1.0
-            } else {
-                power_heuristic(prev_pdf, light_pdf)
-            }
-        }
-    }
-}
-
-/// Whether [`emitter_weight`] reads its `light_pdf`.
-#[inline(always)]
-fn weighs_by_light_pdf(strategy: Strategy, specular: bool) -> bool {
-    strategy == Strategy::Mis && !specular
-}
-
 impl Path {
+    /// Adds the emission of light `light` that this segment's ray (BSDF
+    /// sampled) reaches at distance `dist` (normal `n`; for lights at
+    /// infinity ∞ and zero), weighed against light sampling by the power
+    /// heuristic (Veach 1997, §9.2) where MIS applies. The light's pdf is
+    /// computed only there, inline: as a closure it was not inlined, and
+    /// its reference to the captured normal kept the normal in memory,
+    /// where the lane step's reads stalled on store forwarding.
+    #[inline(always)]
+    fn add_emission(&mut self, scene: &Scene, params: &Params, light: u32, dist: f32, n: Vec3) {
+        let emitter = &scene.lights[light as usize];
+        let w = match params.strategy {
+            Strategy::Bsdf => 1.0,
+            Strategy::Nee => {
+                if self.specular {
+                    1.0
+                } else {
+                    0.0
+                }
+            }
+            Strategy::Mis => {
+                if self.specular {
+                    1.0
+                } else {
+                    let light_pdf = scene.light_choice.pmf(light)
+                        * emitter.pdf(self.prev_p, self.dir, dist, n, params.rect);
+                    power_heuristic(self.prev_pdf, light_pdf)
+                }
+            }
+        };
+        self.l += self.beta * emitter.radiance(self.dir) * w;
+    }
+
     /// A path starting with the camera ray `org + t·dir`, t < `tmax` (the
     /// far clipping distance), drawing its numbers from `sampler`.
     #[inline(always)]
@@ -494,18 +492,9 @@ impl Path {
             "the vertex's samples were not given"
         );
         let (org, dir) = (self.org, self.dir);
-        let (specular, prev_pdf, prev_p) = (self.specular, self.prev_pdf, self.prev_p);
         let Some(hit) = hit else {
             if let Some(env) = scene.environment {
-                let light = &scene.lights[env as usize];
-                let light_pdf = if weighs_by_light_pdf(params.strategy, specular) {
-                    scene.light_choice.pmf(env)
-                        * light.pdf(prev_p, dir, f32::INFINITY, Vec3::ZERO, params.rect)
-                } else {
-                    0.0
-                };
-                let w = emitter_weight(params.strategy, specular, prev_pdf, light_pdf);
-                self.l += self.beta * light.radiance(dir) * w;
+                self.add_emission(scene, params, env, f32::INFINITY, Vec3::ZERO);
             }
             return None;
         };
@@ -513,14 +502,7 @@ impl Path {
         let (p, n) = surface(prim, hit.t, hit.b1, hit.b2, org, dir);
         let front = dir.dot(n) < 0.0;
         if prim.light != NO_LIGHT && front {
-            let light = &scene.lights[prim.light as usize];
-            let light_pdf = if weighs_by_light_pdf(params.strategy, specular) {
-                scene.light_choice.pmf(prim.light) * light.pdf(prev_p, dir, hit.t, n, params.rect)
-            } else {
-                0.0
-            };
-            let w = emitter_weight(params.strategy, specular, prev_pdf, light_pdf);
-            self.l += self.beta * light.radiance(dir) * w;
+            self.add_emission(scene, params, prim.light, hit.t, n);
         }
         if self.depth >= params.max_depth || self.last_segment {
             return None;
