@@ -181,11 +181,12 @@ fn push_parallelograms(
     prims: &mut Vec<Primitive>,
     faces: impl IntoIterator<Item = Parallelogram>,
     material: u32,
+    light: u32,
 ) {
     prims.extend(faces.into_iter().map(|q| Primitive {
         shape: Shape::Parallelogram(q),
         material,
-        light: NO_LIGHT,
+        light,
         attributes: NO_ATTRIBUTES,
     }));
 }
@@ -281,11 +282,27 @@ impl Scene {
             match shape {
                 ShapeDesc::Quad { corners, .. } => {
                     let c = corners.map(Vec3::from);
-                    if emission.is_none()
-                        && let Some(q) = as_parallelogram(&c)
-                    {
-                        push_parallelograms(&mut prims, [q], material);
-                        continue;
+                    if let Some(q) = as_parallelogram(&c) {
+                        match (emission, as_rectangle(&c)) {
+                            (None, _) => {
+                                push_parallelograms(&mut prims, [q], material, NO_LIGHT);
+                                continue;
+                            }
+                            // An emitting rectangle: one primitive, which is
+                            // the rectangle light a ray reaches. Its two
+                            // triangles cost the Cornell box's packet tests a
+                            // third of their time (a triangle test and the
+                            // rays' shear set-up, for the light alone).
+                            (Some(radiance), Some((corner, ex, ey))) => {
+                                lights.push(Light::rect(corner, ex, ey, radiance));
+                                let light = lights.len() as u32 - 1;
+                                push_parallelograms(&mut prims, [q], material, light);
+                                continue;
+                            }
+                            // Other emitting parallelograms are two triangle
+                            // lights, below.
+                            (Some(_), None) => {}
+                        }
                     }
                     // Texture coordinates as a parallelogram would have them
                     // (corner 0 → 1 is u, 0 → 3 is v), for textured materials.
@@ -387,7 +404,12 @@ impl Scene {
                         .as_ref()
                         .map_or(Mat4::IDENTITY, TransformDesc::to_mat4);
                     if emission.is_none() {
-                        push_parallelograms(&mut prims, cube_parallelograms(&m), material);
+                        push_parallelograms(
+                            &mut prims,
+                            cube_parallelograms(&m),
+                            material,
+                            NO_LIGHT,
+                        );
                         continue;
                     }
                     // Emissive cubes stay triangles: each is a triangle light.
@@ -823,6 +845,22 @@ mod tests {
         assert!((normal - Vec3::NEG_Y).length() < 1e-6);
         assert!((ex.cross(ey).length() - 0.1748).abs() < 1e-5);
         assert_eq!(scene.triangle_count(), 12 + 24);
+        // The light is one primitive, a parallelogram a ray reaching it
+        // finds as the rectangle light (no triangle in the whole box).
+        let prims = scene.geometry.primitives();
+        assert_eq!(prims.len(), 18);
+        assert!(
+            prims
+                .iter()
+                .all(|p| matches!(p.shape, Shape::Parallelogram(_)))
+        );
+        let emitting: Vec<&Primitive> = prims.iter().filter(|p| p.light != NO_LIGHT).collect();
+        assert_eq!(emitting.len(), 1);
+        assert_eq!(emitting[0].light, 0);
+        let Shape::Parallelogram(q) = emitting[0].shape else {
+            unreachable!()
+        };
+        assert!((q.n - normal).length() < 1e-6, "it emits downwards");
     }
 
     #[test]
