@@ -159,28 +159,54 @@ fn main() {
         &incoherent,
         |(o, d)| q.occluded(*o, *d, 1.0),
     );
-    for (name, rays) in [
-        ("coherent", &coherent_unit),
-        ("incoherent", &incoherent_unit),
+    // Shadow rays as next-event estimation casts them: from points inside
+    // the box to points on its ceiling light, stopping just short of it.
+    let shadow: Vec<([f32; 3], [f32; 3], f32)> = (0..n)
+        .map(|_| {
+            let p = [
+                1.8 * rng.f32() - 0.9,
+                1.8 * rng.f32() - 0.9,
+                1.8 * rng.f32() - 0.9,
+            ];
+            let q = [0.46 * rng.f32() - 0.23, 0.99, 0.38 * rng.f32() - 0.18];
+            let d = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+            let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            (p, d.map(|c| c / len), len * (1.0 - 1e-3))
+        })
+        .collect();
+    let endless = |rays: &[([f32; 3], [f32; 3])]| -> Vec<([f32; 3], [f32; 3], f32)> {
+        rays.iter().map(|&(o, d)| (o, d, f32::INFINITY)).collect()
+    };
+    let (coherent_packets, incoherent_packets) =
+        (endless(&coherent_unit), endless(&incoherent_unit));
+    for (copy, copy_name) in [
+        (kernels::PacketCopy::Avx2, "AVX2"),
+        (kernels::PacketCopy::Avx512, "AVX-512"),
     ] {
-        let mut best = f64::INFINITY;
-        let mut hits = None;
-        for _ in 0..5 {
-            let start = Instant::now();
-            hits = kernels::packet_closest_hits(&scene, black_box(rays));
-            best = best.min(start.elapsed().as_secs_f64());
+        for (name, rays, is_shadow) in [
+            ("closest hit, coherent", &coherent_packets, false),
+            ("closest hit, incoherent", &incoherent_packets, false),
+            ("shadow ray to the light", &shadow, true),
+        ] {
+            let mut best = f64::INFINITY;
+            let mut hits = None;
+            for _ in 0..5 {
+                let start = Instant::now();
+                hits = kernels::packet_rays(&scene, black_box(rays), copy, is_shadow);
+                best = best.min(start.elapsed().as_secs_f64());
+            }
+            let Some(hits) = hits else {
+                println!("packet {name} ({copy_name}): not on this CPU");
+                continue;
+            };
+            println!(
+                "{:<44} {:>8.1} ns/ray    ({:.1} M/s, {:.0} % true)",
+                format!("packet {name} ({copy_name})"),
+                best * 1e9 / rays.len() as f64,
+                rays.len() as f64 / best / 1e6,
+                100.0 * hits as f64 / rays.len() as f64
+            );
         }
-        let Some(hits) = hits else {
-            println!("packet closest hit: needs AVX2");
-            break;
-        };
-        println!(
-            "{:<44} {:>8.1} ns/ray    ({:.1} M/s, {:.0} % true)",
-            format!("packet closest hit (AVX2), {name}"),
-            best * 1e9 / rays.len() as f64,
-            rays.len() as f64 / best / 1e6,
-            100.0 * hits as f64 / rays.len() as f64
-        );
     }
 
     let bsdf_inputs: Vec<([f32; 3], f32, [f32; 2])> = (0..n)

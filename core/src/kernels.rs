@@ -126,34 +126,68 @@ pub fn light_sample(scene: &Scene, p: [f32; 3], u_choice: f32, u: [f32; 2]) -> O
     Some(pmf * s.pdf)
 }
 
-/// Closest hits of `rays` (origin, unit direction) traced eight at a time
-/// against a small scene's flat primitive list, in a copy compiled for
-/// AVX2; returns how many hit. `None` for a scene too large for a flat
-/// list or a CPU without AVX2.
+/// Which copy of the packet tests a kernel runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PacketCopy {
+    /// Compiled for AVX2 (what CPUs without AVX-512 run).
+    Avx2,
+    /// Compiled for AVX-512 (what CPUs with it run).
+    Avx512,
+}
+
+/// Rays (origin, unit direction, tmax) traced eight at a time against a
+/// small scene's flat primitive list, closest hits (`shadow` false) or
+/// occlusion (`shadow` true), in the chosen copy of the packet tests;
+/// returns how many hit. `None` for a scene too large for a flat list or a
+/// CPU without that copy's features.
 #[cfg(target_arch = "x86_64")]
-pub fn packet_closest_hits(scene: &Scene, rays: &[([f32; 3], [f32; 3])]) -> Option<usize> {
+pub fn packet_rays(
+    scene: &Scene,
+    rays: &[([f32; 3], [f32; 3], f32)],
+    copy: PacketCopy,
+    shadow: bool,
+) -> Option<usize> {
     use crate::packet::{Avx2, FlatGeometry, LANES, RayPacket};
     #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
-    fn run(flat: &FlatGeometry, avx: Avx2, rays: &[([f32; 3], [f32; 3])]) -> usize {
+    fn run(
+        flat: &FlatGeometry,
+        avx: Avx2,
+        rays: &[([f32; 3], [f32; 3], f32)],
+        shadow: bool,
+    ) -> usize {
         let mut hits = 0;
         for chunk in rays.chunks(LANES) {
             let mut packet = RayPacket::default();
-            for (l, (o, d)) in chunk.iter().enumerate() {
-                packet.set(l, Vec3::from(*o), Vec3::from(*d), f32::INFINITY);
+            for (l, (o, d, tmax)) in chunk.iter().enumerate() {
+                packet.set(l, Vec3::from(*o), Vec3::from(*d), *tmax);
             }
-            let h = std::hint::black_box(flat.closest_hits(avx, &packet));
-            hits += (0..LANES).filter(|&l| h.get(l).is_some()).count();
+            if shadow {
+                hits +=
+                    std::hint::black_box(flat.occluded_packet(avx, &packet)).count_ones() as usize;
+            } else {
+                let h = std::hint::black_box(flat.closest_hits(avx, &packet));
+                hits += (0..LANES).filter(|&l| h.get(l).is_some()).count();
+            }
         }
         hits
     }
     let flat = scene.geometry.flat()?;
     let avx = Avx2::detect()?;
+    let avx = match copy {
+        PacketCopy::Avx2 => avx.without_avx512(),
+        PacketCopy::Avx512 => avx.has_avx512().then_some(avx)?,
+    };
     // SAFETY: the CPU has the features (the token says so).
-    Some(unsafe { run(flat, avx, rays) })
+    Some(unsafe { run(flat, avx, rays, shadow) })
 }
 
 /// Packets need AVX2 (x86-64 only).
 #[cfg(not(target_arch = "x86_64"))]
-pub fn packet_closest_hits(_scene: &Scene, _rays: &[([f32; 3], [f32; 3])]) -> Option<usize> {
+pub fn packet_rays(
+    _scene: &Scene,
+    _rays: &[([f32; 3], [f32; 3], f32)],
+    _copy: PacketCopy,
+    _shadow: bool,
+) -> Option<usize> {
     None
 }

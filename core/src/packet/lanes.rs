@@ -40,9 +40,9 @@ impl Avx2 {
         self.avx512
     }
 
-    /// The same token, its AVX-512 unused: for tests of the AVX2 copies on
-    /// a CPU that has both.
-    #[cfg(test)]
+    /// The same token, its AVX-512 unused: for tests and benchmarks of the
+    /// AVX2 copies on a CPU that has both.
+    #[cfg(any(test, feature = "kernels"))]
     pub(crate) fn without_avx512(self) -> Avx2 {
         Avx2 { avx512: false }
     }
@@ -102,6 +102,21 @@ impl Avx2 {
 }
 
 impl F8 {
+    /// The register, for the AVX-512 tests ([`super::wide`]).
+    #[inline(always)]
+    pub(super) fn raw(self) -> __m256 {
+        self.0
+    }
+
+    /// Lanes from a register.
+    ///
+    /// # Safety
+    /// The CPU must have AVX and AVX2 (what an `F8` proves).
+    #[inline(always)]
+    pub(super) unsafe fn from_raw(x: __m256) -> F8 {
+        F8(x)
+    }
+
     #[inline(always)]
     pub(crate) fn store(self, out: &mut [f32; LANES]) {
         unsafe { _mm256_storeu_ps(out.as_mut_ptr(), self.0) }
@@ -205,6 +220,15 @@ impl Neg for F8 {
 }
 
 impl M8 {
+    /// The mask of an AVX-512 mask register's eight bits.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512 DQ and VL.
+    #[inline(always)]
+    pub(super) unsafe fn from_bits(bits: u8) -> M8 {
+        M8(unsafe { _mm256_castsi256_ps(_mm256_movm_epi32(bits)) })
+    }
+
     /// `a` where set, else `b`.
     #[inline(always)]
     pub(crate) fn select(self, a: F8, b: F8) -> F8 {

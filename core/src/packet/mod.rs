@@ -21,6 +21,8 @@
 
 #[cfg(target_arch = "x86_64")]
 mod lanes;
+#[cfg(target_arch = "x86_64")]
+mod wide;
 
 #[cfg(any(test, target_arch = "x86_64"))]
 use glam::Vec3;
@@ -51,6 +53,10 @@ pub(crate) const FLAT_MAX_PRIMITIVES: usize = 48;
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 pub(crate) struct FlatGeometry {
     parallelograms: Vec<(crate::shape::Parallelogram, u32)>,
+    /// The parallelograms again, two by two, for the AVX-512 tests (an
+    /// odd last one is tested alone).
+    #[cfg(target_arch = "x86_64")]
+    pairs: Vec<wide::ParallelogramPair>,
     triangles: Vec<(Triangle, u32)>,
     spheres: Vec<(Sphere, u32)>,
 }
@@ -65,6 +71,8 @@ impl FlatGeometry {
         }
         let mut flat = FlatGeometry {
             parallelograms: Vec::new(),
+            #[cfg(target_arch = "x86_64")]
+            pairs: Vec::new(),
             triangles: Vec::new(),
             spheres: Vec::new(),
         };
@@ -75,6 +83,14 @@ impl FlatGeometry {
                 Shape::Triangle(t) => flat.triangles.push((t, index)),
                 Shape::Sphere(s) => flat.spheres.push((s, index)),
             }
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            flat.pairs = flat
+                .parallelograms
+                .chunks_exact(2)
+                .map(|two| wide::ParallelogramPair::new(&two[0], &two[1]))
+                .collect();
         }
         Some(flat)
     }
@@ -502,13 +518,19 @@ impl FlatGeometry {
         enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2,avx512f,avx512vl,avx512bw,avx512dq"
     )]
     fn closest_hits_avx512(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
-        self.closest_hits_avx2(avx, rays)
+        self.closest_hits_in::<true>(avx, rays)
     }
 
     #[inline(always)]
     fn closest_hits_avx2(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
+        self.closest_hits_in::<false>(avx, rays)
+    }
+
+    /// `WIDE`: with the parallelograms' AVX-512 pair tests.
+    #[inline(always)]
+    fn closest_hits_in<const WIDE: bool>(&self, avx: Avx2, rays: &RayPacket) -> PacketHits {
         let mut lanes = Lanes::<false>::new(avx, rays);
-        self.trace(&mut lanes, rays, u32::MAX);
+        self.trace::<false, WIDE>(&mut lanes, rays, u32::MAX);
         let hits = lanes.hits();
         avx.zero_upper();
         hits
@@ -531,14 +553,19 @@ impl FlatGeometry {
         enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2,avx512f,avx512vl,avx512bw,avx512dq"
     )]
     fn occluded_packet_avx512(&self, avx: Avx2, rays: &RayPacket) -> u32 {
-        self.occluded_packet_avx2(avx, rays)
+        self.occluded_packet_in::<true>(avx, rays)
     }
 
     #[inline(always)]
     fn occluded_packet_avx2(&self, avx: Avx2, rays: &RayPacket) -> u32 {
+        self.occluded_packet_in::<false>(avx, rays)
+    }
+
+    #[inline(always)]
+    fn occluded_packet_in<const WIDE: bool>(&self, avx: Avx2, rays: &RayPacket) -> u32 {
         let mut lanes = Lanes::<true>::new(avx, rays);
         let wanted = lanes.t.gt(avx.splat(0.0)).bits();
-        self.trace(&mut lanes, rays, wanted);
+        self.trace::<true, WIDE>(&mut lanes, rays, wanted);
         let blocked = lanes.found.bits();
         avx.zero_upper();
         blocked
@@ -546,10 +573,29 @@ impl FlatGeometry {
 
     /// Every primitive against every ray, in the order of
     /// [`closest_hit`](Self::closest_hit); stops once the lanes with a hit
-    /// are `enough`.
+    /// are `enough`. `WIDE` (only in the AVX-512 copies): parallelograms
+    /// two at a time ([`wide`]).
     #[inline(always)]
-    fn trace<const ANY: bool>(&self, lanes: &mut Lanes<ANY>, rays: &RayPacket, enough: u32) {
-        for (q, index) in &self.parallelograms {
+    fn trace<const ANY: bool, const WIDE: bool>(
+        &self,
+        lanes: &mut Lanes<ANY>,
+        rays: &RayPacket,
+        enough: u32,
+    ) {
+        let alone = if WIDE {
+            for pair in &self.pairs {
+                // SAFETY: `WIDE` only in the copies compiled for AVX-512,
+                // which run only where the CPU has it.
+                unsafe { lanes.parallelogram_pair(pair) };
+                if lanes.found.bits() == enough {
+                    return;
+                }
+            }
+            &self.parallelograms[2 * self.pairs.len()..]
+        } else {
+            &self.parallelograms[..]
+        };
+        for (q, index) in alone {
             lanes.parallelogram(q, *index);
             if lanes.found.bits() == enough {
                 return;
