@@ -10,7 +10,8 @@
 //! Sample dimensions come in groups of four (one Sobol point each): group 0
 //! is the pixel position (2) and lens (2); vertex v uses groups 1 + 2v
 //! (light position 2, BSDF direction 2) and 2 + 2v (light choice, BSDF
-//! lobe, roulette, spare).
+//! lobe, two spare). Russian roulette at vertex v reads the sample's
+//! unstratified number v ([`Sampler::hashed`]).
 
 use glam::{Vec2, Vec3, Vec3A};
 
@@ -30,10 +31,9 @@ pub(crate) use lanes::step_lanes;
 
 /// The random numbers one path vertex consumes: group 1 + 2v (light
 /// position, BSDF direction) at once, group 2 + 2v (light choice, BSDF
-/// lobe, roulette) only when something reads it. With one light, a
-/// single-lobe material and no roulette yet — most of a Cornell-box path —
-/// nothing does, and that group was ~10 % of a sample's time. A group's
-/// values are a pure function of (seed, pixel, sample, group), so computing
+/// lobe) only when something reads it. With one light and a single-lobe
+/// material — a Cornell-box path — nothing does, and that group was ~10 %
+/// of a sample's time. A group's values are a pure function of (seed, pixel, sample, group), so computing
 /// it or not changes no number that is read.
 struct VertexSamples {
     sampler: Sampler,
@@ -96,9 +96,10 @@ impl VertexSamples {
         self.second()[1]
     }
 
+    /// Not part of a group: see [`Sampler::hashed`].
     #[inline(always)]
     fn roulette(&self) -> f32 {
-        self.second()[2]
+        self.sampler.hashed(self.vertex)
     }
 }
 

@@ -207,6 +207,22 @@ impl Sampler {
         std::array::from_fn(|d| to_unit(lk_permutation(x[d], seeds[d]).reverse_bits()))
     }
 
+    /// Number `dim` of this sample's unstratified numbers, in [0, 1): one
+    /// 64-bit avalanche of (pixel key, sample index, `dim`), a pure
+    /// function of them like every other number here, but no part of a
+    /// Sobol point. For decisions whose stratification buys nothing
+    /// measurable, at an eighth of a group's cost: Russian roulette deep in
+    /// a path, where drawing a whole group for its one number was 7 % of
+    /// the Cornell box's render loop (perf).
+    #[inline(always)]
+    pub(crate) fn hashed(&self, dim: u32) -> f32 {
+        // The odd multiplier is a bijection, so distinct (index, dim) pairs
+        // of one pixel reach the avalanche as distinct inputs.
+        let coordinates =
+            ((self.rev_index as u64) << 32 | dim as u64).wrapping_mul(0x9e3779b97f4a7c15);
+        to_unit(mix64(self.pixel_key ^ coordinates) as u32)
+    }
+
     /// Dimension `dim` of this sample, in [0, 1) (prefer [`group`](Self::group) on hot paths).
     #[cfg(test)]
     pub(crate) fn get(&self, dim: u32) -> f32 {
@@ -260,6 +276,34 @@ mod tests {
                 pair + 1
             );
         }
+    }
+
+    #[test]
+    fn hashed_numbers_are_uniform_and_independent_of_the_groups() {
+        let n = 1 << 14;
+        let mut cells = [0u32; 16];
+        let mut product = 0.0f64;
+        for i in 0..n {
+            let s = Sampler::new(3, 7, 9, i);
+            let h = s.hashed(5);
+            assert!((0.0..1.0).contains(&h));
+            cells[(h * 16.0) as usize] += 1;
+            // Against the group dimension the same vertex reads beside it.
+            product += (h as f64 - 0.5) * (s.get(4) as f64 - 0.5);
+        }
+        let expected = n as f64 / 16.0;
+        let chi2: f64 = cells
+            .iter()
+            .map(|&c| (c as f64 - expected).powi(2) / expected)
+            .sum();
+        // 15 degrees of freedom: P(χ² > 37.7) = 0.001.
+        assert!(chi2 < 37.7, "{cells:?}");
+        // Correlation of uniforms: standard deviation 1/12/√n ≈ 6.5e-4.
+        assert!((product / n as f64).abs() < 4e-3, "{product}");
+        assert_ne!(
+            Sampler::new(3, 7, 9, 1).hashed(5),
+            Sampler::new(3, 7, 9, 1).hashed(6)
+        );
     }
 
     #[test]
