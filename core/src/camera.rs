@@ -7,6 +7,8 @@
 
 use glam::{Vec2, Vec3};
 
+#[cfg(target_arch = "x86_64")]
+use crate::packet::{Avx2, F8, F8x3};
 use crate::sampling::concentric_disk;
 use crate::scene::CameraDesc;
 
@@ -54,6 +56,13 @@ impl Camera {
         }
     }
 
+    /// Where a pinhole camera's rays start.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn origin(&self) -> Vec3 {
+        self.origin
+    }
+
     /// Primary ray (origin, unit direction, farthest distance it may hit
     /// at) through `pixel + offset`; `lens` is used only by a thin-lens camera.
     #[inline(always)]
@@ -67,6 +76,42 @@ impl Camera {
         let cos = -dir.dot(self.back);
         let (t_near, t_far) = (self.near / cos, self.far / cos);
         (org + dir * t_near, dir, t_far - t_near)
+    }
+
+    /// The directions of [`ray`](Self::ray) for eight samples at once,
+    /// one per lane (`px`, `py` the pixels, `ox`, `oy` the sub-pixel
+    /// offsets), for a pinhole camera without clipping planes, whose rays
+    /// all start at its origin and reach to infinity; `None` for other
+    /// cameras. The scalar code's IEEE operations in its order, lane by
+    /// lane, so the same bits.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn pinhole_directions(
+        &self,
+        avx: Avx2,
+        px: F8,
+        py: F8,
+        ox: F8,
+        oy: F8,
+    ) -> Option<F8x3> {
+        let pinhole = self.half_height.is_none() && self.lens_radius <= 0.0;
+        if !pinhole || self.near != 0.0 || self.far != f32::INFINITY {
+            return None;
+        }
+        let (one, two) = (avx.splat(1.0), avx.splat(2.0));
+        let u = (px + ox) / avx.splat(self.width);
+        let v = (py + oy) / avx.splat(self.height);
+        let tan = avx.splat(self.tan_half_fov);
+        let lx = (two * u - one) * tan * avx.splat(self.aspect);
+        let ly = (one - two * v) * tan;
+        // `to_world((lx, ly, −1))`: right·lx + up·ly + back·(−1), per axis.
+        let (r, up, back) = (self.right, self.up, self.back * -1.0);
+        let x = avx.splat(r.x) * lx + avx.splat(up.x) * ly + avx.splat(back.x);
+        let y = avx.splat(r.y) * lx + avx.splat(up.y) * ly + avx.splat(back.y);
+        let z = avx.splat(r.z) * lx + avx.splat(up.z) * ly + avx.splat(back.z);
+        // `normalize`: times 1 / √(x² + y² + z²).
+        let recip = one / (x * x + y * y + z * z).sqrt();
+        Some(F8x3([x * recip, y * recip, z * recip]))
     }
 
     #[inline(always)]
@@ -123,6 +168,74 @@ mod tests {
         assert!(left.x < 0.0, "column 0 must look towards −x (red wall)");
         let (_, top, _) = cam.ray(128, 0, Vec2::ZERO, Vec2::ZERO);
         assert!(top.y > 0.0, "row 0 must look up");
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn eight_pinhole_lanes_give_the_scalar_rays_bits() {
+        use crate::packet::LANES;
+        let Some(avx) = crate::packet::tests::avx2_or_say_why_not() else {
+            return;
+        };
+        let mut desc = crate::scene::SceneDesc::builtin("cornell-box")
+            .unwrap()
+            .camera;
+        desc.look_at = [0.3, -0.2, 0.1];
+        let cam = Camera::new(&desc, 640, 360);
+        let mut state = 0x2545f4914f6cdd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for _ in 0..2000 {
+            let px: [u32; LANES] = std::array::from_fn(|_| (next() % 640) as u32);
+            let py: [u32; LANES] = std::array::from_fn(|_| (next() % 360) as u32);
+            let off: [[f32; LANES]; 2] = std::array::from_fn(|_| {
+                std::array::from_fn(|_| (next() >> 40) as f32 / (1u64 << 24) as f32)
+            });
+            let [x, y, z] = cam
+                .pinhole_directions(
+                    avx,
+                    avx.load(&px.map(|p| p as f32)),
+                    avx.load(&py.map(|p| p as f32)),
+                    avx.load(&off[0]),
+                    avx.load(&off[1]),
+                )
+                .expect("a pinhole camera")
+                .0;
+            let mut lanes = [[0f32; LANES]; 3];
+            x.store(&mut lanes[0]);
+            y.store(&mut lanes[1]);
+            z.store(&mut lanes[2]);
+            for l in 0..LANES {
+                let (org, dir, tmax) =
+                    cam.ray(px[l], py[l], Vec2::new(off[0][l], off[1][l]), Vec2::ZERO);
+                assert_eq!(org, cam.origin);
+                assert_eq!(tmax, f32::INFINITY);
+                let got = Vec3::new(lanes[0][l], lanes[1][l], lanes[2][l]);
+                assert_eq!(
+                    got.to_array().map(f32::to_bits),
+                    dir.to_array().map(f32::to_bits)
+                );
+            }
+        }
+        // Cameras whose rays start elsewhere or end earlier are not pinholes here.
+        let zero = avx.splat(0.0);
+        for change in [
+            |d: &mut CameraDesc| d.aperture_radius = 0.1,
+            |d: &mut CameraDesc| d.orthographic_height = Some(2.0),
+            |d: &mut CameraDesc| d.clip = Some([0.5, 100.0]),
+        ] {
+            let mut other = desc.clone();
+            change(&mut other);
+            let cam = Camera::new(&other, 64, 64);
+            assert!(
+                cam.pinhole_directions(avx, zero, zero, zero, zero)
+                    .is_none()
+            );
+        }
     }
 
     #[test]

@@ -201,6 +201,7 @@ impl Row<'_> {
         let mut packet = RayPacket::default();
         let mut shadows = RayPacket::default();
         let mut pixel = (usize::MAX, PixelSampler::new(self.seed, self.x, self.y));
+        let mut cameras = CameraRays::default();
         let draw_second =
             self.scene.light_choice.is_choice() || self.scene.delta_light_choice.is_choice();
         loop {
@@ -212,21 +213,15 @@ impl Row<'_> {
             let mut seconds = [0u32; LANES];
             for (l, lane) in lanes.iter_mut().enumerate() {
                 if lane.is_none() && next < total {
-                    let col = next / per_pixel;
-                    let index = self.samples.first() + (next % per_pixel) as u32;
-                    next += 1;
-                    let x = self.x + col as u32;
-                    // A pixel's samples are taken one after another: its key
-                    // is hashed once, as in the loop above.
-                    if pixel.0 != col {
-                        pixel = (col, PixelSampler::new(self.seed, x, self.y));
+                    if cameras.taken == cameras.len {
+                        cameras.draw(self, avx, next, total, &mut pixel);
                     }
-                    let sampler = pixel.1.sample(index);
-                    let c = sampler.group(0);
-                    let (org, dir, tmax) =
-                        self.camera
-                            .ray(x, self.y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-                    *lane = Some((Path::new_undrawn(org, dir, tmax, sampler), col));
+                    let k = cameras.taken;
+                    cameras.taken += 1;
+                    next += 1;
+                    let (org, dir, tmax) = cameras.ray(k);
+                    let path = Path::new_undrawn(org, dir, tmax, cameras.sampler[k]);
+                    *lane = Some((path, cameras.col[k]));
                     packet.set(l, org, dir, tmax);
                 }
                 if let Some((path, _)) = lane {
@@ -297,6 +292,97 @@ impl Row<'_> {
                 }
             }
         }
+    }
+}
+
+/// The row's next camera rays, drawn eight samples at a time: their
+/// camera groups (group 0) in the sampler's lanes and, for a pinhole
+/// camera, their directions in lanes too
+/// ([`Camera::pinhole_directions`]). A lane whose path ends takes the next
+/// one. Drawn for each refilled lane alone, two or three per step, a
+/// scalar group and a scalar camera ray were ~12 % of the render loop
+/// (perf, inline-attributed).
+#[cfg(target_arch = "x86_64")]
+#[derive(Default)]
+struct CameraRays {
+    /// The samples' samplers, for their paths to draw from.
+    sampler: [Sampler; LANES],
+    /// The samples' columns in the row, for their sums.
+    col: [usize; LANES],
+    org: [[f32; LANES]; 3],
+    dir: [[f32; LANES]; 3],
+    tmax: [f32; LANES],
+    /// Entries `taken..len` are still to be taken.
+    taken: usize,
+    len: usize,
+}
+
+#[cfg(target_arch = "x86_64")]
+impl CameraRays {
+    /// Draws the row's samples `next..` (at most eight of them, none past
+    /// `total`). `pixel` caches the last pixel's sampler: a pixel's samples
+    /// come one after another, so its key is hashed once, as in the
+    /// portable loop.
+    #[inline(always)]
+    fn draw(
+        &mut self,
+        row: &Row,
+        avx: Avx2,
+        next: usize,
+        total: usize,
+        pixel: &mut (usize, PixelSampler),
+    ) {
+        let per_pixel = row.samples.count() as usize;
+        self.len = (total - next).min(LANES);
+        self.taken = 0;
+        let mut px = [0f32; LANES];
+        let entries = self.sampler.iter_mut().zip(&mut self.col).zip(&mut px);
+        for (k, ((sampler, col), px)) in entries.take(self.len).enumerate() {
+            *col = (next + k) / per_pixel;
+            let index = row.samples.first() + ((next + k) % per_pixel) as u32;
+            let x = row.x + *col as u32;
+            if pixel.0 != *col {
+                *pixel = (*col, PixelSampler::new(row.seed, x, row.y));
+            }
+            *sampler = pixel.1.sample(index);
+            *px = x as f32;
+        }
+        let c = sampler::lanes::groups(avx, &self.sampler, &[0; LANES]);
+        let pinhole = row.camera.pinhole_directions(
+            avx,
+            avx.load(&px),
+            avx.splat(row.y as f32),
+            avx.load(&c.dims[0]),
+            avx.load(&c.dims[1]),
+        );
+        if let Some(dir) = pinhole {
+            dir.store(&mut self.dir);
+            let org = row.camera.origin();
+            for axis in 0..3 {
+                avx.splat(org[axis]).store(&mut self.org[axis]);
+            }
+            avx.splat(f32::INFINITY).store(&mut self.tmax);
+            return;
+        }
+        for k in 0..self.len {
+            let g = c.lane(k);
+            let x = row.x + self.col[k] as u32;
+            let (org, dir, tmax) =
+                row.camera
+                    .ray(x, row.y, Vec2::new(g[0], g[1]), Vec2::new(g[2], g[3]));
+            for axis in 0..3 {
+                self.org[axis][k] = org[axis];
+                self.dir[axis][k] = dir[axis];
+            }
+            self.tmax[k] = tmax;
+        }
+    }
+
+    /// Entry `k`'s ray: origin, direction, tmax.
+    #[inline(always)]
+    fn ray(&self, k: usize) -> (Vec3, Vec3, f32) {
+        let at = |v: &[[f32; LANES]; 3]| Vec3::new(v[0][k], v[1][k], v[2][k]);
+        (at(&self.org), at(&self.dir), self.tmax[k])
     }
 }
 
