@@ -2,8 +2,7 @@
 //! ray packets' paths draw their vertices' numbers together.
 //!
 //! Every step is the scalar code's integer operation lane by lane (32-bit
-//! multiplies with `vpmulld`, 64-bit ones built from three `vpmuludq`,
-//! bit reversal from byte shuffles), and the final conversion is exact, so
+//! multiplies with `vpmulld`, bit reversal from byte shuffles), and the final conversion is exact, so
 //! each lane's numbers are the scalar group's bits. Only the Sobol table
 //! lookups stay per lane: four 16-byte loads, already vector-wide.
 //!
@@ -13,7 +12,7 @@
 
 use std::arch::x86_64::*;
 
-use super::{BYTE_TABLES, Sampler};
+use super::{BYTE_TABLES, SALT, Sampler};
 use crate::packet::{Avx2, LANES};
 
 /// Eight samples' groups, dimension by dimension: `dims[d][l]` is
@@ -46,8 +45,7 @@ pub(crate) fn groups(avx: Avx2, samplers: &[Sampler; LANES], groups: &[u32; LANE
     // SAFETY: an `Avx2` token exists only on a CPU with AVX and AVX2, and
     // every load and store below stays inside the arrays it names.
     unsafe {
-        // 64-bit lanes: samples 0–3, then 4–7.
-        let key = [key(samplers, groups, 0), key(samplers, groups, 4)];
+        let key = key(samplers, groups);
         let rev_index = _mm256_setr_epi32(
             samplers[0].rev_index as i32,
             samplers[1].rev_index as i32,
@@ -58,7 +56,7 @@ pub(crate) fn groups(avx: Avx2, samplers: &[Sampler; LANES], groups: &[u32; LANE
             samplers[6].rev_index as i32,
             samplers[7].rev_index as i32,
         );
-        let rev_shuffled = lk_permutation(rev_index, low_halves(key));
+        let rev_shuffled = lk_permutation(rev_index, key);
         let mut shuffled = [0u32; LANES];
         _mm256_storeu_si256(shuffled.as_mut_ptr().cast(), rev_shuffled);
         // The Sobol points, one 128-bit row of four dimensions per sample,
@@ -80,24 +78,11 @@ pub(crate) fn groups(avx: Avx2, samplers: &[Sampler; LANES], groups: &[u32; LANE
             _mm256_unpacklo_epi64(t2, t3),
             _mm256_unpackhi_epi64(t2, t3),
         ];
-        let h1 = [
-            mix64(_mm256_xor_si256(key[0], _mm256_set1_epi64x(1))),
-            mix64(_mm256_xor_si256(key[1], _mm256_set1_epi64x(1))),
-        ];
-        let h2 = [
-            mix64(_mm256_xor_si256(key[0], _mm256_set1_epi64x(2))),
-            mix64(_mm256_xor_si256(key[1], _mm256_set1_epi64x(2))),
-        ];
-        let seeds = [
-            low_halves(h1),
-            high_halves(h1),
-            low_halves(h2),
-            high_halves(h2),
-        ];
         let scale = _mm256_set1_ps(1.0 / (1u32 << 24) as f32);
         let mut dims = [[0f32; LANES]; 4];
         for d in 0..4 {
-            let v = reverse_bits(lk_permutation(x[d], seeds[d]));
+            let seed = hash32(_mm256_xor_si256(key, _mm256_set1_epi32(SALT[d] as i32)));
+            let v = reverse_bits(lk_permutation(x[d], seed));
             // `to_unit`: 24 bits, converted and scaled exactly.
             let u = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32::<8>(v)), scale);
             _mm256_storeu_ps(dims[d].as_mut_ptr(), u);
@@ -109,19 +94,33 @@ pub(crate) fn groups(avx: Avx2, samplers: &[Sampler; LANES], groups: &[u32; LANE
 // The helpers are functions, not closures: a closure does not inherit the
 // render loop's target features, so its intrinsics would stay calls.
 
-/// The group keys of samples `from .. from + 4`, one per 64-bit lane.
+/// The eight samples' group keys, as the scalar `group` derives them.
 #[inline(always)]
-unsafe fn key(samplers: &[Sampler; LANES], groups: &[u32; LANES], from: usize) -> __m256i {
-    let (s, g) = (&samplers[from..from + 4], &groups[from..from + 4]);
+unsafe fn key(samplers: &[Sampler; LANES], groups: &[u32; LANES]) -> __m256i {
     unsafe {
-        let pixel = _mm256_setr_epi64x(
-            s[0].pixel_key as i64,
-            s[1].pixel_key as i64,
-            s[2].pixel_key as i64,
-            s[3].pixel_key as i64,
+        let half = |l: usize, shift: u32| (samplers[l].pixel_key >> shift) as u32 as i32;
+        let lo = _mm256_setr_epi32(
+            half(0, 0),
+            half(1, 0),
+            half(2, 0),
+            half(3, 0),
+            half(4, 0),
+            half(5, 0),
+            half(6, 0),
+            half(7, 0),
         );
-        let group = _mm256_setr_epi64x(g[0] as i64, g[1] as i64, g[2] as i64, g[3] as i64);
-        mix64(_mm256_xor_si256(pixel, mul64(group, 0xd1b54a32d192ed03)))
+        let hi = _mm256_setr_epi32(
+            half(0, 32),
+            half(1, 32),
+            half(2, 32),
+            half(3, 32),
+            half(4, 32),
+            half(5, 32),
+            half(6, 32),
+            half(7, 32),
+        );
+        let group = _mm256_loadu_si256(groups.as_ptr().cast());
+        _mm256_xor_si256(hash32(_mm256_add_epi32(lo, group)), hi)
     }
 }
 
@@ -138,30 +137,15 @@ unsafe fn sobol_row(rev_index: u32) -> __m128i {
     }
 }
 
-/// `x · c` mod 2⁶⁴ per 64-bit lane, from 32 × 32 → 64-bit products.
+/// The scalar `hash32` per 32-bit lane.
 #[inline(always)]
-unsafe fn mul64(x: __m256i, c: u64) -> __m256i {
+unsafe fn hash32(mut x: __m256i) -> __m256i {
     unsafe {
-        let c_lo = _mm256_set1_epi64x((c & 0xffff_ffff) as i64);
-        let c_hi = _mm256_set1_epi64x((c >> 32) as i64);
-        let lo = _mm256_mul_epu32(x, c_lo);
-        let cross = _mm256_add_epi64(
-            _mm256_mul_epu32(_mm256_srli_epi64::<32>(x), c_lo),
-            _mm256_mul_epu32(x, c_hi),
-        );
-        _mm256_add_epi64(lo, _mm256_slli_epi64::<32>(cross))
-    }
-}
-
-/// The scalar `mix64` per 64-bit lane.
-#[inline(always)]
-unsafe fn mix64(mut x: __m256i) -> __m256i {
-    unsafe {
-        x = _mm256_xor_si256(x, _mm256_srli_epi64::<33>(x));
-        x = mul64(x, 0xff51afd7ed558ccd);
-        x = _mm256_xor_si256(x, _mm256_srli_epi64::<33>(x));
-        x = mul64(x, 0xc4ceb9fe1a85ec53);
-        _mm256_xor_si256(x, _mm256_srli_epi64::<33>(x))
+        x = _mm256_xor_si256(x, _mm256_srli_epi32::<16>(x));
+        x = _mm256_mullo_epi32(x, _mm256_set1_epi32(0x7feb352d));
+        x = _mm256_xor_si256(x, _mm256_srli_epi32::<15>(x));
+        x = _mm256_mullo_epi32(x, _mm256_set1_epi32(0x846ca68bu32 as i32));
+        _mm256_xor_si256(x, _mm256_srli_epi32::<16>(x))
     }
 }
 
@@ -175,27 +159,6 @@ unsafe fn lk_permutation(mut x: __m256i, seed: __m256i) -> __m256i {
         x = _mm256_mullo_epi32(x, odd);
         x = _mm256_xor_si256(x, _mm256_mullo_epi32(x, _mm256_set1_epi32(0x05526c56)));
         _mm256_xor_si256(x, _mm256_mullo_epi32(x, _mm256_set1_epi32(0x53a22864)))
-    }
-}
-
-/// The low 32 bits of eight 64-bit lanes (`x as u32`), in lane order.
-#[inline(always)]
-unsafe fn low_halves(x: [__m256i; 2]) -> __m256i {
-    unsafe { halves(x, _mm256_setr_epi32(0, 2, 4, 6, 0, 2, 4, 6)) }
-}
-
-/// The high 32 bits of eight 64-bit lanes (`(x >> 32) as u32`), in lane order.
-#[inline(always)]
-unsafe fn high_halves(x: [__m256i; 2]) -> __m256i {
-    unsafe { halves(x, _mm256_setr_epi32(1, 3, 5, 7, 1, 3, 5, 7)) }
-}
-
-#[inline(always)]
-unsafe fn halves(x: [__m256i; 2], pick: __m256i) -> __m256i {
-    unsafe {
-        let a = _mm256_permutevar8x32_epi32(x[0], pick);
-        let b = _mm256_permutevar8x32_epi32(x[1], pick);
-        _mm256_blend_epi32::<0xf0>(a, b)
     }
 }
 

@@ -138,6 +138,23 @@ fn mix64(mut x: u64) -> u64 {
     x
 }
 
+/// Wellons' `lowbias32` (2-round multiply–xorshift; bias 0.17 in his
+/// avalanche measure): a bijection on `u32` with a strong avalanche, for the
+/// per-group keys and scramble seeds. 32-bit products are one instruction
+/// in eight AVX2 lanes; the 64-bit ones of [`mix64`] took three each and
+/// were a third of the lane sampler's time.
+#[inline(always)]
+fn hash32(mut x: u32) -> u32 {
+    x ^= x >> 16;
+    x = x.wrapping_mul(0x7feb352d);
+    x ^= x >> 15;
+    x = x.wrapping_mul(0x846ca68b);
+    x ^ (x >> 16)
+}
+
+/// What tells a group's four scramble seeds apart: `hash32(key ^ SALT[d])`.
+const SALT: [u32; 4] = [0x68e31da4, 0xb5297a4d, 0x1b56c4e9, 0x7f4a7c15];
+
 #[inline]
 fn to_unit(x: u32) -> f32 {
     // 24 bits: every value is exactly representable and < 1.
@@ -189,22 +206,21 @@ impl Sampler {
     /// Dimensions `4·group .. 4·group + 4` of this sample, in [0, 1).
     #[inline(always)]
     pub(crate) fn group(&self, group: u32) -> [f32; 4] {
-        let key = mix64(self.pixel_key ^ (group as u64).wrapping_mul(0xd1b54a32d192ed03));
+        // The group's key: one avalanche of the group offset by one half of
+        // the pixel key, then the other half. For one pixel, distinct groups
+        // get distinct keys (each step is a bijection of the group number).
+        // One avalanche deep: `vpmulld` has a latency of 10 cycles, and the
+        // whole group is a chain of them.
+        let (lo, hi) = (self.pixel_key as u32, (self.pixel_key >> 32) as u32);
+        let key = hash32(lo.wrapping_add(group)) ^ hi;
         // Nested uniform scramble of the index (the shuffle), kept reversed…
-        let rev_shuffled = lk_permutation(self.rev_index, key as u32);
+        let rev_shuffled = lk_permutation(self.rev_index, key);
         // …so the Sobol values come out reversed, ready for their own scramble.
         let x = sobol4_reversed(rev_shuffled);
-        // Each dimension's scramble seed: two 64-bit avalanches give four
-        // independent 32-bit seeds (one avalanche per dimension bought nothing
-        // but instructions).
-        let h = [mix64(key ^ 1), mix64(key ^ 2)];
-        let seeds = [
-            h[0] as u32,
-            (h[0] >> 32) as u32,
-            h[1] as u32,
-            (h[1] >> 32) as u32,
-        ];
-        std::array::from_fn(|d| to_unit(lk_permutation(x[d], seeds[d]).reverse_bits()))
+        std::array::from_fn(|d| {
+            let seed = hash32(key ^ SALT[d]);
+            to_unit(lk_permutation(x[d], seed).reverse_bits())
+        })
     }
 
     /// Number `dim` of this sample's unstratified numbers, in [0, 1): one
