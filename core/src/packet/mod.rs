@@ -329,6 +329,11 @@ impl<const ANY: bool> Lanes<ANY> {
             avx.splat(corner.z) - self.org[2],
         ];
         let t = dot(n, &rel) / dot(n, &self.dir);
+        let ahead = t.gt(avx.splat(0.0)) & t.lt(self.t);
+        if ANY && ahead.bits() == 0 {
+            // See `Lanes::parallelogram_pair`: no lane's segment crosses the plane.
+            return;
+        }
         let h = [
             self.dir[0] * t - rel[0],
             self.dir[1] * t - rel[1],
@@ -339,7 +344,7 @@ impl<const ANY: bool> Lanes<ANY> {
             avx.splat(-crate::shape::EDGE_SLACK),
             avx.splat(1.0 + crate::shape::EDGE_SLACK),
         );
-        let hit = t.gt(avx.splat(0.0)) & t.lt(self.t) & u.ge(lo) & u.le(hi) & v.ge(lo) & v.le(hi);
+        let hit = ahead & u.ge(lo) & u.le(hi) & v.ge(lo) & v.le(hi);
         self.keep(hit, t, index, u, v);
     }
 

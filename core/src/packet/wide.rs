@@ -113,6 +113,16 @@ impl<const ANY: bool> Lanes<ANY> {
                 _mm512_sub_ps(load(pair, 2), org[2]),
             ];
             let t = _mm512_div_ps(dot(pair, 3, &rel), dot(pair, 3, &dir));
+            if ANY {
+                // A shadow ray ends at its light: where neither plane
+                // crosses any lane's segment, the rest of the test cannot
+                // hit (the Cornell box's walls and its light itself, a
+                // third of its primitives, for rays to the light).
+                let ahead = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(t, _mm512_setzero_ps());
+                if _mm512_mask_cmp_ps_mask::<_CMP_LT_OQ>(ahead, t, twice(self.t)) == 0 {
+                    return;
+                }
+            }
             let h = [
                 _mm512_sub_ps(_mm512_mul_ps(dir[0], t), rel[0]),
                 _mm512_sub_ps(_mm512_mul_ps(dir[1], t), rel[1]),
