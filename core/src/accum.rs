@@ -297,6 +297,54 @@ impl PixelSums {
         self.count += 1;
     }
 
+    /// [`add_sample`](Self::add_sample) with the four conversions to fixed
+    /// point (r, g, b, luminance²) in one AVX register: the same IEEE
+    /// operations, so the same sums. Scalar, they were ~8 % of the
+    /// Cornell box's packet loop (perf); with them left out it ran 6 %
+    /// faster. Values of 2⁵² / 2⁴⁸ = 16 and above (and NaN, ∞) take the
+    /// scalar path, where the i64 trick below no longer holds.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(crate) fn add_sample_avx2(&mut self, avx: crate::packet::Avx2, rgb: [f32; 3]) {
+        use std::arch::x86_64::*;
+        let _ = avx;
+        let v = rgb.map(|x| {
+            let v = x.clamp(0.0, MAX_SAMPLE_VALUE);
+            if v.is_nan() { 0.0 } else { v }
+        });
+        let lum = ((0.0 + LUMINANCE[0] as f64 * v[0] as f64) + LUMINANCE[1] as f64 * v[1] as f64)
+            + LUMINANCE[2] as f64 * v[2] as f64;
+        // SAFETY: an `Avx2` token exists only on a CPU with AVX and AVX2.
+        let fixed = unsafe {
+            let x = _mm256_mul_pd(
+                _mm256_setr_pd(v[0] as f64, v[1] as f64, v[2] as f64, lum * lum),
+                _mm256_set1_pd(SCALE),
+            );
+            let two52 = _mm256_set1_pd((1u64 << 52) as f64);
+            if _mm256_movemask_pd(_mm256_cmp_pd::<_CMP_LT_OQ>(x, two52)) != 0b1111 {
+                return self.add_sample(rgb);
+            }
+            // `round_non_negative`: truncated, then up where the exact
+            // fraction is at least ½; below 2⁵² the result's bits above
+            // 2⁵² are the integer itself.
+            let t = _mm256_round_pd::<{ _MM_FROUND_TO_ZERO | _MM_FROUND_NO_EXC }>(x);
+            let up = _mm256_cmp_pd::<_CMP_GE_OQ>(_mm256_sub_pd(x, t), _mm256_set1_pd(0.5));
+            let r = _mm256_add_pd(t, _mm256_and_pd(up, _mm256_set1_pd(1.0)));
+            let bits = _mm256_sub_epi64(
+                _mm256_castpd_si256(_mm256_add_pd(r, two52)),
+                _mm256_castpd_si256(two52),
+            );
+            let mut fixed = [0i64; 4];
+            _mm256_storeu_si256(fixed.as_mut_ptr().cast(), bits);
+            fixed
+        };
+        for (sum, fixed) in self.rgb.iter_mut().zip(fixed) {
+            *sum += fixed as i128;
+        }
+        self.lum2 += fixed[3] as i128;
+        self.count += 1;
+    }
+
     #[inline]
     pub fn merge(&mut self, other: &PixelSums) -> Option<()> {
         for c in 0..3 {
@@ -564,6 +612,54 @@ impl TileSums {
 #[allow(clippy::disallowed_methods)]
 mod tests {
     use super::*;
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_sample_sums_are_the_scalar_sums() {
+        let Some(avx) = crate::packet::Avx2::detect() else {
+            eprintln!("no AVX2 on this CPU: its renders never call add_sample_avx2");
+            return;
+        };
+        let mut state = 0x853c49e6748fea9bu64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 32) as u32
+        };
+        let special = [
+            0.0,
+            -0.0,
+            -1.0,
+            0.5 / (1u64 << 48) as f32,
+            15.999999,
+            16.0,
+            17.5,
+            1e9,
+            f32::NAN,
+            f32::NEG_INFINITY,
+            f32::MIN_POSITIVE,
+        ];
+        let (mut scalar, mut lanes) = (PixelSums::default(), PixelSums::default());
+        for i in 0..200_000u32 {
+            let rgb: [f32; 3] = std::array::from_fn(|_| match next() % 8 {
+                0 => special[next() as usize % special.len()],
+                // Any bits below 2³² (larger samples' squares overflow
+                // a thousand-sample sum): every sign and most exponents.
+                1 => f32::from_bits(next() & 0xcfff_ffff),
+                // 24-bit mantissas below 2⁻¹⁶: fixed-point values with every
+                // fraction the rounding decides, ½ and its neighbours included.
+                2 | 3 => (next() >> 8) as f32 / (1u64 << (40 + next() % 24)) as f32,
+                _ => (next() >> 8) as f32 / (1 << 20) as f32,
+            });
+            scalar.add_sample(rgb);
+            lanes.add_sample_avx2(avx, rgb);
+            assert_eq!(scalar, lanes, "sample {i}: {rgb:?}");
+            if i % 1000 == 0 {
+                (scalar, lanes) = (PixelSums::default(), PixelSums::default());
+            }
+        }
+    }
 
     #[test]
     fn fast_rounding_is_the_library_rounding() {

@@ -287,7 +287,7 @@ impl Row<'_> {
                 let Some((path, col)) = lane else { continue };
                 path.add_direct(Vec3::new(direct[0][l], direct[1][l], direct[2][l]));
                 if !packet.is_set(l) {
-                    out[*col].add_sample(path.radiance().to_array());
+                    out[*col].add_sample_avx2(avx, path.radiance().to_array());
                     *lane = None;
                 }
             }
