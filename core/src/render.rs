@@ -309,6 +309,7 @@ struct CameraRays {
     sampler: [Sampler; LANES],
     /// The samples' columns in the row, for their sums.
     col: [usize; LANES],
+    /// The camera rays, axis by axis (what `Camera::ray` returns).
     org: [[f32; LANES]; 3],
     dir: [[f32; LANES]; 3],
     tmax: [f32; LANES],
