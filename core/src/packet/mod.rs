@@ -510,7 +510,8 @@ impl FlatGeometry {
     }
 
     /// [`closest_hits`](Self::closest_hits) with AVX-512 F, VL, BW and DQ
-    /// enabled: the same eight-lane operations, but LLVM then has 32
+    /// enabled: parallelograms two at a time in 16 lanes ([`wide`]), the
+    /// rest in the same eight-lane operations, for which LLVM then has 32
     /// vector registers, compares into mask registers and three-input
     /// logic (`vpternlogd`), so each primitive's test takes fewer
     /// instructions. The same IEEE operations (no FMA), so the same bits.
