@@ -6,8 +6,11 @@
 //! On the Cornell box, whose 18 primitives are all parallelograms, the
 //! packet tests were a third of a render's time. An eight-lane test is
 //! ~45 AVX instructions; the pair's 16-lane test is about as many
-//! instructions for twice the work (AVX-512 issues two 512-bit operations
-//! per cycle where it issues three 256-bit ones).
+//! instructions for twice the work, but AVX-512 issues two 512-bit
+//! operations per cycle where it issues three 256-bit ones, and the tests
+//! wait on latency as much as on issue: measured (kernel bench, against
+//! the eight-lane AVX-512 copy) closest hits 5 % and shadow rays 15 %
+//! faster.
 //!
 //! Each lane computes [`crate::shape::intersect_parallelogram`]'s IEEE
 //! operations in its order, as the eight-lane test does, so a hit's
