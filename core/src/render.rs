@@ -200,7 +200,6 @@ impl Row<'_> {
         let mut lanes: [Option<(Path, usize)>; LANES] = Default::default();
         let mut packet = RayPacket::default();
         let mut shadows = RayPacket::default();
-        let mut pixel = (usize::MAX, PixelSampler::new(self.seed, self.x, self.y));
         let mut cameras = CameraRays::default();
         let draw_second =
             self.scene.light_choice.is_choice() || self.scene.delta_light_choice.is_choice();
@@ -214,7 +213,7 @@ impl Row<'_> {
             for (l, lane) in lanes.iter_mut().enumerate() {
                 if lane.is_none() && next < total {
                     if cameras.taken == cameras.len {
-                        cameras.draw(self, avx, next, total, &mut pixel);
+                        cameras.draw(self, avx, next, total);
                     }
                     let k = cameras.taken;
                     cameras.taken += 1;
@@ -316,23 +315,17 @@ struct CameraRays {
     /// Entries `taken..len` are still to be taken.
     taken: usize,
     len: usize,
+    /// The last pixel drawn and its sampler: a pixel's samples come one
+    /// after another, so its key is hashed once, as in the portable loop.
+    pixel: Option<(usize, PixelSampler)>,
 }
 
 #[cfg(target_arch = "x86_64")]
 impl CameraRays {
     /// Draws the row's samples `next..` (at most eight of them, none past
-    /// `total`). `pixel` caches the last pixel's sampler: a pixel's samples
-    /// come one after another, so its key is hashed once, as in the
-    /// portable loop.
+    /// `total`).
     #[inline(always)]
-    fn draw(
-        &mut self,
-        row: &Row,
-        avx: Avx2,
-        next: usize,
-        total: usize,
-        pixel: &mut (usize, PixelSampler),
-    ) {
+    fn draw(&mut self, row: &Row, avx: Avx2, next: usize, total: usize) {
         let per_pixel = row.samples.count() as usize;
         self.len = (total - next).min(LANES);
         self.taken = 0;
@@ -342,10 +335,12 @@ impl CameraRays {
             *col = (next + k) / per_pixel;
             let index = row.samples.first() + ((next + k) % per_pixel) as u32;
             let x = row.x + *col as u32;
-            if pixel.0 != *col {
-                *pixel = (*col, PixelSampler::new(row.seed, x, row.y));
-            }
-            *sampler = pixel.1.sample(index);
+            let pixel = match self.pixel {
+                Some((at, pixel)) if at == *col => pixel,
+                _ => PixelSampler::new(row.seed, x, row.y),
+            };
+            self.pixel = Some((*col, pixel));
+            *sampler = pixel.sample(index);
             *px = x as f32;
         }
         let c = sampler::lanes::groups(avx, &self.sampler, &[0; LANES]);

@@ -33,8 +33,9 @@ pub(crate) use lanes::step_lanes;
 /// position, BSDF direction) at once, group 2 + 2v (light choice, BSDF
 /// lobe) only when something reads it. With one light and a single-lobe
 /// material — a Cornell-box path — nothing does, and that group was ~10 %
-/// of a sample's time. A group's values are a pure function of (seed, pixel, sample, group), so computing
-/// it or not changes no number that is read.
+/// of a sample's time. A group's values are a pure function of (seed,
+/// pixel, sample, group), so computing it or not changes no number that is
+/// read.
 struct VertexSamples {
     sampler: Sampler,
     vertex: u32,

@@ -227,7 +227,7 @@ impl Sampler {
     /// 64-bit avalanche of (pixel key, sample index, `dim`), a pure
     /// function of them like every other number here, but no part of a
     /// Sobol point. For decisions whose stratification buys nothing
-    /// measurable, at an eighth of a group's cost: Russian roulette deep in
+    /// measurable, at a fraction of a group's cost: Russian roulette deep in
     /// a path, where drawing a whole group for its one number was 7 % of
     /// the Cornell box's render loop (perf).
     #[inline(always)]
