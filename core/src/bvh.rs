@@ -312,6 +312,135 @@ fn node_entries(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> (u32, [f32; 8]) {
     }
 }
 
+/// A CWBVH node test for [`Walk`]s: which children a ray enters and at
+/// what distance ([`node_entries`]'s contract). Zero-sized: which one runs
+/// is chosen where a walk starts, once per query, by the copy of the query
+/// compiled for the CPU.
+pub(crate) trait NodeTest: Copy {
+    fn entries(self, node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> (u32, [f32; 8]);
+}
+
+/// [`node_entries`]: four children per SSE instruction.
+#[derive(Clone, Copy)]
+pub(crate) struct SseNodes;
+
+impl NodeTest for SseNodes {
+    #[inline(always)]
+    fn entries(self, node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> (u32, [f32; 8]) {
+        node_entries(node, ray, oct_inv4)
+    }
+}
+
+/// All eight children per AVX2 instruction ([`node_entries_avx2`]); only
+/// made where the CPU has AVX2, and only worth it inside a copy of the
+/// query compiled for it, where the intrinsics inline.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+pub(crate) struct Avx2Nodes(());
+
+#[cfg(target_arch = "x86_64")]
+impl Avx2Nodes {
+    pub(crate) fn detect() -> Option<Avx2Nodes> {
+        (is_x86_feature_detected!("avx") && is_x86_feature_detected!("avx2"))
+            .then_some(Avx2Nodes(()))
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl NodeTest for Avx2Nodes {
+    #[inline(always)]
+    fn entries(self, node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> (u32, [f32; 8]) {
+        // SAFETY: an `Avx2Nodes` exists only where the CPU has AVX2.
+        unsafe { node_entries_avx2(node, ray, oct_inv4) }
+    }
+}
+
+/// [`node_entries`] with all eight children in one AVX register: per
+/// child the same IEEE operations in the same order (mul then add, no
+/// FMA; `max`/`min` with the same operands first), so the same entries
+/// and masks; the children's bits are shifted into place by `vpsllvd`,
+/// obvhs' own `child_bits << bit_index`. Helpers are functions, not
+/// closures: a closure LLVM keeps out of line loses the caller's target
+/// features, and with them the intrinsics' inlining (a one-ray query ran
+/// 2.5× slower so).
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn node_entries_avx2(node: &CwBvhNode, ray: &Ray, oct_inv4: u32) -> (u32, [f32; 8]) {
+    use std::arch::x86_64::*;
+    /// Eight quantised plane offsets as f32.
+    #[inline(always)]
+    unsafe fn planes(v: &[u8; 8]) -> __m256 {
+        // SAFETY: the caller has AVX2; the load reads the 8-byte array.
+        unsafe { _mm256_cvtepi32_ps(_mm256_cvtepu8_epi32(_mm_loadl_epi64(v.as_ptr().cast()))) }
+    }
+    /// One axis' near and far distances for all eight children.
+    #[inline(always)]
+    unsafe fn slab(lo: &[u8; 8], hi: &[u8; 8], neg: bool, inv: f32, o: f32) -> (__m256, __m256) {
+        let (near, far) = if neg { (hi, lo) } else { (lo, hi) };
+        // SAFETY: the caller has AVX2.
+        unsafe {
+            let (inv, o) = (_mm256_set1_ps(inv), _mm256_set1_ps(o));
+            (
+                _mm256_add_ps(_mm256_mul_ps(planes(near), inv), o),
+                _mm256_add_ps(_mm256_mul_ps(planes(far), inv), o),
+            )
+        }
+    }
+    /// Eight bytes widened to eight u32 lanes.
+    #[inline(always)]
+    unsafe fn widen(bytes: u64) -> __m256i {
+        // SAFETY: the caller has AVX2.
+        unsafe { _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(bytes as i64)) }
+    }
+    // SAFETY (all below): the caller has AVX2.
+    unsafe {
+        let dir_inv = node.compute_extent() * ray.inv_direction;
+        let org = (glam::Vec3A::from(node.p) - ray.origin) * ray.inv_direction;
+        let d = ray.direction;
+        let (tmin_x, tmax_x) = slab(
+            &node.child_min_x,
+            &node.child_max_x,
+            d.x < 0.0,
+            dir_inv.x,
+            org.x,
+        );
+        let (tmin_y, tmax_y) = slab(
+            &node.child_min_y,
+            &node.child_max_y,
+            d.y < 0.0,
+            dir_inv.y,
+            org.y,
+        );
+        let (tmin_z, tmax_z) = slab(
+            &node.child_min_z,
+            &node.child_max_z,
+            d.z < 0.0,
+            dir_inv.z,
+            org.z,
+        );
+        let tmin = _mm256_max_ps(tmin_x, _mm256_max_ps(tmin_y, tmin_z));
+        let tmax = _mm256_min_ps(tmax_x, _mm256_min_ps(tmax_y, tmax_z));
+        let tmin = _mm256_max_ps(tmin, _mm256_set1_ps(NODE_EPSILON));
+        let tmax = _mm256_min_ps(tmax, _mm256_set1_ps(ray.tmax));
+        let mut entry = [0.0f32; 8];
+        _mm256_storeu_ps(entry.as_mut_ptr(), tmin);
+        // `cmpleps` as in the SSE test: ordered, false for NaN.
+        let entered = _mm256_castps_si256(_mm256_cmp_ps::<_CMP_LE_OS>(tmin, tmax));
+        let (child_bits8, bit_index8) = node.get_child_and_index_bits(oct_inv4);
+        let bits = _mm256_and_si256(
+            _mm256_sllv_epi32(widen(child_bits8), widen(bit_index8)),
+            entered,
+        );
+        let or = _mm_or_si128(
+            _mm256_castsi256_si128(bits),
+            _mm256_extracti128_si256::<1>(bits),
+        );
+        let or = _mm_or_si128(or, _mm_shuffle_epi32::<0b01_00_11_10>(or));
+        let or = _mm_or_si128(or, _mm_shuffle_epi32::<0b10_11_00_01>(or));
+        (_mm_cvtsi128_si32(or) as u32, entry)
+    }
+}
+
 /// obvhs' node test's lower bound on a child's entry distance (its private `EPSILON`).
 const NODE_EPSILON: f32 = 0.0001;
 
@@ -450,11 +579,12 @@ impl Walk {
     /// shadow ray) the walk ends at the first hit, which is all it needs.
     /// False once the walk is over.
     #[inline(always)]
-    fn step<const ANY: bool>(
+    fn step<const ANY: bool, N: NodeTest>(
         &mut self,
         geometry: &Geometry,
         bvh: &CwBvh,
         stack: &mut Vec<Pending>,
+        test: N,
     ) -> bool {
         while self.primitives.y != 0 {
             let local = obvhs::cwbvh::firstbithigh(self.primitives.y);
@@ -501,7 +631,7 @@ impl Walk {
             }
             let rank = (hits_imask & !(0xffff_ffffu32 << slot)).count_ones();
             let node = &bvh.nodes[(self.current.group.x + rank) as usize];
-            let (mask, entry) = node_entries(node, &self.ray, self.oct_inv4);
+            let (mask, entry) = test.entries(node, &self.ray, self.oct_inv4);
             prefetch_hits(bvh, &geometry.primitives, node, mask);
             self.current = Pending {
                 group: UVec2::new(
@@ -588,6 +718,13 @@ impl Geometry {
         deepest
     }
 
+    /// Traverses as if the tree outgrew the caches ([`Walk`]s), whatever
+    /// its size: lets tests run those walks on small scenes.
+    #[cfg(all(test, target_arch = "x86_64"))]
+    pub(crate) fn walk_as_large(&mut self) {
+        self.large = true;
+    }
+
     /// The deepest tree the traversal stack serves: each level pushes at
     /// most one group, and obvhs' fixed stack overwrites its top when full.
     pub(crate) const MAX_DEPTH: usize = STACK_SIZE - 2;
@@ -615,6 +752,7 @@ impl Geometry {
     }
 
     /// Closest hit along `org + t·dir`, t in (0, tmax). `dir` is unit length.
+    #[cfg(test)]
     #[inline(always)]
     pub(crate) fn intersect(
         &self,
@@ -623,8 +761,23 @@ impl Geometry {
         tmax: f32,
         scratch: &mut Scratch,
     ) -> Option<Hit> {
+        self.intersect_with(SseNodes, org, dir, tmax, scratch)
+    }
+
+    /// Closest hit along `org + t·dir`, t in (0, tmax); `dir` is unit
+    /// length. Large trees are walked with node test `test` (each compiled
+    /// copy of a hot loop passes its own; the answer does not depend on it).
+    #[inline(always)]
+    pub(crate) fn intersect_with(
+        &self,
+        test: impl NodeTest,
+        org: Vec3,
+        dir: Vec3,
+        tmax: f32,
+        scratch: &mut Scratch,
+    ) -> Option<Hit> {
         if self.large {
-            self.walk_alone::<false>(org, dir, tmax, scratch)
+            self.walk_alone::<false, _>(test, org, dir, tmax, scratch)
         } else if self.flat.is_some() {
             self.closest_hit::<true>(org, dir, tmax, scratch)
         } else {
@@ -633,10 +786,26 @@ impl Geometry {
     }
 
     /// Whether anything blocks `org + t·dir` for t in (0, tmax).
+    #[cfg(test)]
     #[inline(always)]
     pub(crate) fn occluded(&self, org: Vec3, dir: Vec3, tmax: f32, scratch: &mut Scratch) -> bool {
+        self.occluded_with(SseNodes, org, dir, tmax, scratch)
+    }
+
+    /// Whether anything blocks `org + t·dir` for t in (0, tmax), with node
+    /// test `test` as in [`intersect_with`](Self::intersect_with).
+    #[inline(always)]
+    pub(crate) fn occluded_with(
+        &self,
+        test: impl NodeTest,
+        org: Vec3,
+        dir: Vec3,
+        tmax: f32,
+        scratch: &mut Scratch,
+    ) -> bool {
         if self.large {
-            self.walk_alone::<true>(org, dir, tmax, scratch).is_some()
+            self.walk_alone::<true, _>(test, org, dir, tmax, scratch)
+                .is_some()
         } else {
             self.any_hit(org, dir, tmax, scratch)
         }
@@ -645,8 +814,9 @@ impl Geometry {
     /// One ray's walk from start to end, in the first walk slot: a large
     /// tree's traversal of one ray ([`Walk`]; with `ANY`, a shadow ray's).
     #[inline(always)]
-    fn walk_alone<const ANY: bool>(
+    fn walk_alone<const ANY: bool, N: NodeTest>(
         &self,
+        test: N,
         org: Vec3,
         dir: Vec3,
         tmax: f32,
@@ -655,7 +825,7 @@ impl Geometry {
         let bvh = self.bvh.as_ref()?;
         let stack = &mut scratch.walks[0].stack;
         let mut walk = Walk::new(org, dir, tmax, stack);
-        while walk.step::<ANY>(self, bvh, stack) {}
+        while walk.step::<ANY, _>(self, bvh, stack, test) {}
         walk.hit()
     }
 
@@ -666,13 +836,14 @@ impl Geometry {
     /// none left: `None`), `done` gets each ray's id and closest hit in the
     /// order they end; with `ANY` (shadow rays) only whether there is a hit
     /// counts, and which one it is is unspecified (on geometry within the
-    /// caches, where [`occluded`](Self::occluded) reports none, a
-    /// placeholder). Each ray's answer is what [`intersect`](Self::intersect)
+    /// caches, where [`occluded_with`](Self::occluded_with) reports none, a
+    /// placeholder). Each ray's answer is what [`intersect_with`](Self::intersect_with)
     /// (or `occluded`) gives it. Interleaved on large geometry only, where
     /// traversal waits on memory; elsewhere it traces one ray at a time.
     #[inline(always)]
-    pub(crate) fn walk_all<const ANY: bool>(
+    pub(crate) fn walk_all<const ANY: bool, N: NodeTest>(
         &self,
+        test: N,
         scratch: &mut Scratch,
         mut next: impl FnMut() -> Option<(u32, Vec3, Vec3, f32)>,
         mut done: impl FnMut(u32, Option<Hit>),
@@ -683,14 +854,15 @@ impl Geometry {
                 while let Some((id, org, dir, tmax)) = next() {
                     let hit = if ANY {
                         // The placeholder: whether, not which.
-                        self.occluded(org, dir, tmax, scratch).then_some(Hit {
-                            t: 0.0,
-                            prim: 0,
-                            b1: 0.0,
-                            b2: 0.0,
-                        })
+                        self.occluded_with(test, org, dir, tmax, scratch)
+                            .then_some(Hit {
+                                t: 0.0,
+                                prim: 0,
+                                b1: 0.0,
+                                b2: 0.0,
+                            })
                     } else {
-                        self.intersect(org, dir, tmax, scratch)
+                        self.intersect_with(test, org, dir, tmax, scratch)
                     };
                     done(id, hit);
                 }
@@ -709,7 +881,7 @@ impl Geometry {
                     (*id, *walk) = (ray, Walk::new(org, dir, tmax, stack));
                     active |= 1 << l;
                 }
-                if !walk.step::<ANY>(self, bvh, stack) {
+                if !walk.step::<ANY, _>(self, bvh, stack, test) {
                     done(*id, walk.hit());
                     active &= !(1 << l);
                 }
@@ -907,7 +1079,17 @@ mod tests {
             let oct = octant_inv4(ray.direction);
             for node in &bvh.nodes {
                 let mask = node.intersect_ray(&ray, oct);
-                assert_eq!(node_entries(node, &ray, oct).0, mask);
+                #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+                let (sse, entry) = node_entries(node, &ray, oct);
+                assert_eq!(sse, mask);
+                // The eight-wide test, where the CPU has it: the same
+                // mask and the same entry distances, bit for bit.
+                #[cfg(target_arch = "x86_64")]
+                if let Some(avx2) = Avx2Nodes::detect() {
+                    let (wide, wide_entry) = avx2.entries(node, &ray, oct);
+                    assert_eq!(wide, mask);
+                    assert_eq!(wide_entry.map(f32::to_bits), entry.map(f32::to_bits));
+                }
                 hits += (mask != 0) as usize;
             }
         }
@@ -937,10 +1119,15 @@ mod tests {
                 |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()));
             assert_eq!(key(h0), key(h1), "ray {org} + t {dir}");
             hits += h0.is_some() as u32;
-            assert_eq!(
-                plain.occluded(org, dir, tmax, &mut a),
-                large.occluded(org, dir, tmax, &mut b)
-            );
+            let blocked = plain.occluded(org, dir, tmax, &mut a);
+            assert_eq!(blocked, large.occluded(org, dir, tmax, &mut b));
+            // Walks with the eight-wide node test, where the CPU has it.
+            #[cfg(target_arch = "x86_64")]
+            if let Some(avx2) = Avx2Nodes::detect() {
+                let h2 = large.intersect_with(avx2, org, dir, tmax, &mut b);
+                assert_eq!(key(h0), key(h2), "ray {org} + t {dir}, AVX2 nodes");
+                assert_eq!(blocked, large.occluded_with(avx2, org, dir, tmax, &mut b));
+            }
         }
         assert!(
             hits > 2_000,
@@ -986,7 +1173,7 @@ mod tests {
                     todo.next()
                         .map(|(i, &(o, d, t))| ((base + i) as u32, o, d, t))
                 };
-                geometry.walk_all::<false>(&mut scratch, &mut next, |i, hit| {
+                geometry.walk_all::<false, _>(SseNodes, &mut scratch, &mut next, |i, hit| {
                     assert!(
                         together[i as usize].replace(key(hit)).is_none(),
                         "ray {i} ended twice"
@@ -997,7 +1184,7 @@ mod tests {
                     todo.next()
                         .map(|(i, &(o, d, t))| ((base + i) as u32, o, d, t))
                 };
-                geometry.walk_all::<true>(&mut scratch, next, |i, hit| {
+                geometry.walk_all::<true, _>(SseNodes, &mut scratch, next, |i, hit| {
                     blocked[i as usize] = Some(hit.is_some());
                 });
             }

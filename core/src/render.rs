@@ -8,7 +8,9 @@ use glam::{Vec2, Vec3};
 use rayon::prelude::*;
 
 use crate::accum::{PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums};
-use crate::bvh::Scratch;
+#[cfg(target_arch = "x86_64")]
+use crate::bvh::Avx2Nodes;
+use crate::bvh::{NodeTest, Scratch, SseNodes};
 use crate::camera::Camera;
 use crate::integrator::{Params, radiance};
 #[cfg(target_arch = "x86_64")]
@@ -138,16 +140,29 @@ impl Row<'_> {
                 // SAFETY: the CPU has the features the clone is compiled for.
                 return unsafe { self.render_avx2(flat, avx, out) };
             }
+            if let Some(test) = Avx2Nodes::detect() {
+                // SAFETY: the CPU has the features the clone is compiled for.
+                return unsafe { self.render_avx2_tree(test, out) };
+            }
             // SAFETY: the CPU has the features the clone is compiled for.
             return unsafe { self.render_x86_64_v2(out) };
         }
-        self.render_portable(out)
+        self.render_portable(SseNodes, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
     fn render_x86_64_v2(&self, out: &mut [PixelSums]) -> u64 {
-        self.render_portable(out)
+        self.render_portable(SseNodes, out)
+    }
+
+    /// x86-64-v2 plus AVX and AVX2 (no FMA) for scenes without packets:
+    /// the same scalar loop, its large trees walked with the eight-wide
+    /// node test.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn render_avx2_tree(&self, test: Avx2Nodes, out: &mut [PixelSums]) -> u64 {
+        self.render_portable(test, out)
     }
 
     /// x86-64-v2 plus AVX and AVX2 (no FMA: Rust contracts nothing into
@@ -160,7 +175,7 @@ impl Row<'_> {
 
     /// The loop itself, inlined into each compiled copy.
     #[inline(always)]
-    fn render_portable(&self, out: &mut [PixelSums]) -> u64 {
+    fn render_portable(&self, test: impl NodeTest, out: &mut [PixelSums]) -> u64 {
         let mut rays = 0u64;
         let mut scratch = self.scene.geometry.scratch();
         for (col, sums) in out.iter_mut().enumerate() {
@@ -169,6 +184,7 @@ impl Row<'_> {
             for index in self.samples.first()..self.samples.end() {
                 let sampler = pixel.sample(index);
                 let l = trace_sample(
+                    test,
                     self.scene,
                     self.params,
                     self.camera,
@@ -442,6 +458,7 @@ pub fn render_pixel_sample(
     );
     let sampler = Sampler::new(settings.seed, x, y, index);
     trace_sample(
+        SseNodes,
         scene,
         &Params::new(settings),
         &camera,
@@ -455,8 +472,10 @@ pub fn render_pixel_sample(
 
 /// One sample of pixel `(x, y)`: its camera ray (sample group 0) and the
 /// radiance along it.
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn trace_sample(
+    test: impl NodeTest,
     scene: &Scene,
     params: &Params,
     camera: &Camera,
@@ -467,7 +486,7 @@ fn trace_sample(
 ) -> Vec3 {
     let c = sampler.group(0);
     let (org, dir, tmax) = camera.ray(x, y, Vec2::new(c[0], c[1]), Vec2::new(c[2], c[3]));
-    radiance(scene, params, org, dir, tmax, sampler, rays, scratch)
+    radiance(test, scene, params, org, dir, tmax, sampler, rays, scratch)
 }
 
 // Workers share one compiled scene across threads.
@@ -505,6 +524,34 @@ mod tests {
             rays += copy(&row, out);
         }
         (pixels, rays)
+    }
+
+    #[test]
+    fn the_tree_walking_copies_of_the_render_loop_give_the_portable_bits() {
+        // The scalar loop over a tree walked as large geometry is, with
+        // packets, what every scene beyond a few dozen primitives runs.
+        let Some(avx2) = Avx2Nodes::detect() else {
+            eprintln!("no AVX2 on this CPU: that copy never runs here, nothing to compare");
+            return;
+        };
+        for name in ["cornell-seed", "cornell-box"] {
+            let mut scene = Scene::build(&SceneDesc::builtin(name).unwrap()).unwrap();
+            scene.geometry.walk_as_large();
+            let settings = RenderSettings {
+                seed: 5,
+                rr_depth: 1,
+                ..RenderSettings::new(20, 16)
+            };
+            let portable = render_rows(&scene, &settings, |row, out| {
+                row.render_portable(SseNodes, out)
+            });
+            // SAFETY: the CPU has the features (`Avx2Nodes::detect` says so).
+            let wide = render_rows(&scene, &settings, |row, out| unsafe {
+                row.render_avx2_tree(avx2, out)
+            });
+            assert!(portable.1 > 0);
+            assert_eq!(portable, wide, "{name}");
+        }
     }
 
     #[test]
@@ -577,7 +624,9 @@ mod tests {
                     rect_light_sampling: rect,
                     ..RenderSettings::new(24, 20)
                 };
-                let portable = render_rows(&scene, &settings, |row, out| row.render_portable(out));
+                let portable = render_rows(&scene, &settings, |row, out| {
+                    row.render_portable(SseNodes, out)
+                });
                 // SAFETY: the CPU has the features (asserted above).
                 let v2 = render_rows(&scene, &settings, |row, out| unsafe {
                     row.render_x86_64_v2(out)

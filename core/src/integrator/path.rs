@@ -17,7 +17,7 @@ use glam::{Vec2, Vec3, Vec3A};
 
 use super::{Params, Strategy};
 use crate::bsdf::Material;
-use crate::bvh::{Hit, Scratch};
+use crate::bvh::{Hit, NodeTest, Scratch};
 use crate::light::LightSample;
 use crate::sampler::Sampler;
 use crate::sampling::{Frame, power_heuristic};
@@ -614,11 +614,12 @@ struct Arrival<'s> {
 /// Radiance arriving at the camera along `org + t·dir`, t < `tmax` (the
 /// far clipping distance), for one sample, its rays traced one by one.
 /// `rays` counts the rays traced and `scratch` is the thread's traversal
-/// stack.
+/// stack; `test` is the node test for large trees of the caller's copy.
 #[allow(clippy::too_many_arguments)]
 // Inlined into each compiled copy of the render loop (see `render::Row`).
 #[inline(always)]
 pub(crate) fn radiance(
+    test: impl NodeTest,
     scene: &Scene,
     params: &Params,
     org: Vec3,
@@ -632,11 +633,14 @@ pub(crate) fn radiance(
     loop {
         *rays += 1;
         let (org, dir, tmax) = path.ray();
-        let hit = scene.geometry.intersect(org, dir, tmax, scratch);
+        let hit = scene.geometry.intersect_with(test, org, dir, tmax, scratch);
         let (shadow, more) = path.step(scene, params, hit);
         if let Some(s) = shadow {
             *rays += 1;
-            if !scene.geometry.occluded(s.org, s.dir, s.tmax, scratch) {
+            if !scene
+                .geometry
+                .occluded_with(test, s.org, s.dir, s.tmax, scratch)
+            {
                 path.unblocked(&s);
             }
         }

@@ -12,7 +12,9 @@ pub use builtin::BUILTIN_NAMES;
 pub use desc::*;
 
 use crate::bsdf::{Conductor, Dielectric, Diffuse, Material, microfacet::Ggx};
-use crate::bvh::Geometry;
+#[cfg(target_arch = "x86_64")]
+use crate::bvh::Avx2Nodes;
+use crate::bvh::{Geometry, NodeTest, SseNodes};
 use crate::envmap::EnvMap;
 use crate::light::{Light, LightDistribution};
 use crate::shape::{
@@ -608,24 +610,36 @@ impl RayQuery<'_> {
     pub fn intersect(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
         #[cfg(target_arch = "x86_64")]
         if crate::render::cpu_is_x86_64_v2() {
+            if let Some(test) = Avx2Nodes::detect() {
+                // SAFETY: the CPU has the features the copy is compiled for.
+                return unsafe { self.intersect_avx2(test, org, dir) };
+            }
             // SAFETY: the CPU has the features the copy is compiled for.
             return unsafe { self.intersect_x86_64_v2(org, dir) };
         }
-        self.intersect_portable(org, dir)
+        self.intersect_with(SseNodes, org, dir)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
     fn intersect_x86_64_v2(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
-        self.intersect_portable(org, dir)
+        self.intersect_with(SseNodes, org, dir)
+    }
+
+    /// x86-64-v2 plus AVX and AVX2 (no FMA), for the eight-wide node test
+    /// (`render::Row::render` has the same copy).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn intersect_avx2(&mut self, test: Avx2Nodes, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+        self.intersect_with(test, org, dir)
     }
 
     #[inline(always)]
-    fn intersect_portable(&mut self, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
+    fn intersect_with(&mut self, test: impl NodeTest, org: [f32; 3], dir: [f32; 3]) -> Option<f32> {
         let d = unit(dir)?;
         self.scene
             .geometry
-            .intersect(org.into(), d, f32::INFINITY, &mut self.scratch)
+            .intersect_with(test, org.into(), d, f32::INFINITY, &mut self.scratch)
             .map(|h| h.t)
     }
 
@@ -633,16 +647,27 @@ impl RayQuery<'_> {
     pub fn occluded(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
         #[cfg(target_arch = "x86_64")]
         if crate::render::cpu_is_x86_64_v2() {
+            if let Some(test) = Avx2Nodes::detect() {
+                // SAFETY: the CPU has the features the copy is compiled for.
+                return unsafe { self.occluded_avx2(test, org, dir, tmax) };
+            }
             // SAFETY: the CPU has the features the copy is compiled for.
             return unsafe { self.occluded_x86_64_v2(org, dir, tmax) };
         }
-        self.occluded_portable(org, dir, tmax)
+        self.occluded_with(SseNodes, org, dir, tmax)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt")]
     fn occluded_x86_64_v2(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
-        self.occluded_portable(org, dir, tmax)
+        self.occluded_with(SseNodes, org, dir, tmax)
+    }
+
+    /// As [`intersect_avx2`](Self::intersect_avx2).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn occluded_avx2(&mut self, test: Avx2Nodes, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+        self.occluded_with(test, org, dir, tmax)
     }
 
     /// [`intersect`](Self::intersect) for each of `rays` (origin,
@@ -653,6 +678,10 @@ impl RayQuery<'_> {
         assert_eq!(rays.len(), hits.len(), "one hit per ray");
         #[cfg(target_arch = "x86_64")]
         if crate::render::cpu_is_x86_64_v2() {
+            if let Some(avx2) = Avx2Nodes::detect() {
+                // SAFETY: the CPU has the features the copy is compiled for.
+                return unsafe { self.intersect_many_avx2(avx2, rays, hits) };
+            }
             // SAFETY: the CPU has the features the copy is compiled for.
             return unsafe { self.intersect_many_x86_64_v2(rays, hits) };
         }
@@ -666,15 +695,38 @@ impl RayQuery<'_> {
         rays: &[([f32; 3], [f32; 3])],
         hits: &mut [Option<f32>],
     ) {
-        self.intersect_many_portable(rays, hits)
+        self.intersect_many_with(SseNodes, rays, hits)
+    }
+
+    /// x86-64-v2 plus AVX and AVX2 (no FMA), for the eight-wide node test.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn intersect_many_avx2(
+        &mut self,
+        test: Avx2Nodes,
+        rays: &[([f32; 3], [f32; 3])],
+        hits: &mut [Option<f32>],
+    ) {
+        self.intersect_many_with(test, rays, hits)
     }
 
     #[inline(always)]
     fn intersect_many_portable(&mut self, rays: &[([f32; 3], [f32; 3])], hits: &mut [Option<f32>]) {
+        self.intersect_many_with(SseNodes, rays, hits)
+    }
+
+    #[inline(always)]
+    fn intersect_many_with(
+        &mut self,
+        test: impl NodeTest,
+        rays: &[([f32; 3], [f32; 3])],
+        hits: &mut [Option<f32>],
+    ) {
         // Rays without a direction are never walked, and hit nothing.
         hits.fill(None);
         let mut todo = rays.iter().enumerate();
-        self.scene.geometry.walk_all::<false>(
+        self.scene.geometry.walk_all::<false, _>(
+            test,
             &mut self.scratch,
             || {
                 todo.by_ref().find_map(|(i, &(org, dir))| {
@@ -692,6 +744,10 @@ impl RayQuery<'_> {
         assert_eq!(rays.len(), blocked.len(), "one answer per ray");
         #[cfg(target_arch = "x86_64")]
         if crate::render::cpu_is_x86_64_v2() {
+            if let Some(avx2) = Avx2Nodes::detect() {
+                // SAFETY: the CPU has the features the copy is compiled for.
+                return unsafe { self.occluded_many_avx2(avx2, rays, blocked) };
+            }
             // SAFETY: the CPU has the features the copy is compiled for.
             return unsafe { self.occluded_many_x86_64_v2(rays, blocked) };
         }
@@ -705,15 +761,38 @@ impl RayQuery<'_> {
         rays: &[([f32; 3], [f32; 3], f32)],
         blocked: &mut [bool],
     ) {
-        self.occluded_many_portable(rays, blocked)
+        self.occluded_many_with(SseNodes, rays, blocked)
+    }
+
+    /// x86-64-v2 plus AVX and AVX2 (no FMA), for the eight-wide node test.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "sse3,ssse3,sse4.1,sse4.2,popcnt,avx,avx2")]
+    fn occluded_many_avx2(
+        &mut self,
+        test: Avx2Nodes,
+        rays: &[([f32; 3], [f32; 3], f32)],
+        blocked: &mut [bool],
+    ) {
+        self.occluded_many_with(test, rays, blocked)
     }
 
     #[inline(always)]
     fn occluded_many_portable(&mut self, rays: &[([f32; 3], [f32; 3], f32)], blocked: &mut [bool]) {
+        self.occluded_many_with(SseNodes, rays, blocked)
+    }
+
+    #[inline(always)]
+    fn occluded_many_with(
+        &mut self,
+        test: impl NodeTest,
+        rays: &[([f32; 3], [f32; 3], f32)],
+        blocked: &mut [bool],
+    ) {
         // As in `intersect_many_portable`.
         blocked.fill(false);
         let mut todo = rays.iter().enumerate();
-        self.scene.geometry.walk_all::<true>(
+        self.scene.geometry.walk_all::<true, _>(
+            test,
             &mut self.scratch,
             || {
                 todo.by_ref().find_map(|(i, &(org, dir, tmax))| {
@@ -725,11 +804,17 @@ impl RayQuery<'_> {
     }
 
     #[inline(always)]
-    fn occluded_portable(&mut self, org: [f32; 3], dir: [f32; 3], tmax: f32) -> bool {
+    fn occluded_with(
+        &mut self,
+        test: impl NodeTest,
+        org: [f32; 3],
+        dir: [f32; 3],
+        tmax: f32,
+    ) -> bool {
         let Some(d) = unit(dir) else { return false };
         self.scene
             .geometry
-            .occluded(org.into(), d, tmax, &mut self.scratch)
+            .occluded_with(test, org.into(), d, tmax, &mut self.scratch)
     }
 }
 
