@@ -25,7 +25,25 @@ pub const FRACTION_BITS: u32 = 48;
 const SCALE: f64 = (1u64 << FRACTION_BITS) as f64;
 /// Largest value one sample may contribute. Only overflow protection: no
 /// physically meaningful render gets near it, so it never shapes an image.
-pub const MAX_SAMPLE_VALUE: f32 = 1.0e20;
+/// Small enough that a pixel's sums cannot overflow before its sample
+/// count does: u32::MAX samples of it sum to 10¹⁴·2⁴⁸·2³² ≈ 1.2·10³⁸ units,
+/// below i128::MAX ≈ 1.7·10³⁸ (asserted below).
+pub const MAX_SAMPLE_VALUE: f32 = 1.0e14;
+
+/// Largest luminance whose square enters a pixel's Σ luminance² (the
+/// noise estimate's second moment), for the same reason: (10⁷)² is about
+/// [`MAX_SAMPLE_VALUE`]. Samples brighter than this count at this
+/// luminance in the variance only; the image's sums are unaffected.
+pub const MAX_VARIANCE_LUMINANCE: f64 = 1.0e7;
+
+const _: () = {
+    let samples = u32::MAX as f64;
+    assert!(MAX_SAMPLE_VALUE as f64 * SCALE * samples + samples < i128::MAX as f64);
+    assert!(
+        MAX_VARIANCE_LUMINANCE * MAX_VARIANCE_LUMINANCE * SCALE * samples + samples
+            < i128::MAX as f64
+    );
+};
 
 /// Rec. 709 luminance weights, used for the noise estimate.
 pub const LUMINANCE: [f32; 3] = [0.2126, 0.7152, 0.0722];
@@ -256,7 +274,8 @@ pub struct PixelSums {
 #[inline]
 fn to_fixed(v: f32) -> i128 {
     // `as` saturates and maps NaN to 0; callers never pass NaN (the
-    // integrators guard their estimators), the clamp bounds the sum.
+    // integrators guard their estimators), the clamp bounds the sum
+    // ([`MAX_SAMPLE_VALUE`]).
     round_non_negative(v.clamp(0.0, MAX_SAMPLE_VALUE) as f64 * SCALE)
 }
 
@@ -284,6 +303,9 @@ fn from_fixed(v: i128) -> f64 {
 impl PixelSums {
     /// Adds one sample's radiance. Negative or NaN components count as 0:
     /// radiance is non-negative, so such a value can only be a bug upstream.
+    /// Components above [`MAX_SAMPLE_VALUE`] count as it, and luminances
+    /// above [`MAX_VARIANCE_LUMINANCE`] as it in Σ luminance², so that no
+    /// sum overflows before the sample count would.
     #[inline]
     pub fn add_sample(&mut self, rgb: [f32; 3]) {
         let mut lum = 0.0f64;
@@ -293,6 +315,7 @@ impl PixelSums {
             self.rgb[c] += to_fixed(v);
             lum += LUMINANCE[c] as f64 * v as f64;
         }
+        let lum = lum.min(MAX_VARIANCE_LUMINANCE);
         self.lum2 += round_non_negative(lum * lum * SCALE);
         self.count += 1;
     }
@@ -314,6 +337,7 @@ impl PixelSums {
         });
         let lum = ((0.0 + LUMINANCE[0] as f64 * v[0] as f64) + LUMINANCE[1] as f64 * v[1] as f64)
             + LUMINANCE[2] as f64 * v[2] as f64;
+        let lum = lum.min(MAX_VARIANCE_LUMINANCE);
         // SAFETY: an `Avx2` token exists only on a CPU with AVX and AVX2.
         let fixed = unsafe {
             let x = _mm256_mul_pd(
@@ -756,6 +780,28 @@ mod tests {
         let outside = TileSums::new(TileRect::new(2, 2, 4, 4).unwrap());
         assert!(sums.add(&outside).is_err());
         assert_eq!(sums, TileSums::new(image));
+    }
+
+    #[test]
+    fn the_brightest_samples_cannot_overflow_a_pixel_before_its_count_does() {
+        let mut pixel = PixelSums::default();
+        for huge in [f32::MAX, f32::INFINITY, 1.0e30, MAX_SAMPLE_VALUE] {
+            // Each would overflow Σ luminance² at once if it entered squared.
+            pixel.add_sample([huge; 3]);
+        }
+        assert_eq!(pixel.mean(), [MAX_SAMPLE_VALUE; 3]);
+        // The largest one sample adds, times the most samples a pixel counts.
+        let mut one = PixelSums::default();
+        one.add_sample([f32::MAX; 3]);
+        let most = u32::MAX as i128;
+        assert!(one.rgb.iter().all(|s| s.checked_mul(most).is_some()));
+        assert!(one.lum2.checked_mul(most).is_some());
+        // Ordinary samples keep their exact luminance² (no clamp applies).
+        let mut plain = PixelSums::default();
+        plain.add_sample([3.0, 2.0, 1.0]);
+        let lum =
+            (0.0 + LUMINANCE[0] as f64 * 3.0) + LUMINANCE[1] as f64 * 2.0 + LUMINANCE[2] as f64;
+        assert_eq!(plain.lum2, round_non_negative(lum * lum * SCALE));
     }
 
     #[test]
