@@ -48,6 +48,12 @@ pub enum FarmError {
     /// says which): retry later. HTTP 503.
     #[error("{0}")]
     Busy(String),
+    /// A worker that renders with another build of the core than this
+    /// coordinator's: its samples would not match the farm's bits.
+    #[error(
+        "this worker renders with `{worker}` but the farm merges `{farm}`: another build of the renderer may not give the same bits, so its results cannot join this farm's images; run workers of the coordinator's release"
+    )]
+    WrongRenderer { worker: String, farm: String },
 }
 
 impl From<FarmError> for tonic::Status {
@@ -61,7 +67,7 @@ impl From<FarmError> for tonic::Status {
             FarmError::Invalid(_) | FarmError::MalformedResult(_) => {
                 tonic::Status::invalid_argument(msg)
             }
-            FarmError::Conflict(_) | FarmError::StaleLease(_) => {
+            FarmError::Conflict(_) | FarmError::StaleLease(_) | FarmError::WrongRenderer { .. } => {
                 tonic::Status::failed_precondition(msg)
             }
             FarmError::Quarantined { .. } => tonic::Status::permission_denied(msg),
@@ -106,6 +112,7 @@ impl IntoResponse for ApiError {
                 | FarmError::StaleLease(_)
                 | FarmError::MalformedResult(_)
                 | FarmError::Quarantined { .. }
+                | FarmError::WrongRenderer { .. }
                 | FarmError::Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
             },
         };

@@ -34,8 +34,16 @@ impl farm_proto::Farm for FarmService {
         request: Request<v1::RegisterRequest>,
     ) -> Result<Response<v1::RegisterResponse>, Status> {
         let r = request.into_inner();
+        if r.renderer != farm_core::RENDERER {
+            let e = FarmError::WrongRenderer {
+                worker: r.renderer,
+                farm: farm_core::RENDERER.to_string(),
+            };
+            tracing::warn!(name = %r.name, version = %r.version, "worker refused: {e}");
+            return Err(e.into());
+        }
         let worker_id = self.scheduler.register(r.name.clone(), r.threads);
-        tracing::info!(%worker_id, name = %r.name, threads = r.threads, version = %r.version, "worker registered");
+        tracing::info!(%worker_id, name = %r.name, threads = r.threads, version = %r.version, renderer = %r.renderer, "worker registered");
         let lease = self.scheduler.config().lease_timeout;
         Ok(Response::new(v1::RegisterResponse {
             worker_id,

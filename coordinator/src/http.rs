@@ -524,9 +524,11 @@ async fn list_workers(State(app): State<AppState>) -> Json<Vec<WorkerView>> {
     Json(app.scheduler.workers())
 }
 
-#[utoipa::path(get, path = "/api/v1/healthz", responses((status = 200, description = "serving")))]
+/// Serving, and which renderer the farm merges (`farm_core::RENDERER`):
+/// workers of another build are refused, so this is what to deploy them as.
+#[utoipa::path(get, path = "/api/v1/healthz", responses((status = 200, description = "serving; `renderer` names the core build workers must run")))]
 async fn healthz() -> Json<serde_json::Value> {
-    Json(serde_json::json!({ "status": "ok" }))
+    Json(serde_json::json!({ "status": "ok", "renderer": farm_core::RENDERER }))
 }
 
 #[utoipa::path(get, path = "/readyz", responses((status = 200, description = "store open, accepting work"), (status = 503, body = ErrorBody)))]

@@ -29,6 +29,13 @@ mod shape;
 mod stats_test;
 mod texture;
 
+/// Which build of the renderer this is: `farm-core <version>+<digest>
+/// <arch>`, the digest covering the core's sources and the workspace's
+/// locked dependencies (`build.rs`). Two builds with the same name render
+/// the same bits; the coordinator refuses workers whose name differs from
+/// its own, so that no image merges samples of two renderers.
+pub const RENDERER: &str = env!("FARM_CORE_RENDERER");
+
 pub use accum::{
     AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums,
 };

@@ -18,12 +18,14 @@ use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
 /// The registration a hand-driven test worker sends: one thread, version
-/// "test" (the tests that drive the protocol themselves use it).
+/// "test", this build's renderer (the tests that drive the protocol
+/// themselves use it).
 pub fn hand_worker(name: &str) -> farm_proto::v1::RegisterRequest {
     farm_proto::v1::RegisterRequest {
         name: name.into(),
         threads: 1,
         version: "test".into(),
+        renderer: farm_core::RENDERER.into(),
     }
 }
 

@@ -82,6 +82,10 @@ pub enum WorkerError {
     Quarantined(String),
     #[error("the coordinator refused this worker's credentials: {0}")]
     Unauthenticated(String),
+    /// The coordinator runs another build of the renderer
+    /// (`farm_core::RENDERER`): this worker's images would not match.
+    #[error("the coordinator refused this worker's renderer: {0}")]
+    WrongRenderer(String),
     #[error("the worker token contains characters a gRPC header cannot carry")]
     Token,
     #[error("TLS: {0}")]
@@ -239,7 +243,18 @@ impl Worker {
                         name: self.config.name.clone(),
                         threads: self.config.threads as u32,
                         version: env!("CARGO_PKG_VERSION").to_string(),
-                    }) => r?.into_inner(),
+                        renderer: farm_core::RENDERER.to_string(),
+                    }) => match r {
+                        Ok(r) => r.into_inner(),
+                        // This build is refused on every attempt: stop with
+                        // the reason (a supervisor shows it).
+                        Err(s) if s.code() == Code::FailedPrecondition => {
+                            return Err(StepError::Fatal(WorkerError::WrongRenderer(
+                                s.message().to_string(),
+                            )));
+                        }
+                        Err(s) => return Err(s.into()),
+                    },
                 };
                 tracing::info!(worker_id = %r.worker_id, "registered");
                 self.heartbeat = Duration::from_millis(r.heartbeat_interval_ms.max(20) as u64);

@@ -72,6 +72,7 @@ async fn coordinator_capacity_for_64px_tile_results() -> Result<()> {
                     name: format!("load-{w}"),
                     threads: 1,
                     version: "load".into(),
+                    renderer: farm_core::RENDERER.into(),
                 })
                 .await?
                 .into_inner()

@@ -523,3 +523,44 @@ async fn an_audit_that_reproduces_different_bits_is_flagged_on_both_workers() ->
     farm_tests::assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
     farm.stop().await
 }
+
+#[tokio::test]
+async fn a_worker_of_another_renderer_build_is_refused_before_it_can_lease() -> Result<()> {
+    let farm = InProcessCoordinator::start(|_| {}).await?;
+    let mut client = FarmClient::connect(farm.grpc.clone()).await?;
+    let other = "farm-core 0.0.0+0123456789abcdef x86_64";
+    // Another build, and a worker too old to say which build it is.
+    for renderer in [other, ""] {
+        let refused = client
+            .register(v1::RegisterRequest {
+                renderer: renderer.into(),
+                ..farm_tests::hand_worker("stranger")
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(refused.code(), Code::FailedPrecondition, "{refused:?}");
+        assert!(
+            refused.message().contains(&format!("`{renderer}`"))
+                && refused.message().contains(farm_core::RENDERER),
+            "the message names both builds: {refused:?}"
+        );
+    }
+    // Nobody registered; the farm says which renderer it wants, and this
+    // build's own workers join as before.
+    assert_eq!(farm.api().workers().await?, json!([]));
+    let api = farm.api();
+    let health: Value = api
+        .client()
+        .get(api.url("/healthz"))
+        .send()
+        .await?
+        .json()
+        .await?;
+    assert_eq!(health["renderer"], farm_core::RENDERER);
+    let me = register_by_hand(&mut client, "native").await?;
+    let names: Vec<Value> = farm.api().workers().await?.as_array().unwrap().clone();
+    assert_eq!(names.len(), 1);
+    assert_eq!(names[0]["name"], "native");
+    assert!(!me.is_empty());
+    farm.stop().await
+}
