@@ -272,6 +272,12 @@ pub struct JobView {
     pub failure: Option<String>,
     /// The noise level of the last extend, when it asked for one.
     pub noise_target: Option<f64>,
+    /// The renderer builds that render this job's passes, in the order
+    /// they joined (`GET /healthz` names the farm's). More than one: a
+    /// coordinator of another build resumed or extended the job, and its
+    /// image mixes their samples, so it is not bit-identical to a fresh
+    /// render by either. Empty for jobs stored before builds were recorded.
+    pub renderers: Vec<String>,
 }
 
 /// A task a worker is working on.

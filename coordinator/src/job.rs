@@ -80,9 +80,29 @@ pub struct JobRecord {
     pub started_at_ms: Option<u64>,
     /// When the job last reached its target (cleared by an extend).
     pub finished_at_ms: Option<u64>,
+    /// The renderer builds (`farm_core::RENDERER`) that have rendered or
+    /// will render this job's passes, in the order they joined: one, unless
+    /// a coordinator of another build resumed or extended the job, and then
+    /// its image mixes two renderers' samples. Empty for records stored
+    /// before builds were recorded (unknown).
+    #[serde(default)]
+    pub renderers: Vec<String>,
 }
 
 impl JobRecord {
+    /// Records that `renderer` renders the job's passes from now on;
+    /// whether that is news (the record must then be stored again). A job
+    /// of unknown builds stays unknown: a later build is not the first.
+    pub fn rendered_by(&mut self, renderer: &str) -> bool {
+        match self.renderers.last() {
+            Some(last) if last != renderer => {
+                self.renderers.push(renderer.to_string());
+                true
+            }
+            _ => false,
+        }
+    }
+
     pub fn target_spp(&self) -> u32 {
         *self.spp_history.last().expect("a job has a target spp")
     }
@@ -134,6 +154,32 @@ pub fn now_ms() -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_renderer_joins_a_job_once_and_unknown_builds_stay_unknown() {
+        let record = |renderers: &[&str]| JobRecord {
+            renderers: renderers.iter().map(|r| r.to_string()).collect(),
+            ..serde_json::from_value(serde_json::json!({
+                "id": 1, "name": null, "scene_hash": "h", "scene_name": null,
+                "settings": RenderSettings::new(8, 8), "pass_spp": 1, "tile_size": 8,
+                "priority": 0, "spp_history": [1], "lifecycle": "active", "failure": null,
+                "created_at_ms": 0, "finished_at_ms": null
+            }))
+            .expect("a record stored before renderers were recorded")
+        };
+        // Stored before builds were recorded: the field defaults to empty.
+        assert!(record(&[]).renderers.is_empty());
+        let mut same = record(&["a"]);
+        assert!(!same.rendered_by("a"));
+        assert_eq!(same.renderers, ["a"]);
+        let mut other = record(&["a"]);
+        assert!(other.rendered_by("b"));
+        assert!(!other.rendered_by("b"));
+        assert_eq!(other.renderers, ["a", "b"]);
+        let mut unknown = record(&[]);
+        assert!(!unknown.rendered_by("b"));
+        assert!(unknown.renderers.is_empty());
+    }
 
     fn ranges(p: u32, h: &[u32]) -> Vec<(u32, u32)> {
         passes(p, h).iter().map(|r| (r.first(), r.end())).collect()

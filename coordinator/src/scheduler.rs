@@ -528,6 +528,7 @@ impl JobRun {
             finished_at_ms: r.finished_at_ms,
             failure: r.failure.clone(),
             noise_target: r.noise_target,
+            renderers: r.renderers.clone(),
         }
     }
 }
@@ -652,8 +653,22 @@ impl Scheduler {
         let store = Store::open(data_dir)?;
         let snapshot = store.load()?;
         let mut jobs = BTreeMap::new();
-        for record in snapshot.jobs {
+        // Unfinished jobs are rendered on by this build from now on: a
+        // job that another build started says so (`JobRecord::renderers`).
+        let mut joined = Vec::new();
+        for mut record in snapshot.jobs {
+            if record.lifecycle == Lifecycle::Active && record.rendered_by(farm_core::RENDERER) {
+                tracing::warn!(job = %record.id, renderers = ?record.renderers, "resuming a job another renderer build started: its image will mix their samples");
+                joined.push(record.clone());
+            }
             jobs.insert(record.id, JobRun::new(record));
+        }
+        if !joined.is_empty() {
+            let mut txn = store.write()?;
+            for record in &joined {
+                txn.put_job(record)?;
+            }
+            txn.commit()?;
         }
         for (job, tile, merged, bytes) in snapshot.tiles {
             let Some(j) = jobs.get_mut(&job) else {
@@ -1432,6 +1447,7 @@ impl Scheduler {
                     failure: None,
                     created_at_ms: now_ms(),
                     finished_at_ms: None,
+                    renderers: vec![farm_core::RENDERER.to_string()],
                 };
                 txn.put_job(&record)?;
                 txn.commit()?;
@@ -1558,6 +1574,7 @@ impl Scheduler {
             };
             record.lifecycle = Lifecycle::Active;
             record.finished_at_ms = None;
+            record.rendered_by(farm_core::RENDERER);
             let mut txn = inner.store.write()?;
             txn.put_job(&record)?;
             txn.commit()?;

@@ -274,3 +274,37 @@ async fn early_pass_waits_for_its_predecessor_across_a_restart() -> Result<()> {
     assert_same_image(&api.exr(&id).await?, &render.local_exr().await?)?;
     farm.stop().await
 }
+
+#[tokio::test]
+async fn a_job_resumed_by_another_renderer_build_says_it_mixes_two() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    // No workers: the job stays unfinished across the restarts.
+    let farm = InProcessCoordinator::start_in(dir.path(), |_| {}).await?;
+    let id = farm.api().submit_render(&Render::small()).await?;
+    assert_eq!(
+        farm.api().job(&id).await?["renderers"],
+        serde_json::json!([farm_core::RENDERER])
+    );
+    farm.stop().await?;
+
+    // As if an older build had started it: rewrite the stored record.
+    let old = "farm-core 0.0.0+0123456789abcdef x86_64";
+    {
+        let store = farm_coordinator::store::Store::open(dir.path())?;
+        let mut record = store.load()?.jobs.pop().expect("the job is stored");
+        record.renderers = vec![old.to_string()];
+        let mut txn = store.write()?;
+        txn.put_job(&record)?;
+        txn.commit()?;
+    }
+    // This build resumes it and says so, once, durably.
+    for _ in 0..2 {
+        let farm = InProcessCoordinator::start_in(dir.path(), |_| {}).await?;
+        assert_eq!(
+            farm.api().job(&id).await?["renderers"],
+            serde_json::json!([old, farm_core::RENDERER])
+        );
+        farm.stop().await?;
+    }
+    Ok(())
+}
