@@ -133,6 +133,9 @@ impl Row<'_> {
     /// Scenes small enough for a flat primitive list ([`FlatGeometry`])
     /// trace eight paths at a time, their rays in packets; where the CPU
     /// has AVX2 that runs in a third copy, a packet test per instruction.
+    /// Other scenes run, on AVX2 CPUs, a fourth copy of the scalar loop
+    /// whose walks through large trees test eight children per
+    /// instruction ([`Avx2Nodes`]).
     fn render(&self, out: &mut [PixelSums]) -> u64 {
         #[cfg(target_arch = "x86_64")]
         if cpu_is_x86_64_v2() {
@@ -528,8 +531,8 @@ mod tests {
 
     #[test]
     fn the_tree_walking_copies_of_the_render_loop_give_the_portable_bits() {
-        // The scalar loop over a tree walked as large geometry is, with
-        // packets, what every scene beyond a few dozen primitives runs.
+        // The scalar loop is what scenes too big for packets run, and
+        // their trees are walked once they outgrow the caches (forced here).
         let Some(avx2) = Avx2Nodes::detect() else {
             eprintln!("no AVX2 on this CPU: that copy never runs here, nothing to compare");
             return;

@@ -1,4 +1,4 @@
-//! Importers: scenes from other tools' formats, mapped onto [`SceneDesc`] so
+//! Importers: scenes from other tools' formats, mapped onto [`SceneDesc`](crate::scene::SceneDesc) so
 //! that nothing renders differently because of the format it came from.
 //! Every file an importer reads besides the main one goes through a
 //! resolver, so a caller decides where references may point (a bundle, a

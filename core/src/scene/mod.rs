@@ -685,7 +685,7 @@ impl RayQuery<'_> {
             // SAFETY: the CPU has the features the copy is compiled for.
             return unsafe { self.intersect_many_x86_64_v2(rays, hits) };
         }
-        self.intersect_many_portable(rays, hits)
+        self.intersect_many_with(SseNodes, rays, hits)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -708,11 +708,6 @@ impl RayQuery<'_> {
         hits: &mut [Option<f32>],
     ) {
         self.intersect_many_with(test, rays, hits)
-    }
-
-    #[inline(always)]
-    fn intersect_many_portable(&mut self, rays: &[([f32; 3], [f32; 3])], hits: &mut [Option<f32>]) {
-        self.intersect_many_with(SseNodes, rays, hits)
     }
 
     #[inline(always)]
@@ -751,7 +746,7 @@ impl RayQuery<'_> {
             // SAFETY: the CPU has the features the copy is compiled for.
             return unsafe { self.occluded_many_x86_64_v2(rays, blocked) };
         }
-        self.occluded_many_portable(rays, blocked)
+        self.occluded_many_with(SseNodes, rays, blocked)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -777,18 +772,13 @@ impl RayQuery<'_> {
     }
 
     #[inline(always)]
-    fn occluded_many_portable(&mut self, rays: &[([f32; 3], [f32; 3], f32)], blocked: &mut [bool]) {
-        self.occluded_many_with(SseNodes, rays, blocked)
-    }
-
-    #[inline(always)]
     fn occluded_many_with(
         &mut self,
         test: impl NodeTest,
         rays: &[([f32; 3], [f32; 3], f32)],
         blocked: &mut [bool],
     ) {
-        // As in `intersect_many_portable`.
+        // As in `intersect_many_with`.
         blocked.fill(false);
         let mut todo = rays.iter().enumerate();
         self.scene.geometry.walk_all::<true, _>(
