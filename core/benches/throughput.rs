@@ -7,11 +7,14 @@
 //!    shadow rays/s for coherent (camera-like) and incoherent
 //!    (random-direction) rays in batches of 1M, on one thread and on all, and
 //!    path-tracing samples/s. `bench/embree-rays.py` runs the same rays
-//!    through Embree.
+//!    through Embree, and like it times the queries alone: the rays are
+//!    made before the clock starts.
 //!
 //! Figures are printed, not asserted: timing goals live here, not in tests.
 //! Set `BENCH_QUICK=1` for a smaller run, `BENCH_SIZES` for other meshes
-//! (below) and `BENCH_RAYS` for another batch size.
+//! (below), `BENCH_RAYS` for another batch size and `BENCH_REPEAT` for
+//! another number of runs per ray query (the median is printed; 3, or 1
+//! with `BENCH_QUICK`).
 
 // A benchmark's inputs may take the platform's maths library (clippy.toml).
 #![allow(clippy::disallowed_methods)]
@@ -123,26 +126,22 @@ fn incoherent(i: u64, _rays: u64) -> ([f32; 3], [f32; 3]) {
     )
 }
 
-/// The hits among `rays` rays cast in batches through
-/// `RayQuery::intersect_many` / `occluded_many` (the rays made per batch,
-/// as the one-by-one loop makes them per ray).
-fn batches(scene: &Scene, make_ray: RayGen, rays: u64, shadow: bool) -> usize {
-    const BATCH: u64 = 4096;
-    (0..rays.div_ceil(BATCH))
-        .into_par_iter()
+/// The hits among `rays` cast in batches through
+/// `RayQuery::intersect_many` / `occluded_many`.
+fn batches(scene: &Scene, rays: &[([f32; 3], [f32; 3], f32)], shadow: bool) -> usize {
+    const BATCH: usize = 4096;
+    rays.par_chunks(BATCH)
         .map_init(
             || (scene.ray_query(), Vec::new(), Vec::new(), Vec::new()),
-            |(q, list, hits, blocked), b| {
-                list.clear();
-                list.extend((b * BATCH..((b + 1) * BATCH).min(rays)).map(|i| make_ray(i, rays)));
+            |(q, list, hits, blocked), batch| {
                 if shadow {
-                    let with_tmax: Vec<_> =
-                        list.iter().map(|&(o, d)| (o, d, f32::INFINITY)).collect();
-                    blocked.resize(list.len(), false);
-                    q.occluded_many(&with_tmax, blocked);
+                    blocked.resize(batch.len(), false);
+                    q.occluded_many(batch, blocked);
                     blocked.iter().filter(|&&b| b).count()
                 } else {
-                    hits.resize(list.len(), None);
+                    list.clear();
+                    list.extend(batch.iter().map(|&(o, d, _)| (o, d)));
+                    hits.resize(batch.len(), None);
                     q.intersect_many(list, hits);
                     hits.iter().filter(|h| h.is_some()).count()
                 }
@@ -153,7 +152,7 @@ fn batches(scene: &Scene, make_ray: RayGen, rays: u64, shadow: bool) -> usize {
 
 /// Rays/s of closest-hit and shadow (any-hit, unbounded) queries on one
 /// height field, coherent and incoherent, on each thread count.
-fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
+fn mesh(n: usize, rays: u64, repeat: usize, threads: &[usize], render: bool) {
     let desc = height_field(n);
     let before = rss_bytes();
     let start = Instant::now();
@@ -175,6 +174,15 @@ fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
         ("coherent", &coherent as RayGen),
         ("incoherent", &incoherent as RayGen),
     ] {
+        // Made before the clock starts, as `bench/embree-rays.py` makes
+        // Embree's: the figures are of the queries alone.
+        let list: Vec<([f32; 3], [f32; 3], f32)> = (0..rays)
+            .into_par_iter()
+            .map(|i| {
+                let (o, d) = make_ray(i, rays);
+                (o, d, f32::INFINITY)
+            })
+            .collect();
         for (query, many) in [
             ("closest hit", false),
             ("shadow", false),
@@ -189,29 +197,35 @@ fn mesh(n: usize, rays: u64, threads: &[usize], render: bool) {
                     .num_threads(t)
                     .build()
                     .unwrap();
-                let start = Instant::now();
-                let hits: usize = pool.install(|| {
-                    if many {
-                        batches(&scene, make_ray, rays, query == "shadow")
-                    } else {
-                        (0..rays)
-                            .into_par_iter()
-                            .map_init(
-                                || scene.ray_query(),
-                                |q, i| {
-                                    let (o, d) = make_ray(i, rays);
-                                    if query == "shadow" {
-                                        q.occluded(o, d, f32::INFINITY)
-                                    } else {
-                                        q.intersect(o, d).is_some()
-                                    }
-                                },
-                            )
-                            .filter(|&hit| hit)
-                            .count()
-                    }
-                });
-                let rate = rays as f64 / start.elapsed().as_secs_f64() / 1e6;
+                // The median of `repeat` runs, as `bench/embree-rays.py`
+                // reports Embree's.
+                let mut times = Vec::new();
+                let mut hits = 0;
+                for _ in 0..repeat {
+                    let start = Instant::now();
+                    hits = pool.install(|| {
+                        if many {
+                            batches(&scene, &list, query == "shadow")
+                        } else {
+                            list.par_iter()
+                                .map_init(
+                                    || scene.ray_query(),
+                                    |q, &(o, d, tmax)| {
+                                        if query == "shadow" {
+                                            q.occluded(o, d, tmax)
+                                        } else {
+                                            q.intersect(o, d).is_some()
+                                        }
+                                    },
+                                )
+                                .filter(|&hit| hit)
+                                .count()
+                        }
+                    });
+                    times.push(start.elapsed().as_secs_f64());
+                }
+                times.sort_by(f64::total_cmp);
+                let rate = rays as f64 / times[times.len() / 2] / 1e6;
                 line += &format!(
                     " {rate:.2} M rays/s on {t} thread(s) ({:.2} per thread, {:.0} % hit);",
                     rate / t as f64,
@@ -259,12 +273,17 @@ fn main() {
         Err(_) if quick => vec![22, 224],
         Err(_) => vec![22, 224, 708, 1581],
     };
+    let repeat = match std::env::var("BENCH_REPEAT") {
+        Ok(n) => n.trim().parse().expect("BENCH_REPEAT: a number of runs"),
+        Err(_) if quick => 1,
+        Err(_) => 3,
+    };
     for n in sizes {
         let rays = match std::env::var("BENCH_RAYS") {
             Ok(n) => n.trim().parse().expect("BENCH_RAYS: a number of rays"),
             Err(_) if quick => 200_000,
             Err(_) => 1_000_000,
         };
-        mesh(n, rays, &threads, true);
+        mesh(n, rays, repeat, &threads, true);
     }
 }
