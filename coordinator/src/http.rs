@@ -416,6 +416,7 @@ async fn image_exr(
             integrator: record.settings.integrator.name().to_string(),
             max_depth: record.settings.max_depth,
             scene_hash: record.scene_hash.clone(),
+            renderers: record.renderers.clone(),
         };
         exr::encode(&image, &meta)
     })

@@ -190,6 +190,7 @@ fn run(args: Args) -> Result<(), Failure> {
         integrator: args.integrator.to_string(),
         max_depth: args.max_depth,
         scene_hash: content_hash(&bytes),
+        renderers: vec![farm_core::RENDERER.to_string()],
     };
     if let Some(out) = &args.out {
         exr::write(out, &sums, &meta).map_err(|e| Failure::Output(e.to_string()))?;

@@ -452,6 +452,7 @@ impl Render {
                 integrator: settings.integrator.name().to_string(),
                 max_depth: me.max_depth,
                 scene_hash: hash,
+                renderers: vec![farm_core::RENDERER.to_string()],
             };
             Ok(exr::encode(&sums, &meta)?)
         })

@@ -27,6 +27,11 @@ pub struct ExrMetadata {
     pub integrator: String,
     pub max_depth: u32,
     pub scene_hash: String,
+    /// The renderer builds whose samples the image holds
+    /// ([`RENDERER`](crate::RENDERER) names them); more than one if a farm
+    /// of another build resumed the job, none if that is unknown. Written
+    /// as one `renderers` entry, the builds separated by `"; "`.
+    pub renderers: Vec<String>,
 }
 
 /// An EXR read back: what the tests compare.
@@ -75,6 +80,9 @@ pub fn encode(sums: &TileSums, meta: &ExrMetadata) -> Result<Vec<u8>, OutputErro
         format!("maxDepth={}", meta.max_depth),
         format!("sceneHash={}", meta.scene_hash),
     ];
+    let renderers =
+        (!meta.renderers.is_empty()).then(|| format!("renderers={}", meta.renderers.join("; ")));
+    let settings: Vec<&String> = settings.iter().chain(&renderers).collect();
     beauty_attrs.other.insert(
         Text::from(SETTINGS_ATTRIBUTE),
         AttributeValue::TextVector(settings.iter().map(|s| Text::from(s.as_str())).collect()),
@@ -219,6 +227,7 @@ mod tests {
             integrator: "path".into(),
             max_depth: 8,
             scene_hash: "abc".into(),
+            renderers: vec![crate::RENDERER.to_string()],
         };
         let back = decode(&encode(&sums, &meta).unwrap()).unwrap();
         assert_eq!((back.width, back.height), (16, 12));
@@ -230,6 +239,7 @@ mod tests {
         assert_eq!(back.attributes["integrator"], "path");
         assert_eq!(back.attributes["spp"], "4");
         assert_eq!(back.attributes["sceneHash"], "abc");
+        assert_eq!(back.attributes["renderers"], crate::RENDERER);
         assert_eq!(
             encode(&sums, &meta).unwrap(),
             encode(&sums, &meta).unwrap(),

@@ -304,6 +304,12 @@ async fn a_job_resumed_by_another_renderer_build_says_it_mixes_two() -> Result<(
             farm.api().job(&id).await?["renderers"],
             serde_json::json!([old, farm_core::RENDERER])
         );
+        // And so does its image, in the EXR header.
+        let image = farm_core::output::exr::decode(&farm.api().exr(&id).await?)?;
+        assert_eq!(
+            image.attributes["renderers"],
+            format!("{old}; {}", farm_core::RENDERER)
+        );
         farm.stop().await?;
     }
     Ok(())

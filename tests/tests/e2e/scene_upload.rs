@@ -101,6 +101,7 @@ async fn local_exr(bytes: Vec<u8>, render: Render) -> Result<Vec<u8>> {
             integrator: settings.integrator.name().to_string(),
             max_depth: render.max_depth,
             scene_hash: content_hash(&bytes),
+            renderers: vec![farm_core::RENDERER.to_string()],
         };
         Ok(exr::encode(&sums, &meta)?)
     })
