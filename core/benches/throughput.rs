@@ -126,29 +126,39 @@ fn incoherent(i: u64, _rays: u64) -> ([f32; 3], [f32; 3]) {
     )
 }
 
-/// The hits among `rays` cast in batches through
-/// `RayQuery::intersect_many` / `occluded_many`.
-fn batches(scene: &Scene, rays: &[([f32; 3], [f32; 3], f32)], shadow: bool) -> usize {
+/// The hits among `rays` (origin, direction) cast in batches through
+/// `RayQuery::intersect_many`, or with `shadow` among `shadow_rays` (the
+/// same with an extent) through `occluded_many`.
+fn batches(scene: &Scene, rays: &[Ray], shadow_rays: &[ShadowRay], shadow: bool) -> usize {
     const BATCH: usize = 4096;
-    rays.par_chunks(BATCH)
-        .map_init(
-            || (scene.ray_query(), Vec::new(), Vec::new(), Vec::new()),
-            |(q, list, hits, blocked), batch| {
-                if shadow {
+    if shadow {
+        shadow_rays
+            .par_chunks(BATCH)
+            .map_init(
+                || (scene.ray_query(), Vec::new()),
+                |(q, blocked), batch| {
                     blocked.resize(batch.len(), false);
                     q.occluded_many(batch, blocked);
                     blocked.iter().filter(|&&b| b).count()
-                } else {
-                    list.clear();
-                    list.extend(batch.iter().map(|&(o, d, _)| (o, d)));
+                },
+            )
+            .sum()
+    } else {
+        rays.par_chunks(BATCH)
+            .map_init(
+                || (scene.ray_query(), Vec::new()),
+                |(q, hits), batch| {
                     hits.resize(batch.len(), None);
-                    q.intersect_many(list, hits);
+                    q.intersect_many(batch, hits);
                     hits.iter().filter(|h| h.is_some()).count()
-                }
-            },
-        )
-        .sum()
+                },
+            )
+            .sum()
+    }
 }
+
+type Ray = ([f32; 3], [f32; 3]);
+type ShadowRay = ([f32; 3], [f32; 3], f32);
 
 /// Rays/s of closest-hit and shadow (any-hit, unbounded) queries on one
 /// height field, coherent and incoherent, on each thread count.
@@ -176,13 +186,12 @@ fn mesh(n: usize, rays: u64, repeat: usize, threads: &[usize], render: bool) {
     ] {
         // Made before the clock starts, as `bench/embree-rays.py` makes
         // Embree's: the figures are of the queries alone.
-        let list: Vec<([f32; 3], [f32; 3], f32)> = (0..rays)
+        let list: Vec<Ray> = (0..rays)
             .into_par_iter()
-            .map(|i| {
-                let (o, d) = make_ray(i, rays);
-                (o, d, f32::INFINITY)
-            })
+            .map(|i| make_ray(i, rays))
             .collect();
+        let shadow_list: Vec<ShadowRay> =
+            list.iter().map(|&(o, d)| (o, d, f32::INFINITY)).collect();
         for (query, many) in [
             ("closest hit", false),
             ("shadow", false),
@@ -205,14 +214,14 @@ fn mesh(n: usize, rays: u64, repeat: usize, threads: &[usize], render: bool) {
                     let start = Instant::now();
                     hits = pool.install(|| {
                         if many {
-                            batches(&scene, &list, query == "shadow")
+                            batches(&scene, &list, &shadow_list, query == "shadow")
                         } else {
                             list.par_iter()
                                 .map_init(
                                     || scene.ray_query(),
-                                    |q, &(o, d, tmax)| {
+                                    |q, &(o, d)| {
                                         if query == "shadow" {
-                                            q.occluded(o, d, tmax)
+                                            q.occluded(o, d, f32::INFINITY)
                                         } else {
                                             q.intersect(o, d).is_some()
                                         }

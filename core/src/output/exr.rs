@@ -73,16 +73,16 @@ pub fn encode(sums: &TileSums, meta: &ExrMetadata) -> Result<Vec<u8>, OutputErro
     }
     let mut beauty_attrs = LayerAttributes::named("beauty");
     beauty_attrs.software_name = Some(Text::from("farm-core"));
-    let settings = [
+    let mut settings = vec![
         format!("spp={}", meta.spp),
         format!("seed={}", meta.seed),
         format!("integrator={}", meta.integrator),
         format!("maxDepth={}", meta.max_depth),
         format!("sceneHash={}", meta.scene_hash),
     ];
-    let renderers =
-        (!meta.renderers.is_empty()).then(|| format!("renderers={}", meta.renderers.join("; ")));
-    let settings: Vec<&String> = settings.iter().chain(&renderers).collect();
+    if !meta.renderers.is_empty() {
+        settings.push(format!("renderers={}", meta.renderers.join("; ")));
+    }
     beauty_attrs.other.insert(
         Text::from(SETTINGS_ATTRIBUTE),
         AttributeValue::TextVector(settings.iter().map(|s| Text::from(s.as_str())).collect()),
