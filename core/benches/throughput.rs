@@ -97,10 +97,14 @@ fn rss_bytes() -> Option<u64> {
     Some(pages * 4096)
 }
 
-type RayGen<'a> = &'a (dyn Fn(u64, u64) -> ([f32; 3], [f32; 3]) + Sync);
+/// A ray's origin and direction.
+type Ray = ([f32; 3], [f32; 3]);
+/// A shadow ray's origin, direction and extent.
+type ShadowRay = ([f32; 3], [f32; 3], f32);
+type RayGen<'a> = &'a (dyn Fn(u64, u64) -> Ray + Sync);
 
 /// Coherent rays: a pinhole grid looking down at the field (`bench/embree-rays.py` makes the same).
-fn coherent(i: u64, rays: u64) -> ([f32; 3], [f32; 3]) {
+fn coherent(i: u64, rays: u64) -> Ray {
     let side = (rays as f64).sqrt() as u64;
     let (u, v) = (
         (i % side) as f32 / side as f32,
@@ -110,7 +114,7 @@ fn coherent(i: u64, rays: u64) -> ([f32; 3], [f32; 3]) {
 }
 
 /// Incoherent rays: origins on the surface's bounding slab, directions uniform on the sphere.
-fn incoherent(i: u64, _rays: u64) -> ([f32; 3], [f32; 3]) {
+fn incoherent(i: u64, _rays: u64) -> Ray {
     let (z, phi) = (
         1.0 - 2.0 * hash(4 * i),
         2.0 * std::f32::consts::PI * hash(4 * i + 1),
@@ -156,9 +160,6 @@ fn batches(scene: &Scene, rays: &[Ray], shadow_rays: &[ShadowRay], shadow: bool)
             .sum()
     }
 }
-
-type Ray = ([f32; 3], [f32; 3]);
-type ShadowRay = ([f32; 3], [f32; 3], f32);
 
 /// Rays/s of closest-hit and shadow (any-hit, unbounded) queries on one
 /// height field, coherent and incoherent, on each thread count.
