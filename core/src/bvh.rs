@@ -346,6 +346,14 @@ impl Avx2Nodes {
     }
 }
 
+/// The packets' proof of AVX2 is proof enough for the node test.
+#[cfg(target_arch = "x86_64")]
+impl From<crate::packet::Avx2> for Avx2Nodes {
+    fn from(_: crate::packet::Avx2) -> Avx2Nodes {
+        Avx2Nodes(())
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 impl NodeTest for Avx2Nodes {
     #[inline(always)]

@@ -139,13 +139,13 @@ impl Row<'_> {
     fn render(&self, out: &mut [PixelSums]) -> u64 {
         #[cfg(target_arch = "x86_64")]
         if cpu_is_x86_64_v2() {
-            if let (Some(flat), Some(avx)) = (self.scene.geometry.flat(), Avx2::detect()) {
+            if let Some(avx) = Avx2::detect() {
+                if let Some(flat) = self.scene.geometry.flat() {
+                    // SAFETY: the CPU has the features the clone is compiled for.
+                    return unsafe { self.render_avx2(flat, avx, out) };
+                }
                 // SAFETY: the CPU has the features the clone is compiled for.
-                return unsafe { self.render_avx2(flat, avx, out) };
-            }
-            if let Some(test) = Avx2Nodes::detect() {
-                // SAFETY: the CPU has the features the clone is compiled for.
-                return unsafe { self.render_avx2_tree(test, out) };
+                return unsafe { self.render_avx2_tree(Avx2Nodes::from(avx), out) };
             }
             // SAFETY: the CPU has the features the clone is compiled for.
             return unsafe { self.render_x86_64_v2(out) };
