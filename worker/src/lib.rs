@@ -597,3 +597,110 @@ fn parse_task(task: v1::Task) -> Result<Job, String> {
         range,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    use farm_proto::{Farm, FarmServer};
+    use tonic::{Request, Response};
+
+    use super::*;
+
+    /// What a coordinator of another renderer build answers: every
+    /// registration refused with `FAILED_PRECONDITION`, as the real one does
+    /// (its message names both builds); nothing else is ever reached.
+    struct OtherBuild {
+        registrations: Arc<AtomicUsize>,
+    }
+
+    const REFUSAL: &str = "this farm merges farm-core 0.0.0+other x86_64";
+
+    #[tonic::async_trait]
+    impl Farm for OtherBuild {
+        async fn register(
+            &self,
+            _: Request<v1::RegisterRequest>,
+        ) -> Result<Response<v1::RegisterResponse>, Status> {
+            self.registrations.fetch_add(1, Ordering::SeqCst);
+            Err(Status::failed_precondition(REFUSAL))
+        }
+
+        async fn lease(
+            &self,
+            _: Request<v1::LeaseRequest>,
+        ) -> Result<Response<v1::LeaseResponse>, Status> {
+            Err(Status::unimplemented("never registered"))
+        }
+
+        async fn heartbeat(
+            &self,
+            _: Request<v1::HeartbeatRequest>,
+        ) -> Result<Response<v1::HeartbeatResponse>, Status> {
+            Err(Status::unimplemented("never registered"))
+        }
+
+        async fn submit_result(
+            &self,
+            _: Request<v1::ResultRequest>,
+        ) -> Result<Response<v1::ResultResponse>, Status> {
+            Err(Status::unimplemented("never registered"))
+        }
+
+        async fn report_failure(
+            &self,
+            _: Request<v1::FailureRequest>,
+        ) -> Result<Response<v1::FailureResponse>, Status> {
+            Err(Status::unimplemented("never registered"))
+        }
+
+        type FetchSceneStream = tonic::codegen::BoxStream<v1::SceneChunk>;
+
+        async fn fetch_scene(
+            &self,
+            _: Request<v1::FetchSceneRequest>,
+        ) -> Result<Response<Self::FetchSceneStream>, Status> {
+            Err(Status::unimplemented("never registered"))
+        }
+    }
+
+    /// A worker whose renderer build the coordinator refuses stops, with
+    /// the coordinator's reason, after one attempt: retrying could never
+    /// succeed, and a supervisor should show why it exited.
+    #[tokio::test]
+    async fn a_worker_refused_for_its_renderer_build_stops_with_the_reason() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let address = listener.local_addr().unwrap();
+        let registrations = Arc::new(AtomicUsize::new(0));
+        let service = FarmServer::new(OtherBuild {
+            registrations: registrations.clone(),
+        });
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(service)
+                .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener)),
+        );
+        let config = WorkerConfig {
+            threads: 1,
+            backoff_base: Duration::from_millis(10),
+            backoff_cap: Duration::from_millis(50),
+            ..WorkerConfig::new(format!("http://{address}"))
+        };
+        let ended =
+            tokio::time::timeout(Duration::from_secs(30), run(config, std::future::pending()))
+                .await
+                .expect("a refused worker stops within 30 s instead of retrying");
+        match ended {
+            Err(WorkerError::WrongRenderer(reason)) => assert!(
+                reason.contains(REFUSAL),
+                "the reason is the coordinator's: {reason}"
+            ),
+            other => panic!("expected WrongRenderer, got {other:?}"),
+        }
+        assert_eq!(
+            registrations.load(Ordering::SeqCst),
+            1,
+            "one attempt, no retries"
+        );
+    }
+}
