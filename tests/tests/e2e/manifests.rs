@@ -1,8 +1,8 @@
 //! Keeps `deploy/` honest without a container engine or a cluster: every
 //! Kubernetes object is parsed into its typed `k8s-openapi` struct and
 //! serialised back (k8s-openapi drops unknown fields, so a misspelt field
-//! shows up as a difference), the compose file into a strict typed model,
-//! and every binary, flag, environment variable, port, probe path and metric
+//! shows up as a difference), the compose file and KEDA's `ScaledObject`
+//! into strict typed models, and every binary, flag, environment variable, port, probe path and metric
 //! the manifests name is checked against the real binaries: their `--help`,
 //! and a real coordinator and worker started with the manifests' settings.
 
@@ -14,8 +14,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, anyhow, bail, ensure};
 use farm_tests::Api;
 use k8s_openapi::api::apps::v1::{Deployment, StatefulSet};
-use k8s_openapi::api::autoscaling::v2::HorizontalPodAutoscaler;
+use k8s_openapi::api::autoscaling::v2::{HorizontalPodAutoscaler, HorizontalPodAutoscalerBehavior};
 use k8s_openapi::api::core::v1::{Container, PodSpec, Secret, Service};
+use k8s_openapi::apimachinery::pkg::apis::meta::v1::ObjectMeta;
 use k8s_openapi::apimachinery::pkg::util::intstr::IntOrString;
 use serde::Deserialize;
 use serde::Serialize;
@@ -143,6 +144,84 @@ fn cluster() -> Result<Cluster> {
         }
     }
     Ok(c)
+}
+
+/// The subset of KEDA's `ScaledObject` (`keda.sh/v1alpha1`) that
+/// `deploy/keda/worker-scaledobject.yaml` uses, strict: k8s-openapi has no
+/// type for a custom resource, and an unknown or misspelt field must fail.
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields, rename_all = "camelCase")]
+struct ScaledObject {
+    api_version: String,
+    kind: String,
+    metadata: ObjectMeta,
+    spec: ScaledObjectSpec,
+}
+
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields, rename_all = "camelCase")]
+struct ScaledObjectSpec {
+    scale_target_ref: ScaleTargetRef,
+    min_replica_count: i32,
+    max_replica_count: i32,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    polling_interval: Option<i32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    cooldown_period: Option<i32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    advanced: Option<ScaledObjectAdvanced>,
+    triggers: Vec<ScaleTrigger>,
+}
+
+/// KEDA's default target is an `apps/v1` Deployment; only its name is given.
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields, rename_all = "camelCase")]
+struct ScaleTargetRef {
+    name: String,
+}
+
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields, rename_all = "camelCase")]
+struct ScaledObjectAdvanced {
+    horizontal_pod_autoscaler_config: HpaConfig,
+}
+
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+struct HpaConfig {
+    behavior: HorizontalPodAutoscalerBehavior,
+}
+
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields)]
+struct ScaleTrigger {
+    #[serde(rename = "type")]
+    kind: String,
+    metadata: PrometheusTrigger,
+}
+
+#[derive(Deserialize, Serialize)]
+#[serde(deny_unknown_fields, rename_all = "camelCase")]
+struct PrometheusTrigger {
+    server_address: String,
+    query: String,
+    threshold: String,
+}
+
+fn scaled_object() -> Result<ScaledObject> {
+    let path = deploy_dir().join("keda/worker-scaledobject.yaml");
+    let file = path.display().to_string();
+    let doc: Value = serde_saphyr::from_str(&std::fs::read_to_string(&path)?)
+        .map_err(|e| anyhow!("{file}: {e}"))?;
+    typed(&doc, &file)
+}
+
+/// The metric names (`farm_…`) a PromQL query reads.
+fn metrics_in(query: &str) -> Vec<&str> {
+    query
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+        .filter(|w| w.starts_with("farm_"))
+        .collect()
 }
 
 fn pod_spec<'a>(template: Option<&'a PodSpec>, what: &str) -> Result<&'a PodSpec> {
@@ -394,6 +473,47 @@ fn kubernetes_wiring_is_consistent() -> Result<()> {
     ensure!(hpa.scale_target_ref.kind == "Deployment");
     ensure!(Some(hpa.scale_target_ref.name.as_str()) == worker_dep.metadata.name.as_deref());
     ensure!(hpa.min_replicas.unwrap_or(1) >= 1 && hpa.max_replicas > 1);
+    Ok(())
+}
+
+#[test]
+fn the_keda_scaled_object_scales_the_worker_deployment_to_zero_when_idle() -> Result<()> {
+    let c = cluster()?;
+    let so = scaled_object()?;
+    ensure!(so.api_version == "keda.sh/v1alpha1" && so.kind == "ScaledObject");
+    let worker = c.deployments[0].metadata.name.as_deref();
+    ensure!(
+        Some(so.spec.scale_target_ref.name.as_str()) == worker,
+        "the ScaledObject scales {}, not the workers' Deployment",
+        so.spec.scale_target_ref.name
+    );
+    // It replaces the HPA on the same Deployment, so the two must agree on
+    // the ceiling and on scaling down slowly.
+    let hpa = &c.autoscalers[0].spec;
+    ensure!(so.spec.min_replica_count == 0 && so.spec.max_replica_count == hpa.max_replicas);
+    let slow = |b: Option<&HorizontalPodAutoscalerBehavior>| {
+        b.and_then(|b| b.scale_down.as_ref())
+            .and_then(|d| d.stabilization_window_seconds)
+    };
+    let behavior = so
+        .spec
+        .advanced
+        .as_ref()
+        .map(|a| &a.horizontal_pod_autoscaler_config.behavior);
+    ensure!(slow(behavior).is_some() && slow(behavior) == slow(hpa.behavior.as_ref()));
+    let [trigger] = so.spec.triggers.as_slice() else {
+        bail!("one trigger");
+    };
+    ensure!(trigger.kind == "prometheus");
+    let threshold: f64 = trigger.metadata.threshold.parse()?;
+    ensure!(threshold > 0.0);
+    // Never fewer workers than hold a lease: the leased tasks count whole.
+    let metrics = metrics_in(&trigger.metadata.query);
+    ensure!(
+        metrics.contains(&"farm_tasks_leased") && metrics.contains(&"farm_queue_depth"),
+        "the query reads leases and the queue: {}",
+        trigger.metadata.query
+    );
     Ok(())
 }
 
@@ -730,6 +850,16 @@ async fn the_manifests_settings_start_a_real_farm_that_answers_the_probes() -> R
             metrics.lines().any(|l| l.starts_with(&format!("{name} "))),
             "/metrics has no {name}"
         );
+    }
+    // So are the ScaledObject's.
+    let keda = scaled_object()?;
+    for trigger in &keda.spec.triggers {
+        for name in metrics_in(&trigger.metadata.query) {
+            ensure!(
+                metrics.lines().any(|l| l.starts_with(&format!("{name} "))),
+                "/metrics has no {name}"
+            );
+        }
     }
     coordinator.child.kill().await?;
     Ok(())
