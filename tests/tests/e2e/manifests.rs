@@ -2,8 +2,8 @@
 //! Kubernetes object is parsed into its typed `k8s-openapi` struct and
 //! serialised back (k8s-openapi drops unknown fields, so a misspelt field
 //! shows up as a difference), the compose file and KEDA's `ScaledObject`
-//! into strict typed models, and every binary, flag, environment variable, port, probe path and metric
-//! the manifests name is checked against the real binaries: their `--help`,
+//! into strict typed models, and every binary, flag, environment variable,
+//! port, probe path and metric the manifests name is checked against the real binaries: their `--help`,
 //! and a real coordinator and worker started with the manifests' settings.
 
 use std::collections::BTreeMap;
@@ -507,7 +507,8 @@ fn the_keda_scaled_object_scales_the_worker_deployment_to_zero_when_idle() -> Re
     ensure!(trigger.kind == "prometheus");
     let threshold: f64 = trigger.metadata.threshold.parse()?;
     ensure!(threshold > 0.0);
-    // Never fewer workers than hold a lease: the leased tasks count whole.
+    // The workers holding leases count as well as the queue, so that a
+    // draining queue cannot scale busy workers away.
     let metrics = metrics_in(&trigger.metadata.query);
     ensure!(
         metrics.contains(&"farm_tasks_leased") && metrics.contains(&"farm_queue_depth"),
