@@ -3,8 +3,9 @@
 //! serialised back (k8s-openapi drops unknown fields, so a misspelt field
 //! shows up as a difference), the compose file and KEDA's `ScaledObject`
 //! into strict typed models, and every binary, flag, environment variable,
-//! port, probe path and metric the manifests name is checked against the real binaries: their `--help`,
-//! and a real coordinator and worker started with the manifests' settings.
+//! port, probe path and metric the manifests name is checked against the
+//! real binaries: their `--help`, and a real coordinator and worker started
+//! with the manifests' settings.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
