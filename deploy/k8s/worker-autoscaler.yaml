@@ -1,7 +1,9 @@
 # Scales the workers on the coordinator's queue: `farm_queue_depth` (tasks
-# waiting for a worker), served to the HPA as an external metric by the
-# Prometheus Adapter (see README.md for its rule). About 8 queued tasks per
-# worker keeps every worker busy while the queue drains.
+# waiting for a worker) and `farm_tasks_leased` (tasks being rendered),
+# served to the HPA as external metrics by the Prometheus Adapter (see
+# README.md for its rules). The HPA takes the larger of the two answers:
+# one worker per 8 queued tasks keeps every worker busy while the queue
+# drains, and one per leased task keeps the busy workers once it has.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
@@ -24,6 +26,13 @@ spec:
         target:
           type: AverageValue
           averageValue: "8"
+    - type: External
+      external:
+        metric:
+          name: farm_tasks_leased
+        target:
+          type: AverageValue
+          averageValue: "1"
   behavior:
     # A worker that leaves mid-task costs that task's work: scale down slowly.
     scaleDown:

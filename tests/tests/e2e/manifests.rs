@@ -474,6 +474,19 @@ fn kubernetes_wiring_is_consistent() -> Result<()> {
     ensure!(hpa.scale_target_ref.kind == "Deployment");
     ensure!(Some(hpa.scale_target_ref.name.as_str()) == worker_dep.metadata.name.as_deref());
     ensure!(hpa.min_replicas.unwrap_or(1) >= 1 && hpa.max_replicas > 1);
+    // On the queue, and on the leases too: the queue alone, once it has run
+    // dry, would scale away workers still rendering.
+    let external: Vec<&str> = hpa
+        .metrics
+        .iter()
+        .flatten()
+        .filter_map(|m| m.external.as_ref())
+        .map(|e| e.metric.name.as_str())
+        .collect();
+    ensure!(
+        external.contains(&"farm_queue_depth") && external.contains(&"farm_tasks_leased"),
+        "the HPA scales on the queue and the leases, not only {external:?}"
+    );
     Ok(())
 }
 
