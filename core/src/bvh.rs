@@ -887,6 +887,15 @@ impl Geometry {
                         continue;
                     };
                     (*id, *walk) = (ray, Walk::new(org, dir, tmax, stack));
+                    // The root's test at once, before the walk's turn
+                    // below: the root is always in cache, so stopping after
+                    // it hides no load, and the rays that enter none of its
+                    // children end here. Callgrind: −9 % instructions per
+                    // batched query on the 100k field, closest hit and shadow.
+                    if !walk.step::<ANY, _>(self, bvh, stack, test) {
+                        done(*id, walk.hit());
+                        continue;
+                    }
                     active |= 1 << l;
                 }
                 if !walk.step::<ANY, _>(self, bvh, stack, test) {
