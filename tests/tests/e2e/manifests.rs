@@ -217,6 +217,17 @@ fn scaled_object() -> Result<ScaledObject> {
     typed(&doc, &file)
 }
 
+/// The external metrics an HPA scales on, by name.
+fn external_metrics(hpa: &HorizontalPodAutoscaler) -> Vec<&str> {
+    hpa.spec
+        .metrics
+        .iter()
+        .flatten()
+        .filter_map(|m| m.external.as_ref())
+        .map(|e| e.metric.name.as_str())
+        .collect()
+}
+
 /// The metric names (`farm_…`) a PromQL query reads.
 fn metrics_in(query: &str) -> Vec<&str> {
     query
@@ -476,13 +487,7 @@ fn kubernetes_wiring_is_consistent() -> Result<()> {
     ensure!(hpa.min_replicas.unwrap_or(1) >= 1 && hpa.max_replicas > 1);
     // On the queue, and on the leases too: the queue alone, once it has run
     // dry, would scale away workers still rendering.
-    let external: Vec<&str> = hpa
-        .metrics
-        .iter()
-        .flatten()
-        .filter_map(|m| m.external.as_ref())
-        .map(|e| e.metric.name.as_str())
-        .collect();
+    let external = external_metrics(&c.autoscalers[0]);
     ensure!(
         external.contains(&"farm_queue_depth") && external.contains(&"farm_tasks_leased"),
         "the HPA scales on the queue and the leases, not only {external:?}"
@@ -857,24 +862,19 @@ async fn the_manifests_settings_start_a_real_farm_that_answers_the_probes() -> R
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
 
-    // The autoscaler's metric is one the coordinator serves.
+    // The autoscalers' metrics (the HPA's and the ScaledObject's) are ones
+    // the coordinator serves.
     let metrics = anonymous.metrics_text().await?;
-    for m in c.autoscalers[0].spec.metrics.iter().flatten() {
-        let name = &m.external.as_ref().context("external metric")?.metric.name;
+    let keda = scaled_object()?;
+    let queries = keda.spec.triggers.iter().map(|t| t.metadata.query.as_str());
+    for name in external_metrics(&c.autoscalers[0])
+        .into_iter()
+        .chain(queries.flat_map(metrics_in))
+    {
         ensure!(
             metrics.lines().any(|l| l.starts_with(&format!("{name} "))),
             "/metrics has no {name}"
         );
-    }
-    // So are the ScaledObject's.
-    let keda = scaled_object()?;
-    for trigger in &keda.spec.triggers {
-        for name in metrics_in(&trigger.metadata.query) {
-            ensure!(
-                metrics.lines().any(|l| l.starts_with(&format!("{name} "))),
-                "/metrics has no {name}"
-            );
-        }
     }
     coordinator.child.kill().await?;
     Ok(())
