@@ -22,6 +22,15 @@ pub struct JobLimits {
     /// Largest number of tasks (tiles × passes) of one job, which bounds the
     /// scheduler's memory per job.
     pub max_tasks: u64,
+    /// Longest job name in bytes: a name is a label, and every job view
+    /// (`GET /jobs` lists them all) carries it.
+    pub max_name_bytes: usize,
+    /// Lowest and highest priority a job may ask for. Priority decides
+    /// before fair share, so an unbounded one lets a tenant starve the
+    /// others; the range lets operators keep the top for themselves
+    /// (jobs stored with a priority outside it keep theirs).
+    pub min_priority: i32,
+    pub max_priority: i32,
 }
 
 impl Default for JobLimits {
@@ -39,6 +48,9 @@ impl Default for JobLimits {
             min_tile_size: 8,
             max_tile_size: 512,
             max_tasks: 1 << 20,
+            max_name_bytes: 256,
+            min_priority: -100,
+            max_priority: 100,
         }
     }
 }
@@ -76,9 +88,11 @@ pub struct CreateJobRequest {
     pub pass_spp: Option<u64>,
     /// Tile edge in pixels (default 64).
     pub tile_size: Option<u64>,
-    /// Higher runs first (default 0).
+    /// Higher runs first (default 0); within the farm's range (by
+    /// default -100 to 100).
     pub priority: Option<i32>,
-    /// A label for the job.
+    /// A label for the job, at most the farm's name limit (by default 256
+    /// bytes of UTF-8).
     pub name: Option<String>,
 }
 
@@ -164,6 +178,22 @@ impl CreateJobRequest {
         if self.scene.is_empty() {
             return Err(FarmError::Invalid("scene must not be empty".into()));
         }
+        if let Some(name) = &self.name
+            && name.len() > limits.max_name_bytes
+        {
+            return Err(FarmError::Invalid(format!(
+                "name is {} bytes long, more than the limit of {} bytes: shorten it",
+                name.len(),
+                limits.max_name_bytes
+            )));
+        }
+        let priority = self.priority.unwrap_or(0);
+        if !(limits.min_priority..=limits.max_priority).contains(&priority) {
+            return Err(FarmError::Invalid(format!(
+                "priority must be between {} and {} on this farm, got {priority}",
+                limits.min_priority, limits.max_priority
+            )));
+        }
         Ok(JobSpec {
             tenant,
             scene: self.scene,
@@ -171,7 +201,7 @@ impl CreateJobRequest {
             spp,
             pass_spp,
             tile_size,
-            priority: self.priority.unwrap_or(0),
+            priority,
             name: self.name,
         })
     }
@@ -296,7 +326,12 @@ pub struct WorkerView {
     pub threads: u32,
     /// `idle`, `busy`, `lost` (no contact for 3 lease timeouts) or `quarantined`.
     pub state: String,
+    /// The worker's tasks of the caller's jobs (on a farm without tokens:
+    /// all its tasks).
     pub current_tasks: Vec<TaskView>,
+    /// Tasks it works on for other tenants: counted, never shown, since the
+    /// workers are the farm's but a job's id and progress are its owner's.
+    pub other_tenants_tasks: u32,
     pub tasks_done: u64,
     pub samples_total: u64,
     pub samples_per_second: f64,

@@ -6,9 +6,19 @@ use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 use farm_core::import::ImportLimits;
+use thiserror::Error;
 
 use crate::auth::{AuthConfigError, TenantTokens, Token};
-use crate::{Config, Listeners};
+use crate::{Config, JobLimits, Listeners, Quotas};
+
+/// Why the flags do not make a configuration.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error(transparent)]
+    Auth(#[from] AuthConfigError),
+    #[error("--min-priority {min} is above --max-priority {max}: no job could be submitted")]
+    PriorityRange { min: i32, max: i32 },
+}
 
 /// How log lines are written to stderr.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -69,6 +79,29 @@ pub struct Args {
     /// Largest scene upload in bytes.
     #[arg(long, env = "FARM_MAX_SCENE_BYTES", default_value_t = 256 << 20)]
     pub max_scene_bytes: usize,
+    /// Longest job name in bytes.
+    #[arg(long, env = "FARM_MAX_NAME_BYTES", default_value_t = JobLimits::default().max_name_bytes)]
+    pub max_name_bytes: usize,
+    /// Lowest priority a job may ask for.
+    #[arg(long, env = "FARM_MIN_PRIORITY", allow_negative_numbers = true, default_value_t = JobLimits::default().min_priority)]
+    pub min_priority: i32,
+    /// Highest priority a job may ask for (priority runs before fair share:
+    /// the top of the range starves everything below it).
+    #[arg(long, env = "FARM_MAX_PRIORITY", allow_negative_numbers = true, default_value_t = JobLimits::default().max_priority)]
+    pub max_priority: i32,
+    /// Jobs each tenant may have queued or rendering at once (403 beyond).
+    #[arg(long, env = "FARM_MAX_ACTIVE_JOBS", default_value_t = Quotas::default().max_active_jobs)]
+    pub max_active_jobs: u64,
+    /// Jobs each tenant may keep, finished ones included (403 beyond).
+    #[arg(long, env = "FARM_MAX_JOBS", default_value_t = Quotas::default().max_jobs)]
+    pub max_jobs: u64,
+    /// Scenes each tenant may own (403 beyond; built-ins do not count).
+    #[arg(long, env = "FARM_MAX_SCENES", default_value_t = Quotas::default().max_scenes)]
+    pub max_scenes: u64,
+    /// Bytes of scenes each tenant may own (403 beyond); a scene counts
+    /// against every tenant that uploaded it.
+    #[arg(long, env = "FARM_MAX_STORED_SCENE_BYTES", default_value_t = Quotas::default().max_scene_bytes)]
+    pub max_stored_scene_bytes: u64,
     /// Largest total a scene bundle may decompress to, in bytes (bounds memory against zip bombs).
     #[arg(long, env = "FARM_MAX_SCENE_UNCOMPRESSED_BYTES", default_value_t = ImportLimits::default().max_uncompressed_bytes)]
     pub max_scene_uncompressed_bytes: u64,
@@ -129,7 +162,7 @@ pub struct Args {
 
 impl Args {
     /// The configuration the flags ask for, or why they are inconsistent.
-    pub fn config(&self) -> Result<Config, AuthConfigError> {
+    pub fn config(&self) -> Result<Config, ConfigError> {
         let mut c = Config::new(&self.data_dir);
         let mut tenants = match &self.tokens_file {
             Some(path) => TenantTokens::from_file(path)?,
@@ -176,6 +209,21 @@ impl Args {
         c.scheduler.limits.render.max_width = self.max_size.max(1);
         c.scheduler.limits.render.max_height = self.max_size.max(1);
         c.scheduler.limits.render.max_pixels = self.max_pixels.max(1);
+        if self.min_priority > self.max_priority {
+            return Err(ConfigError::PriorityRange {
+                min: self.min_priority,
+                max: self.max_priority,
+            });
+        }
+        c.scheduler.limits.min_priority = self.min_priority;
+        c.scheduler.limits.max_priority = self.max_priority;
+        c.scheduler.limits.max_name_bytes = self.max_name_bytes;
+        c.scheduler.quotas = Quotas {
+            max_active_jobs: self.max_active_jobs,
+            max_jobs: self.max_jobs,
+            max_scenes: self.max_scenes,
+            max_scene_bytes: self.max_stored_scene_bytes,
+        };
         Ok(c)
     }
 }

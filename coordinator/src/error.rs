@@ -23,6 +23,10 @@ pub enum FarmError {
     /// The request is fine but the job's state does not allow it.
     #[error("{0}")]
     Conflict(String),
+    /// The tenant holds all its quota allows (the message names the quota
+    /// and its use): it must free some first. HTTP 403.
+    #[error("{0}")]
+    QuotaExceeded(String),
     #[error("unknown worker {0}: register again")]
     UnknownWorker(String),
     #[error(
@@ -71,7 +75,9 @@ impl From<FarmError> for tonic::Status {
                 tonic::Status::failed_precondition(msg)
             }
             FarmError::Quarantined { .. } => tonic::Status::permission_denied(msg),
-            FarmError::TooLarge(_) => tonic::Status::resource_exhausted(msg),
+            FarmError::TooLarge(_) | FarmError::QuotaExceeded(_) => {
+                tonic::Status::resource_exhausted(msg)
+            }
             FarmError::Store(_) => tonic::Status::internal(msg),
             FarmError::ShuttingDown | FarmError::Busy(_) => tonic::Status::unavailable(msg),
         }
@@ -106,6 +112,7 @@ impl IntoResponse for ApiError {
                 FarmError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
                 FarmError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
                 FarmError::Conflict(_) => StatusCode::CONFLICT,
+                FarmError::QuotaExceeded(_) => StatusCode::FORBIDDEN,
                 FarmError::ShuttingDown | FarmError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
                 FarmError::UnknownWorker(_)
                 | FarmError::UnknownLease(_)

@@ -102,6 +102,7 @@ pub fn metrics_handle() -> PrometheusHandle {
     paths(
         upload_scene,
         get_scene,
+        delete_scene,
         create_job,
         list_jobs,
         get_job,
@@ -136,7 +137,7 @@ pub fn router(state: AppState) -> Router {
             "/scenes",
             post(upload_scene).layer(DefaultBodyLimit::max(scene_limit)),
         )
-        .route("/scenes/{hash}", get(get_scene))
+        .route("/scenes/{hash}", get(get_scene).delete(delete_scene))
         .route("/jobs", post(create_job).get(list_jobs))
         .route("/jobs/{id}", get(get_job).delete(delete_job))
         .route("/jobs/{id}/extend", post(extend_job))
@@ -270,7 +271,7 @@ struct UploadQuery {
 #[utoipa::path(post, path = "/api/v1/scenes",
     params(("name" = Option<String>, Query, description = "file name, for error messages")),
     request_body(content = Vec<u8>, description = "one scene file (our JSON, glTF, GLB, OBJ, USDA, USDC) or a zip/usdz bundle holding the scene first and the files it references", content_type = "application/octet-stream"),
-    responses((status = 201, body = SceneCreated), (status = 422, body = ErrorBody), (status = 413, body = ErrorBody)))]
+    responses((status = 201, body = SceneCreated), (status = 403, description = "a scene quota of the tenant is full", body = ErrorBody), (status = 422, body = ErrorBody), (status = 413, body = ErrorBody)))]
 async fn upload_scene(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -283,9 +284,8 @@ async fn upload_scene(
     };
     let hash = app
         .scheduler
-        .put_scene(body.to_vec(), name, app.scene_limits)
+        .put_scene(&tenant, body.to_vec(), name, app.scene_limits)
         .await?;
-    app.scheduler.add_scene_owner(&tenant, &hash).await?;
     Ok((StatusCode::CREATED, Json(SceneCreated { hash })))
 }
 
@@ -310,8 +310,24 @@ async fn get_scene(
     Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }
 
+#[utoipa::path(delete, path = "/api/v1/scenes/{hash}", params(("hash" = String, Path)),
+    responses(
+        (status = 204, description = "the scene is no longer the caller's (its bytes are deleted once no tenant owns it and no job uses it)"),
+        (status = 401, description = "missing or unknown bearer token", body = ErrorBody),
+        (status = 404, description = "no such scene of the caller's", body = ErrorBody),
+        (status = 409, description = "a job of the caller uses the scene (delete the job first), or the scene is a built-in", body = ErrorBody),
+        (status = 429, description = "too many concurrent requests", body = ErrorBody)))]
+async fn delete_scene(
+    State(app): State<AppState>,
+    tenant: Tenant,
+    Path(hash): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    app.scheduler.delete_scene(&tenant, &hash).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
 #[utoipa::path(post, path = "/api/v1/jobs", request_body = CreateJobRequest,
-    responses((status = 201, body = JobView), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody), (status = 429, body = ErrorBody)))]
+    responses((status = 201, body = JobView), (status = 400, body = ErrorBody), (status = 403, description = "a job quota of the tenant is full", body = ErrorBody), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody), (status = 429, body = ErrorBody)))]
 async fn create_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -358,7 +374,7 @@ async fn get_job(
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/extend", params(("id" = String, Path)), request_body = ExtendRequest,
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)))]
+    responses((status = 200, body = JobView), (status = 403, description = "the job would be active again and the tenant's active-job quota is full", body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)))]
 async fn extend_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -520,9 +536,15 @@ fn view_event(view: &JobView) -> Event {
         .data(serde_json::to_string(view).expect("views serialise"))
 }
 
-#[utoipa::path(get, path = "/api/v1/workers", responses((status = 200, body = Vec<WorkerView>)))]
-async fn list_workers(State(app): State<AppState>) -> Json<Vec<WorkerView>> {
-    Json(app.scheduler.workers())
+#[utoipa::path(get, path = "/api/v1/workers",
+    responses(
+        (status = 200, description = "every worker; only the caller's tasks are shown, other tenants' are counted", body = Vec<WorkerView>),
+        (status = 401, description = "missing or unknown bearer token", body = ErrorBody),
+        (status = 429, description = "too many concurrent requests", body = ErrorBody)))]
+async fn list_workers(State(app): State<AppState>, tenant: Tenant) -> Json<Vec<WorkerView>> {
+    // Without tokens the one tenant is the operator, who sees every task.
+    let viewer = (!app.access.tenants.is_empty()).then_some(&tenant);
+    Json(app.scheduler.workers(viewer))
 }
 
 /// Serving, and which renderer the farm merges (`farm_core::RENDERER`):

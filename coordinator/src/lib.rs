@@ -13,6 +13,7 @@ pub mod grpc;
 pub mod http;
 pub mod job;
 pub mod limits;
+pub mod quota;
 pub mod scheduler;
 pub mod store;
 pub mod tls;
@@ -32,6 +33,7 @@ pub use crate::auth::{Access, Tenant, TenantTokens, Token};
 pub use crate::error::{CoordinatorError, FarmError};
 pub use crate::job::JobId;
 pub use crate::limits::ServiceLimits;
+pub use crate::quota::Quotas;
 pub use crate::scheduler::{Scheduler, SchedulerConfig};
 pub use crate::tls::TlsFiles;
 

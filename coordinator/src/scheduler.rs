@@ -21,6 +21,7 @@ use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView
 use crate::auth::Tenant;
 use crate::error::FarmError;
 use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
+use crate::quota::{self, Quotas, SceneUsage};
 use crate::store::{Store, StoreError};
 
 /// Longest an upload's import and BVH build may take before the request is
@@ -77,6 +78,8 @@ pub struct SchedulerConfig {
     /// autoscaling; a returning one registers again). Quarantined workers
     /// are kept, so their record stays visible.
     pub forget_workers_after: Duration,
+    /// What each tenant may hold: jobs, scenes, scene bytes.
+    pub quotas: Quotas,
 }
 
 impl Default for SchedulerConfig {
@@ -91,6 +94,7 @@ impl Default for SchedulerConfig {
             forget_workers_after: Duration::from_secs(600),
             max_concurrent_imports: 2,
             import_wait: Duration::from_secs(30),
+            quotas: Quotas::default(),
         }
     }
 }
@@ -166,6 +170,10 @@ struct Inner {
     epoch: String,
     /// Slots for scene imports ([`SchedulerConfig::max_concurrent_imports`]).
     imports: Arc<Semaphore>,
+    /// The scenes each tenant owns, for its quotas; changed only by the
+    /// committer thread, so a quota check and the commit it admits are one
+    /// step. Never held together with `state`.
+    scene_usage: Mutex<SceneUsage>,
 }
 
 enum Command {
@@ -639,6 +647,27 @@ fn tile_noise(t: &TileSums) -> (f64, u64) {
     (sum, n)
 }
 
+/// The built-in scene whose description has content hash `hash`.
+fn builtin_name(hash: &str) -> Option<&'static str> {
+    static BUILTIN_HASHES: std::sync::OnceLock<Vec<(String, &'static str)>> =
+        std::sync::OnceLock::new();
+    BUILTIN_HASHES
+        .get_or_init(|| {
+            BUILTIN_SCENES
+                .iter()
+                .filter_map(|&name| Some((content_hash(&SceneDesc::builtin(name)?.to_json()), name)))
+                .collect()
+        })
+        .iter()
+        .find(|(h, _)| h == hash)
+        .map(|&(_, name)| name)
+}
+
+fn lock_usage(m: &Mutex<SceneUsage>) -> MutexGuard<'_, SceneUsage> {
+    // Each change is one map update: consistent after a panic elsewhere.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn rect_of(r: &v1::Rect) -> Option<TileRect> {
     TileRect::new(r.x, r.y, r.width, r.height)
 }
@@ -693,6 +722,12 @@ impl Scheduler {
         for j in jobs.values_mut() {
             j.rebuild();
         }
+        let scene_usage = SceneUsage::from_owners(
+            store
+                .scene_holdings()?
+                .iter()
+                .map(|(tenant, bytes)| (tenant.as_str(), *bytes)),
+        );
         tracing::info!(jobs = jobs.len(), "store loaded");
         let (commands, rx) = mpsc::channel(4096);
         let (events, _) = broadcast::channel(1024);
@@ -700,6 +735,7 @@ impl Scheduler {
         let imports = Arc::new(Semaphore::new(config.max_concurrent_imports.max(1)));
         let inner = Arc::new(Inner {
             imports,
+            scene_usage: Mutex::new(scene_usage),
             config,
             store,
             state: Mutex::new(State {
@@ -1249,16 +1285,28 @@ impl Scheduler {
         rx.await.map_err(|_| FarmError::ShuttingDown)?
     }
 
-    /// Stores an uploaded scene (one file or a bundle) after checking that
-    /// it imports under `limits` and builds, exactly as a worker will load
-    /// it, so that no worker is handed a scene that fails to load. `name`
-    /// only labels errors.
+    /// Stores an uploaded scene (one file or a bundle) as `tenant`'s after
+    /// checking that it imports under `limits` and builds, exactly as a
+    /// worker will load it, so that no worker is handed a scene that fails
+    /// to load, and that the tenant's scene quotas have room for it (a
+    /// scene it owns already costs nothing). `name` only labels errors.
     pub async fn put_scene(
         &self,
+        tenant: &Tenant,
         bytes: Vec<u8>,
         name: Option<String>,
         limits: ImportLimits,
     ) -> Result<String, FarmError> {
+        let hash = content_hash(&bytes);
+        // Refused before the import's CPU is spent; checked again, for
+        // good, where it is stored.
+        if !self.inner.store.scene_visible(&hash, tenant.as_str())? {
+            let held = lock_usage(&self.inner.scene_usage).of(tenant);
+            self.inner
+                .config
+                .quotas
+                .admit_scene(tenant, held, bytes.len() as u64)?;
+        }
         let slots = self.inner.config.max_concurrent_imports.max(1);
         let slot = tokio::time::timeout(
             self.inner.config.import_wait,
@@ -1299,25 +1347,80 @@ impl Scheduler {
                 )));
             }
         };
-        let hash = content_hash(&bytes);
-        let h = hash.clone();
+        let (tenant, h) = (tenant.clone(), hash.clone());
         self.control(move |inner| {
+            // The bytes and their owner in one transaction: a scene is never
+            // stored without the owner it is charged to.
             let mut txn = inner.store.write()?;
+            if txn.owns_scene(&h, tenant.as_str())? {
+                return Ok(());
+            }
+            let size = bytes.len() as u64;
+            let mut usage = lock_usage(&inner.scene_usage);
+            inner
+                .config
+                .quotas
+                .admit_scene(&tenant, usage.of(&tenant), size)?;
             txn.put_scene(&h, &bytes)?;
+            txn.add_scene_owner(&h, tenant.as_str())?;
             txn.commit()?;
+            usage.add(tenant.as_str(), size);
             Ok(())
         })
         .await?;
         Ok(hash)
     }
 
-    /// Lets `tenant` use the stored scene `hash` (after its upload).
-    pub async fn add_scene_owner(&self, tenant: &Tenant, hash: &str) -> Result<(), FarmError> {
+    /// Takes scene `hash` away from `tenant`, and deletes its bytes once no
+    /// tenant owns it and no job names it. Refused while a job of the
+    /// tenant (in any state, until it is deleted: a finished job may be
+    /// extended) uses it; another tenant's scene is unknown, like a
+    /// missing one.
+    pub async fn delete_scene(&self, tenant: &Tenant, hash: &str) -> Result<(), FarmError> {
+        if let Some(name) = builtin_name(hash) {
+            return Err(FarmError::Conflict(format!(
+                "scene {hash} is the built-in `{name}`: built-in scenes are every tenant's and cannot be deleted"
+            )));
+        }
         let (tenant, hash) = (tenant.clone(), hash.to_string());
         self.control(move |inner| {
+            if !inner.store.scene_visible(&hash, tenant.as_str())? {
+                return Err(FarmError::UnknownScene(hash));
+            }
+            let (mine, used) = {
+                let st = lock(&inner.state);
+                let users = st.jobs.values().filter(|j| j.record.scene_hash == hash);
+                let mine: Vec<String> = users
+                    .clone()
+                    .filter(|j| j.record.tenant == tenant)
+                    .map(|j| j.record.id.to_string())
+                    .collect();
+                (mine, users.count() > 0)
+            };
+            if !mine.is_empty() {
+                const SHOWN: usize = 10;
+                let more = if mine.len() > SHOWN {
+                    format!(" and {} more", mine.len() - SHOWN)
+                } else {
+                    String::new()
+                };
+                return Err(FarmError::Conflict(format!(
+                    "scene {hash} is used by your job(s) {}{more}: delete them first (DELETE /api/v1/jobs/{{id}}); a finished or cancelled job keeps its scene until it is deleted",
+                    mine[..mine.len().min(SHOWN)].join(", ")
+                )));
+            }
             let mut txn = inner.store.write()?;
-            txn.add_scene_owner(&hash, tenant.as_str())?;
+            let owned = txn.remove_scene_owner(&hash, tenant.as_str())?;
+            let size = txn.scene_size(&hash)?.unwrap_or(0);
+            let orphan = !used && !txn.scene_has_owners(&hash)?;
+            if orphan {
+                txn.delete_scene(&hash)?;
+            }
             txn.commit()?;
+            if owned {
+                lock_usage(&inner.scene_usage).remove(tenant.as_str(), size);
+            }
+            tracing::info!(scene = %hash, %tenant, deleted = orphan, "scene given up");
             Ok(())
         })
         .await
@@ -1335,16 +1438,7 @@ impl Scheduler {
     /// Built-in scenes (named by their hash, as job views show them) are
     /// everyone's; an uploaded one is its uploaders'.
     fn scene_visible(&self, tenant: &Tenant, hash: &str) -> Result<bool, FarmError> {
-        static BUILTIN_HASHES: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
-        let builtin = BUILTIN_HASHES.get_or_init(|| {
-            BUILTIN_SCENES
-                .iter()
-                .filter_map(|name| SceneDesc::builtin(name))
-                .map(|d| content_hash(&d.to_json()))
-                .collect()
-        });
-        Ok(builtin.iter().any(|h| h == hash)
-            || self.inner.store.scene_visible(hash, tenant.as_str())?)
+        Ok(builtin_name(hash).is_some() || self.inner.store.scene_visible(hash, tenant.as_str())?)
     }
 
     /// `job` if it belongs to `tenant`; another tenant's job is unknown,
@@ -1412,14 +1506,26 @@ impl Scheduler {
                 .ok_or_else(|| FarmError::UnknownScene(spec.scene.clone()))?;
             Some(desc.to_json())
         } else {
-            // Another tenant's scene is as unknown as a missing one.
-            if !self.scene_visible(&spec.tenant, &spec.scene)? {
-                return Err(FarmError::UnknownScene(spec.scene.clone()));
-            }
             None
         };
         let view = self
             .control(move |inner| {
+                // Checked by the committer, which also deletes scenes and
+                // creates jobs: no scene is deleted under a job being
+                // created, and no two submissions both take the last slot
+                // of a quota. Another tenant's scene is as unknown as a
+                // missing one.
+                if builtin.is_none()
+                    && builtin_name(&spec.scene).is_none()
+                    && !inner.store.scene_visible(&spec.scene, spec.tenant.as_str())?
+                {
+                    return Err(FarmError::UnknownScene(spec.scene.clone()));
+                }
+                let held = quota::jobs_held(
+                    lock(&inner.state).jobs.values().map(|j| &j.record),
+                    &spec.tenant,
+                );
+                inner.config.quotas.admit_job(&spec.tenant, held, true)?;
                 let mut txn = inner.store.write()?;
                 let (scene_hash, scene_name) = match &builtin {
                     Some(bytes) => {
@@ -1492,6 +1598,14 @@ impl Scheduler {
                         }
                     )));
                 }
+            }
+            if record.lifecycle != Lifecycle::Active {
+                // A finished job extended is active again: it counts.
+                let held = quota::jobs_held(
+                    lock(&inner.state).jobs.values().map(|j| &j.record),
+                    &record.tenant,
+                );
+                inner.config.quotas.admit_job(&record.tenant, held, false)?;
             }
             let current = record.target_spp() as u64;
             let (target, needs): (u64, Option<Vec<u32>>) = match to {
@@ -1669,7 +1783,10 @@ impl Scheduler {
         Ok((image, j.record.clone()))
     }
 
-    pub fn workers(&self) -> Vec<WorkerView> {
+    /// Every worker (they are the farm's), showing `viewer`'s tasks and
+    /// only counting other tenants'; `None` (the operator of a farm without
+    /// tokens) sees every task.
+    pub fn workers(&self, viewer: Option<&Tenant>) -> Vec<WorkerView> {
         let now = Instant::now();
         let lost_after = self.inner.config.lease_timeout * 3;
         let st = lock(&self.inner.state);
@@ -1677,6 +1794,7 @@ impl Scheduler {
             .workers
             .iter()
             .map(|(id, w)| {
+                let mut other_tenants_tasks = 0;
                 let current_tasks = w
                     .leases
                     .iter()
@@ -1684,6 +1802,10 @@ impl Scheduler {
                     .filter_map(|l| {
                         let j = st.jobs.get(&l.job)?;
                         let range = j.passes.get(l.pass as usize)?;
+                        if viewer.is_some_and(|t| *t != j.record.tenant) {
+                            other_tenants_tasks += 1;
+                            return None;
+                        }
                         Some(TaskView {
                             job: l.job.to_string(),
                             tile: l.tile,
@@ -1697,7 +1819,7 @@ impl Scheduler {
                     "quarantined"
                 } else if idle_for > lost_after {
                     "lost"
-                } else if current_tasks.is_empty() {
+                } else if current_tasks.is_empty() && other_tenants_tasks == 0 {
                     "idle"
                 } else {
                     "busy"
@@ -1708,6 +1830,7 @@ impl Scheduler {
                     threads: w.threads,
                     state: state.to_string(),
                     current_tasks,
+                    other_tenants_tasks,
                     tasks_done: w.tasks_done,
                     samples_total: w.samples,
                     samples_per_second: w.rate.per_second(now),

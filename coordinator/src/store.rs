@@ -10,6 +10,9 @@
 //!   its predecessors and waits for its in-order merge;
 //! - `scene_owners`: (scene hash, tenant) → (): who may use a scene (a
 //!   tenant sees only the scenes it uploaded; the bytes are stored once);
+//! - `scene_sizes`: content hash → the scene's length in bytes, so the
+//!   per-tenant quota accounting never reads a blob (filled on open for
+//!   scenes stored before it existed);
 //! - `meta`: counters (next job id).
 //!
 //! Queued/leased task states are not stored: a task is done iff its pass is
@@ -19,7 +22,7 @@
 use std::path::{Path, PathBuf};
 
 use farm_core::{ENCODED_PIXEL_BYTES, TileSums};
-use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
+use redb::{Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition};
 use thiserror::Error;
 
 use crate::job::{JobId, JobRecord};
@@ -30,6 +33,7 @@ const TILES: TableDefinition<(u64, u32), &[u8]> = TableDefinition::new("tiles");
 const PENDING: TableDefinition<(u64, u32, u32), &[u8]> = TableDefinition::new("pending");
 const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
 const SCENE_OWNERS: TableDefinition<(&str, &str), ()> = TableDefinition::new("scene_owners");
+const SCENE_SIZES: TableDefinition<&str, u64> = TableDefinition::new("scene_sizes");
 
 const NEXT_JOB_ID: &str = "next_job_id";
 
@@ -97,9 +101,28 @@ impl Store {
             txn.open_table(PENDING)?;
             txn.open_table(META)?;
             txn.open_table(SCENE_OWNERS)?;
+            fill_scene_sizes(&txn)?;
         }
         txn.commit()?;
         Ok(Store { db, path })
+    }
+
+    /// (tenant, scene bytes) of every scene a tenant owns, for the quota
+    /// accounting of a coordinator that opens the store.
+    pub fn scene_holdings(&self) -> Result<Vec<(String, u64)>, StoreError> {
+        let txn = self.db.begin_read()?;
+        let owners = txn.open_table(SCENE_OWNERS)?;
+        let sizes = txn.open_table(SCENE_SIZES)?;
+        let mut out = Vec::new();
+        for row in owners.iter()? {
+            let (k, _) = row?;
+            let (hash, tenant) = k.value();
+            let size = sizes.get(hash)?.map(|v| v.value()).ok_or_else(|| {
+                StoreError::Corrupt(format!("scene {hash} has an owner but no stored size"))
+            })?;
+            out.push((tenant.to_string(), size));
+        }
+        Ok(out)
     }
 
     /// Size of the store file in bytes.
@@ -180,6 +203,27 @@ impl Store {
     }
 }
 
+/// Records the size of every stored scene that has none yet (stores written
+/// before sizes were kept). Both tables stay the same length afterwards, so
+/// an open reads no blob unless there is something to fill.
+fn fill_scene_sizes(txn: &redb::WriteTransaction) -> Result<(), StoreError> {
+    let scenes = txn.open_table(SCENES)?;
+    let mut sizes = txn.open_table(SCENE_SIZES)?;
+    if scenes.len()? == sizes.len()? {
+        return Ok(());
+    }
+    let mut filled = 0u64;
+    for row in scenes.iter()? {
+        let (k, v) = row?;
+        if sizes.get(k.value())?.is_none() {
+            sizes.insert(k.value(), v.value().len() as u64)?;
+            filled += 1;
+        }
+    }
+    tracing::info!(scenes = filled, "recorded the sizes of scenes stored before sizes were kept");
+    Ok(())
+}
+
 fn split_tile_value(v: &[u8]) -> Result<(u32, &[u8]), StoreError> {
     if v.len() < 4 {
         return Err(StoreError::Corrupt(
@@ -202,6 +246,9 @@ impl StoreTxn {
         let mut t = self.txn.open_table(SCENES)?;
         if t.get(hash)?.is_none() {
             t.insert(hash, bytes)?;
+            self.txn
+                .open_table(SCENE_SIZES)?
+                .insert(hash, bytes.len() as u64)?;
         }
         Ok(())
     }
@@ -211,6 +258,47 @@ impl StoreTxn {
         self.txn
             .open_table(SCENE_OWNERS)?
             .insert((hash, tenant), ())?;
+        Ok(())
+    }
+
+    /// Whether `tenant` owns scene `hash`.
+    pub fn owns_scene(&self, hash: &str, tenant: &str) -> Result<bool, StoreError> {
+        Ok(self
+            .txn
+            .open_table(SCENE_OWNERS)?
+            .get((hash, tenant))?
+            .is_some())
+    }
+
+    /// Takes scene `hash` away from `tenant`; whether it owned it.
+    pub fn remove_scene_owner(&mut self, hash: &str, tenant: &str) -> Result<bool, StoreError> {
+        Ok(self
+            .txn
+            .open_table(SCENE_OWNERS)?
+            .remove((hash, tenant))?
+            .is_some())
+    }
+
+    /// Whether any tenant owns scene `hash`.
+    pub fn scene_has_owners(&self, hash: &str) -> Result<bool, StoreError> {
+        let owners = self.txn.open_table(SCENE_OWNERS)?;
+        let first = owners.range((hash, "")..)?.next().transpose()?;
+        Ok(first.is_some_and(|(k, _)| k.value().0 == hash))
+    }
+
+    /// The stored scene's length in bytes, without reading it.
+    pub fn scene_size(&self, hash: &str) -> Result<Option<u64>, StoreError> {
+        Ok(self
+            .txn
+            .open_table(SCENE_SIZES)?
+            .get(hash)?
+            .map(|v| v.value()))
+    }
+
+    /// Removes scene `hash`'s bytes (its owners are the caller's business).
+    pub fn delete_scene(&mut self, hash: &str) -> Result<(), StoreError> {
+        self.txn.open_table(SCENES)?.remove(hash)?;
+        self.txn.open_table(SCENE_SIZES)?.remove(hash)?;
         Ok(())
     }
 
@@ -389,6 +477,56 @@ mod tests {
         assert!(store.scene_visible("h2", "default").unwrap());
         assert!(!store.scene_visible("h2", "alice").unwrap());
         assert!(!store.scene_visible("missing", "default").unwrap());
+    }
+
+    #[test]
+    fn scene_holdings_count_each_owner_and_survive_reopening() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let store = Store::open(dir.path()).unwrap();
+            let mut txn = store.write().unwrap();
+            txn.put_scene("h1", b"12345").unwrap();
+            txn.add_scene_owner("h1", "alice").unwrap();
+            txn.add_scene_owner("h1", "bob").unwrap();
+            txn.put_scene("h2", b"123").unwrap();
+            txn.add_scene_owner("h2", "alice").unwrap();
+            txn.commit().unwrap();
+        }
+        let store = Store::open(dir.path()).unwrap();
+        let mut held = store.scene_holdings().unwrap();
+        held.sort();
+        assert_eq!(
+            held,
+            vec![("alice".into(), 3), ("alice".into(), 5), ("bob".into(), 5)]
+        );
+        let mut txn = store.write().unwrap();
+        assert!(txn.remove_scene_owner("h1", "alice").unwrap());
+        assert!(!txn.remove_scene_owner("h1", "alice").unwrap());
+        assert!(txn.scene_has_owners("h1").unwrap());
+        assert!(txn.remove_scene_owner("h1", "bob").unwrap());
+        assert!(!txn.scene_has_owners("h1").unwrap());
+        assert_eq!(txn.scene_size("h1").unwrap(), Some(5));
+        txn.delete_scene("h1").unwrap();
+        assert_eq!(txn.scene_size("h1").unwrap(), None);
+        txn.commit().unwrap();
+        assert!(!store.has_scene("h1").unwrap());
+        assert_eq!(store.scene_holdings().unwrap(), vec![("alice".into(), 3)]);
+    }
+
+    #[test]
+    fn sizes_of_scenes_stored_before_sizes_were_kept_are_filled_on_open() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let store = Store::open(dir.path()).unwrap();
+            let mut txn = store.write().unwrap();
+            txn.put_scene("old", b"1234567").unwrap();
+            txn.add_scene_owner("old", "alice").unwrap();
+            // What an older build left: the blob, no size.
+            txn.txn.open_table(SCENE_SIZES).unwrap().remove("old").unwrap();
+            txn.commit().unwrap();
+        }
+        let store = Store::open(dir.path()).unwrap();
+        assert_eq!(store.scene_holdings().unwrap(), vec![("alice".into(), 7)]);
     }
 
     #[test]
