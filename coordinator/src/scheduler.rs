@@ -655,7 +655,9 @@ fn builtin_name(hash: &str) -> Option<&'static str> {
         .get_or_init(|| {
             BUILTIN_SCENES
                 .iter()
-                .filter_map(|&name| Some((content_hash(&SceneDesc::builtin(name)?.to_json()), name)))
+                .filter_map(|&name| {
+                    Some((content_hash(&SceneDesc::builtin(name)?.to_json()), name))
+                })
                 .collect()
         })
         .iter()
@@ -1438,7 +1440,10 @@ impl Scheduler {
     /// Built-in scenes (named by their hash, as job views show them) are
     /// everyone's; an uploaded one is its uploaders'.
     fn scene_visible(&self, tenant: &Tenant, hash: &str) -> Result<bool, FarmError> {
-        Ok(builtin_name(hash).is_some() || self.inner.store.scene_visible(hash, tenant.as_str())?)
+        Ok(
+            builtin_name(hash).is_some()
+                || self.inner.store.scene_visible(hash, tenant.as_str())?,
+        )
     }
 
     /// `job` if it belongs to `tenant`; another tenant's job is unknown,
@@ -1517,7 +1522,9 @@ impl Scheduler {
                 // missing one.
                 if builtin.is_none()
                     && builtin_name(&spec.scene).is_none()
-                    && !inner.store.scene_visible(&spec.scene, spec.tenant.as_str())?
+                    && !inner
+                        .store
+                        .scene_visible(&spec.scene, spec.tenant.as_str())?
                 {
                     return Err(FarmError::UnknownScene(spec.scene.clone()));
                 }

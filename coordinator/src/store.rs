@@ -220,7 +220,10 @@ fn fill_scene_sizes(txn: &redb::WriteTransaction) -> Result<(), StoreError> {
             filled += 1;
         }
     }
-    tracing::info!(scenes = filled, "recorded the sizes of scenes stored before sizes were kept");
+    tracing::info!(
+        scenes = filled,
+        "recorded the sizes of scenes stored before sizes were kept"
+    );
     Ok(())
 }
 
@@ -522,7 +525,11 @@ mod tests {
             txn.put_scene("old", b"1234567").unwrap();
             txn.add_scene_owner("old", "alice").unwrap();
             // What an older build left: the blob, no size.
-            txn.txn.open_table(SCENE_SIZES).unwrap().remove("old").unwrap();
+            txn.txn
+                .open_table(SCENE_SIZES)
+                .unwrap()
+                .remove("old")
+                .unwrap();
             txn.commit().unwrap();
         }
         let store = Store::open(dir.path()).unwrap();

@@ -24,7 +24,9 @@ fn two_tenants(c: &mut Config) {
 
 /// Starts a coordinator with the two tenants and `tweak`'s quotas; returns
 /// it with Alice's and Bob's clients.
-async fn two_tenant_farm(tweak: impl FnOnce(&mut Config)) -> Result<(InProcessCoordinator, Api, Api)> {
+async fn two_tenant_farm(
+    tweak: impl FnOnce(&mut Config),
+) -> Result<(InProcessCoordinator, Api, Api)> {
     let farm = InProcessCoordinator::start(|c| {
         two_tenants(c);
         tweak(c);
@@ -175,7 +177,11 @@ async fn the_workers_list_shows_other_tenants_tasks_as_a_count_without_their_ids
             .iter()
             .map(|t| &t["job"])
             .collect();
-        assert_eq!(jobs, vec![&json!(own)], "each tenant sees its own task: {w}");
+        assert_eq!(
+            jobs,
+            vec![&json!(own)],
+            "each tenant sees its own task: {w}"
+        );
         assert!(!jobs.contains(&&json!(other)), "{w}");
         assert_eq!(w["other_tenants_tasks"], 1, "{w}");
     }
@@ -183,8 +189,7 @@ async fn the_workers_list_shows_other_tenants_tasks_as_a_count_without_their_ids
 }
 
 #[tokio::test]
-async fn a_megabyte_name_and_a_priority_outside_the_range_are_422_naming_the_limit() -> Result<()>
-{
+async fn a_megabyte_name_and_a_priority_outside_the_range_are_422_naming_the_limit() -> Result<()> {
     let (farm, alice, _) = two_tenant_farm(|_| {}).await?;
     let mut body = Render::small().job_body();
     body["name"] = json!("x".repeat(1_000_000));
@@ -203,7 +208,11 @@ async fn a_megabyte_name_and_a_priority_outside_the_range_are_422_naming_the_lim
     for priority in [i32::MAX as i64, 101, -101, i32::MIN as i64] {
         body["priority"] = json!(priority);
         let (status, refused) = post_job(&alice, &body).await?;
-        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{priority}: {refused}");
+        assert_eq!(
+            status,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "{priority}: {refused}"
+        );
         assert!(
             refused["error"]
                 .as_str()
@@ -236,7 +245,10 @@ async fn job_quotas_refuse_the_next_job_with_403_until_one_is_cancelled_or_delet
     })
     .await?;
     let body = Render::small().job_body();
-    let first = alice.submit(&body).await?["id"].as_str().unwrap().to_string();
+    let first = alice.submit(&body).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     alice.submit(&body).await?;
     assert_quota_refusal(
         &post_job(&alice, &body).await?,
@@ -247,7 +259,10 @@ async fn job_quotas_refuse_the_next_job_with_403_until_one_is_cancelled_or_delet
 
     // A cancelled job is no longer active, but still stored.
     assert_eq!(cancel_job(&alice, &first).await?, StatusCode::OK);
-    let third = alice.submit(&body).await?["id"].as_str().unwrap().to_string();
+    let third = alice.submit(&body).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     assert_eq!(cancel_job(&alice, &third).await?, StatusCode::OK);
     assert_quota_refusal(
         &post_job(&alice, &body).await?,
@@ -290,12 +305,13 @@ async fn the_scene_quota_refuses_the_next_upload_with_403_until_one_is_deleted()
 }
 
 #[tokio::test]
-async fn the_scene_bytes_quota_refuses_the_next_upload_with_403_until_one_is_deleted()
--> Result<()> {
+async fn the_scene_bytes_quota_refuses_the_next_upload_with_403_until_one_is_deleted() -> Result<()>
+{
     let size = scene(0).len() as u64;
     // Room for two scenes of about `size`, not three.
     let quota = size * 5 / 2;
-    let (farm, alice, bob) = two_tenant_farm(|c| c.scheduler.quotas.max_scene_bytes = quota).await?;
+    let (farm, alice, bob) =
+        two_tenant_farm(|c| c.scheduler.quotas.max_scene_bytes = quota).await?;
     let first = uploaded(&alice, scene(0)).await?;
     uploaded(&alice, scene(1)).await?;
     let held = scene(0).len() + scene(1).len();
@@ -337,12 +353,23 @@ async fn a_scene_is_409_while_a_job_uses_it_204_once_deleted_and_404_for_another
     let job = alice.submit(&job_on(&hash)).await?;
     let id = job["id"].as_str().unwrap();
 
-    // Another tenant's scene reads exactly like a missing one.
+    // Without a token nobody may; another tenant's scene reads exactly
+    // like a missing one.
+    let anonymous = Api::new(&farm.http);
+    assert_eq!(
+        delete_scene(&anonymous, &hash).await?.0,
+        StatusCode::UNAUTHORIZED
+    );
     let missing = "0".repeat(64);
     for h in [&hash, &missing] {
         let (status, body) = delete_scene(&bob, h).await?;
         assert_eq!(status, StatusCode::NOT_FOUND, "{body}");
-        assert!(body["error"].as_str().unwrap().starts_with(&format!("unknown scene `{h}`")));
+        assert!(
+            body["error"]
+                .as_str()
+                .unwrap()
+                .starts_with(&format!("unknown scene `{h}`"))
+        );
     }
     // Alice's job uses it, queued and then cancelled: it stays until the job goes.
     assert_in_use(&alice, &hash, id).await?;
@@ -358,12 +385,18 @@ async fn a_scene_is_409_while_a_job_uses_it_204_once_deleted_and_404_for_another
         StatusCode::OK
     );
     assert_eq!(delete_job(&alice, id).await?, StatusCode::NO_CONTENT);
-    assert_eq!(delete_scene(&alice, &hash).await?, (StatusCode::NO_CONTENT, Value::Null));
+    assert_eq!(
+        delete_scene(&alice, &hash).await?,
+        (StatusCode::NO_CONTENT, Value::Null)
+    );
 
     // Gone: for Alice, for jobs, and (no tenant owns it, no job uses it)
     // from the store, which workers fetch from by hash.
     assert_eq!(delete_scene(&alice, &hash).await?.0, StatusCode::NOT_FOUND);
-    assert_eq!(post_job(&alice, &job_on(&hash)).await?.0, StatusCode::NOT_FOUND);
+    assert_eq!(
+        post_job(&alice, &job_on(&hash)).await?.0,
+        StatusCode::NOT_FOUND
+    );
     let mut grpc = FarmClient::connect(farm.grpc.clone()).await?;
     let fetched = grpc
         .fetch_scene(v1::FetchSceneRequest { hash: hash.clone() })
@@ -376,7 +409,12 @@ async fn a_scene_is_409_while_a_job_uses_it_204_once_deleted_and_404_for_another
     let builtin = alice.submit(&Render::small().job_body()).await?;
     let (status, body) = delete_scene(&bob, builtin["scene"].as_str().unwrap()).await?;
     assert_eq!(status, StatusCode::CONFLICT, "{body}");
-    assert!(body["error"].as_str().unwrap().contains("built-in `cornell-box`"));
+    assert!(
+        body["error"]
+            .as_str()
+            .unwrap()
+            .contains("built-in `cornell-box`")
+    );
     farm.stop().await
 }
 
@@ -412,11 +450,19 @@ async fn quotas_and_their_use_survive_a_coordinator_restart() -> Result<()> {
     let hash = uploaded(&alice, scene(0)).await?;
     let mut body = job_on(&hash);
     body["priority"] = json!(-5);
-    let id = alice.submit(&body).await?["id"].as_str().unwrap().to_string();
+    let id = alice.submit(&body).await?["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     body["priority"] = json!(6);
     let (status, refused) = post_job(&alice, &body).await?;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{refused}");
-    assert!(refused["error"].as_str().unwrap().contains("between -5 and 5"));
+    assert!(
+        refused["error"]
+            .as_str()
+            .unwrap()
+            .contains("between -5 and 5")
+    );
     body["priority"] = json!(0);
     let active = ["tenant `alice` has 1 active", "(--max-active-jobs) is 1"];
     let stored = format!("tenant `alice` stores {size} bytes of scenes");
@@ -438,6 +484,9 @@ async fn quotas_and_their_use_survive_a_coordinator_restart() -> Result<()> {
     assert_eq!(delete_job(&alice, &id).await?, StatusCode::NO_CONTENT);
     assert_eq!(delete_scene(&alice, &hash).await?.0, StatusCode::NO_CONTENT);
     let other = uploaded(&alice, scene(1)).await?;
-    assert_eq!(post_job(&alice, &job_on(&other)).await?.0, StatusCode::CREATED);
+    assert_eq!(
+        post_job(&alice, &job_on(&other)).await?.0,
+        StatusCode::CREATED
+    );
     coordinator.kill().await
 }
