@@ -10,7 +10,9 @@ use anyhow::{Context, Result};
 use farm_coordinator::{Config, TenantTokens};
 use farm_core::scene::SceneDesc;
 use farm_proto::{FarmClient, v1};
-use farm_tests::{Api, ChildProcess, InProcessCoordinator, Render, register_by_hand};
+use farm_tests::{
+    Api, ChildProcess, InProcessCoordinator, InProcessWorker, Render, register_by_hand,
+};
 use reqwest::StatusCode;
 use serde_json::{Value, json};
 use tonic::Code;
@@ -278,6 +280,36 @@ async fn job_quotas_refuse_the_next_job_with_403_until_one_is_cancelled_or_delet
         .json()
         .await?;
     assert_eq!(listed.as_array().unwrap().len(), 3);
+    farm.stop().await
+}
+
+#[tokio::test]
+async fn extending_a_finished_job_counts_against_the_active_job_quota() -> Result<()> {
+    let (farm, alice, _) = two_tenant_farm(|c| c.scheduler.quotas.max_active_jobs = 1).await?;
+    let done = alice.submit_render(&Render::small()).await?;
+    let worker = InProcessWorker::start(&farm.grpc, 1, "renders-one");
+    alice.wait_done(&done).await?;
+    worker.stop().await?;
+    // No worker any more: this one stays queued, the one active job.
+    let queued = alice.submit_render(&Render::small()).await?;
+    let extend = async || {
+        answer(
+            alice
+                .client()
+                .post(alice.url(&format!("/api/v1/jobs/{done}/extend")))
+                .json(&json!({"add_spp": 8})),
+        )
+        .await
+    };
+    assert_quota_refusal(
+        &extend().await?,
+        &["tenant `alice` has 1 active", "(--max-active-jobs) is 1"],
+    );
+    assert_eq!(alice.job(&done).await?["state"], "done");
+    assert_eq!(delete_job(&alice, &queued).await?, StatusCode::NO_CONTENT);
+    let (status, extended) = extend().await?;
+    assert_eq!(status, StatusCode::OK, "{extended}");
+    assert_eq!(extended["spp"], 40);
     farm.stop().await
 }
 
