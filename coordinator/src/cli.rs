@@ -300,3 +300,49 @@ pub fn main() -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(args: &[&str]) -> Result<Config, ConfigError> {
+        Args::try_parse_from(std::iter::once("coordinator").chain(args.iter().copied()))
+            .expect("the flags parse")
+            .config()
+    }
+
+    #[test]
+    fn quota_flags_reach_the_configuration_and_a_negative_priority_parses() {
+        let c = config(&[
+            "--min-priority",
+            "-5",
+            "--max-priority",
+            "7",
+            "--max-name-bytes",
+            "32",
+            "--max-active-jobs",
+            "3",
+            "--max-stored-scene-bytes",
+            "1000",
+        ])
+        .unwrap();
+        let l = c.scheduler.limits;
+        assert_eq!(
+            (l.min_priority, l.max_priority, l.max_name_bytes),
+            (-5, 7, 32)
+        );
+        assert_eq!(c.scheduler.quotas.max_active_jobs, 3);
+        assert_eq!(c.scheduler.quotas.max_scene_bytes, 1000);
+        assert_eq!(c.scheduler.quotas.max_jobs, Quotas::default().max_jobs);
+    }
+
+    #[test]
+    fn an_empty_priority_range_is_refused_with_the_flags_named() {
+        let e = config(&["--min-priority", "5", "--max-priority", "-5"]).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("--min-priority 5 is above --max-priority -5"),
+            "{e}"
+        );
+    }
+}

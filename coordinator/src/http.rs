@@ -316,7 +316,9 @@ async fn get_scene(
         (status = 401, description = "missing or unknown bearer token", body = ErrorBody),
         (status = 404, description = "no such scene of the caller's", body = ErrorBody),
         (status = 409, description = "a job of the caller uses the scene (delete the job first), or the scene is a built-in", body = ErrorBody),
-        (status = 429, description = "too many concurrent requests", body = ErrorBody)))]
+        (status = 429, description = "too many concurrent requests", body = ErrorBody),
+        (status = 500, description = "the store failed", body = ErrorBody),
+        (status = 503, description = "the coordinator is shutting down", body = ErrorBody)))]
 async fn delete_scene(
     State(app): State<AppState>,
     tenant: Tenant,
