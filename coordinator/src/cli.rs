@@ -122,6 +122,12 @@ pub struct Args {
     /// signed (mutual TLS on gRPC).
     #[arg(long, env = "FARM_TLS_CLIENT_CA", requires = "tls_cert")]
     pub tls_client_ca: Option<PathBuf>,
+    /// Memory that image encodes and results waiting for their merge may
+    /// hold at once, in bytes or with a suffix (`512MiB`, `4GiB`); past it
+    /// they are refused with 503 + Retry-After (workers retry). Default:
+    /// half the machine's or the container's memory.
+    #[arg(long, env = "FARM_MAX_MEMORY", value_parser = parse_bytes)]
+    pub max_memory: Option<u64>,
     /// Log format on stderr (levels via RUST_LOG, default info).
     #[arg(long, env = "FARM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -176,7 +182,45 @@ impl Args {
         c.scheduler.limits.render.max_width = self.max_size.max(1);
         c.scheduler.limits.render.max_height = self.max_size.max(1);
         c.scheduler.limits.render.max_pixels = self.max_pixels.max(1);
+        if let Some(bytes) = self.max_memory {
+            c.scheduler.max_memory = bytes;
+        }
         Ok(c)
+    }
+}
+
+/// A byte count: digits, optionally followed by `K`, `M`, `G`, `T` (powers
+/// of 1024, with or without `iB`/`B`).
+fn parse_bytes(text: &str) -> Result<u64, String> {
+    let t = text.trim();
+    let digits = t.find(|c: char| !c.is_ascii_digit()).unwrap_or(t.len());
+    let (number, unit) = t.split_at(digits);
+    let number: u64 = number
+        .parse()
+        .map_err(|_| format!("`{text}` is not a byte count such as 536870912, 512MiB or 4GiB"))?;
+    let shift = match unit.trim().to_ascii_uppercase().as_str() {
+        "" | "B" => 0,
+        "K" | "KB" | "KIB" => 10,
+        "M" | "MB" | "MIB" => 20,
+        "G" | "GB" | "GIB" => 30,
+        "T" | "TB" | "TIB" => 40,
+        other => return Err(format!("unknown unit `{other}` in `{text}`: use K, M, G or T (powers of 1024)")),
+    };
+    number
+        .checked_mul(1 << shift)
+        .filter(|&b| b > 0)
+        .ok_or_else(|| format!("`{text}` must be between 1 byte and 16 EiB"))
+}
+
+/// Lets writes past the file-size limit (`ulimit -f`, RLIMIT_FSIZE) fail
+/// with EFBIG, which the store reports as full, instead of the kernel's
+/// SIGXFSZ killing the process.
+fn ignore_file_size_signal() {
+    #[cfg(unix)]
+    // SAFETY: setting a signal's disposition to SIG_IGN before any thread
+    // is started installs no handler code and races with nothing.
+    unsafe {
+        libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
     }
 }
 
@@ -218,6 +262,7 @@ pub fn init_logging(format: LogFormat) {
 
 /// The whole `coordinator` binary.
 pub fn main() -> ExitCode {
+    ignore_file_size_signal();
     let args = Args::parse();
     init_logging(args.log_format);
     let config = match args.config() {
@@ -250,5 +295,21 @@ pub fn main() -> ExitCode {
             eprintln!("coordinator: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_bytes;
+
+    #[test]
+    fn byte_counts_take_binary_suffixes() {
+        assert_eq!(parse_bytes("1048576"), Ok(1 << 20));
+        assert_eq!(parse_bytes("512MiB"), Ok(512 << 20));
+        assert_eq!(parse_bytes("4G"), Ok(4 << 30));
+        assert_eq!(parse_bytes("64 kb"), Ok(64 << 10));
+        assert!(parse_bytes("0").is_err());
+        assert!(parse_bytes("lots").is_err());
+        assert!(parse_bytes("3 parsecs").unwrap_err().contains("unknown unit"));
     }
 }

@@ -72,11 +72,19 @@ impl From<FarmError> for tonic::Status {
             }
             FarmError::Quarantined { .. } => tonic::Status::permission_denied(msg),
             FarmError::TooLarge(_) => tonic::Status::resource_exhausted(msg),
+            // Not stored, so not acknowledged: the worker retries later.
+            FarmError::Store(StoreError::Full(_) | StoreError::Reopening) => {
+                tonic::Status::unavailable(msg)
+            }
             FarmError::Store(_) => tonic::Status::internal(msg),
             FarmError::ShuttingDown | FarmError::Busy(_) => tonic::Status::unavailable(msg),
         }
     }
 }
+
+/// `Retry-After` of a 503: the memory, import slots or store a refused
+/// request waited for are usually free again within a second or two.
+const RETRY_AFTER_SECONDS: &str = "2";
 
 /// An HTTP request that failed: a scheduler refusal or a request axum could
 /// not even parse (bad JSON, body too large, bad path).
@@ -107,6 +115,8 @@ impl IntoResponse for ApiError {
                 FarmError::TooLarge(_) => StatusCode::PAYLOAD_TOO_LARGE,
                 FarmError::Conflict(_) => StatusCode::CONFLICT,
                 FarmError::ShuttingDown | FarmError::Busy(_) => StatusCode::SERVICE_UNAVAILABLE,
+                FarmError::Store(StoreError::Full(_)) => StatusCode::INSUFFICIENT_STORAGE,
+                FarmError::Store(StoreError::Reopening) => StatusCode::SERVICE_UNAVAILABLE,
                 FarmError::UnknownWorker(_)
                 | FarmError::UnknownLease(_)
                 | FarmError::StaleLease(_)
@@ -119,11 +129,20 @@ impl IntoResponse for ApiError {
         if status.is_server_error() {
             tracing::error!(error = %self, "request failed");
         }
-        (
+        let mut response = (
             status,
             Json(serde_json::json!({ "error": self.to_string() })),
         )
-            .into_response()
+            .into_response();
+        // A refusal for want of a resource that frees by itself: say when
+        // to come back.
+        if status == StatusCode::SERVICE_UNAVAILABLE {
+            response.headers_mut().insert(
+                axum::http::header::RETRY_AFTER,
+                axum::http::HeaderValue::from_static(RETRY_AFTER_SECONDS),
+            );
+        }
+        response
     }
 }
 

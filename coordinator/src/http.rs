@@ -19,7 +19,6 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use bytes::Bytes;
-use farm_core::output::{exr, png};
 use futures_util::Stream;
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use serde::Deserialize;
@@ -33,6 +32,7 @@ use crate::api::{
 };
 use crate::auth::{self, Access, Tenant};
 use crate::error::{ApiError, FarmError};
+use crate::images;
 use crate::job::JobId;
 use crate::limits::{self, ServiceLimits, SubmitLimiter};
 use crate::scheduler::{ExtendTo, FarmStats, Scheduler};
@@ -402,33 +402,14 @@ async fn delete_job(
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/image.exr", params(("id" = String, Path)),
-    responses((status = 200, description = "OpenEXR: beauty, variance and sample-count layers", content_type = "image/x-exr"), (status = 404, body = ErrorBody)))]
+    responses((status = 200, description = "OpenEXR: beauty, variance and sample-count layers, streamed as encoded", content_type = "image/x-exr"), (status = 404, body = ErrorBody), (status = 503, description = "the memory budget cannot hold the encode now; retry after `Retry-After`", body = ErrorBody)))]
 async fn image_exr(
     State(app): State<AppState>,
     tenant: Tenant,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
-    let (image, record) = app.scheduler.image(app.job_of(&tenant, &id)?)?;
-    let bytes = tokio::task::spawn_blocking(move || {
-        let meta = exr::ExrMetadata {
-            spp: image.min_samples(),
-            seed: record.settings.seed,
-            integrator: record.settings.integrator.name().to_string(),
-            max_depth: record.settings.max_depth,
-            scene_hash: record.scene_hash.clone(),
-            renderers: record.renderers.clone(),
-        };
-        exr::encode(&image, &meta)
-    })
-    .await
-    .map_err(|e| ApiError::request(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-    .map_err(|e| {
-        ApiError::request(
-            StatusCode::INTERNAL_SERVER_ERROR,
-            format!("EXR encoding failed: {e}"),
-        )
-    })?;
-    Ok(([(header::CONTENT_TYPE, "image/x-exr")], bytes).into_response())
+    let job = app.job_of(&tenant, &id)?;
+    Ok(images::download(&app.scheduler, job, images::Format::Exr).await?)
 }
 
 #[derive(Deserialize)]
@@ -438,7 +419,7 @@ struct PngQuery {
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path), ("exposure" = Option<f32>, Query)),
-    responses((status = 200, description = "tonemapped sRGB preview", content_type = "image/png"), (status = 404, body = ErrorBody)))]
+    responses((status = 200, description = "tonemapped sRGB preview, streamed as encoded", content_type = "image/png"), (status = 404, body = ErrorBody), (status = 503, description = "the memory budget cannot hold the encode now; retry after `Retry-After`", body = ErrorBody)))]
 async fn image_png(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -452,17 +433,8 @@ async fn image_png(
     if !exposure.is_finite() {
         return Err(FarmError::Invalid("exposure must be a finite number".into()).into());
     }
-    let (image, _) = app.scheduler.image(app.job_of(&tenant, &id)?)?;
-    let bytes = tokio::task::spawn_blocking(move || png::encode(&image, exposure))
-        .await
-        .map_err(|e| ApiError::request(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
-        .map_err(|e| {
-            ApiError::request(
-                StatusCode::INTERNAL_SERVER_ERROR,
-                format!("PNG encoding failed: {e}"),
-            )
-        })?;
-    Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
+    let job = app.job_of(&tenant, &id)?;
+    Ok(images::download(&app.scheduler, job, images::Format::Png { exposure }).await?)
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{id}/events", params(("id" = String, Path)),

@@ -21,6 +21,7 @@ use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView
 use crate::auth::Tenant;
 use crate::error::FarmError;
 use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
+use crate::memory::{MemoryBudget, Reservation};
 use crate::store::{Store, StoreError};
 
 /// Longest an upload's import and BVH build may take before the request is
@@ -77,6 +78,10 @@ pub struct SchedulerConfig {
     /// autoscaling; a returning one registers again). Quarantined workers
     /// are kept, so their record stays visible.
     pub forget_workers_after: Duration,
+    /// Bytes that memory-heavy work (image encodes, results waiting for
+    /// their merge) may reserve at once (`--max-memory`); past it such
+    /// work is refused with 503 / UNAVAILABLE.
+    pub max_memory: u64,
 }
 
 impl Default for SchedulerConfig {
@@ -91,6 +96,7 @@ impl Default for SchedulerConfig {
             forget_workers_after: Duration::from_secs(600),
             max_concurrent_imports: 2,
             import_wait: Duration::from_secs(30),
+            max_memory: MemoryBudget::default_limit(),
         }
     }
 }
@@ -166,6 +172,8 @@ struct Inner {
     epoch: String,
     /// Slots for scene imports ([`SchedulerConfig::max_concurrent_imports`]).
     imports: Arc<Semaphore>,
+    /// What memory-heavy work reserves from ([`SchedulerConfig::max_memory`]).
+    memory: MemoryBudget,
 }
 
 enum Command {
@@ -187,6 +195,9 @@ struct MergeRequest {
     /// Digest of the sums when this result is picked for an audit.
     audit: Option<u64>,
     reply: oneshot::Sender<Result<bool, FarmError>>,
+    /// The memory the decoded sums and their merge take, held from the
+    /// budget until the result is answered.
+    _memory: Reservation,
 }
 
 /// A merged result waiting for a second worker to reproduce it.
@@ -242,14 +253,11 @@ struct JobRun {
     in_flight: HashMap<(u32, u32), String>,
     /// Failures reported per task, for the retry budget.
     failures: HashMap<(u32, u32), u32>,
-    /// Per tile, the sum of its merged passes (`TileSums::add` in pass
-    /// order). The image is these tiles added into a full-image `TileSums`.
-    /// `None` until the tile's first merge, so a queued job costs no memory.
-    acc: Vec<Option<TileSums>>,
-    /// Per tile, (Σ relative standard error, pixels counted), for the
-    /// job's noise figure without assembling the image; `None` when stale
-    /// (computed when next viewed, not on the commit path).
-    noise: Mutex<Vec<Option<(f64, u64)>>>,
+    /// Per tile, the noise terms of its merged sums, for the job's noise
+    /// figure and noise-targeted extensions. The sums themselves stay in
+    /// the store (a merge reads the tile it adds to, an image reads a row
+    /// of tiles at a time), so a job costs memory per tile, not per pixel.
+    stats: Vec<TileStats>,
     /// Tiles whose every pass is merged.
     tiles_complete: usize,
     /// Tasks done (merged or stored early).
@@ -378,7 +386,6 @@ impl JobRun {
     fn new(record: JobRecord) -> JobRun {
         let grid = record.grid();
         let passes = record.passes();
-        let acc: Vec<Option<TileSums>> = vec![None; grid.len()];
         JobRun {
             targets: Vec::new(),
             tiles: vec![TileRun::default(); grid.len()],
@@ -387,8 +394,7 @@ impl JobRun {
             queue: BTreeSet::new(),
             in_flight: HashMap::new(),
             failures: HashMap::new(),
-            noise: Mutex::new(vec![None; acc.len()]),
-            acc,
+            stats: vec![TileStats::default(); grid.len()],
             tiles_complete: 0,
             tasks_done: 0,
             started: false,
@@ -429,14 +435,10 @@ impl JobRun {
 
     /// Mean relative standard error over the image's pixels.
     fn noise(&self) -> f64 {
-        let mut cache = self.noise.lock().unwrap_or_else(|e| e.into_inner());
-        let (mut sum, mut n) = (0.0, 0);
-        for (t, entry) in cache.iter_mut().enumerate() {
-            let (ts, tn) =
-                *entry.get_or_insert_with(|| self.acc[t].as_ref().map_or((0.0, 0), tile_noise));
-            sum += ts;
-            n += tn;
-        }
+        let (sum, n) = self
+            .stats
+            .iter()
+            .fold((0.0, 0), |(s, n), t| (s + t.relative_error_sum, n + t.pixels));
         if n == 0 { 0.0 } else { sum / n as f64 }
     }
 
@@ -624,19 +626,37 @@ impl State {
     }
 }
 
-/// (Σ relative standard error, pixels) of a tile, the terms of
-/// `TileSums::mean_relative_error` so tiles add up to the image's figure.
-fn tile_noise(t: &TileSums) -> (f64, u64) {
-    let mut sum = 0.0;
-    let mut n = 0;
-    for p in t.pixels() {
-        let m = p.mean_luminance();
-        if p.count >= 2 && m > 1e-6 {
-            sum += p.standard_error() / m;
-            n += 1;
+/// What a job keeps in memory of a tile's merged sums: the terms of
+/// `TileSums::mean_relative_error`, so tiles add up to the image's figure.
+#[derive(Clone, Copy, Debug, Default)]
+struct TileStats {
+    /// Σ relative standard error over the pixels counted.
+    relative_error_sum: f64,
+    /// Pixels counted (at least two samples, not black).
+    pixels: u64,
+}
+
+impl TileStats {
+    fn of(t: &TileSums) -> TileStats {
+        let mut stats = TileStats::default();
+        for p in t.pixels() {
+            let m = p.mean_luminance();
+            if p.count >= 2 && m > 1e-6 {
+                stats.relative_error_sum += p.standard_error() / m;
+                stats.pixels += 1;
+            }
+        }
+        stats
+    }
+
+    /// The tile's mean relative standard error.
+    fn noise(&self) -> f64 {
+        if self.pixels == 0 {
+            0.0
+        } else {
+            self.relative_error_sum / self.pixels as f64
         }
     }
-    (sum, n)
 }
 
 fn rect_of(r: &v1::Rect) -> Option<TileRect> {
@@ -651,7 +671,21 @@ impl Scheduler {
         config: SchedulerConfig,
     ) -> Result<Scheduler, FarmError> {
         let store = Store::open(data_dir)?;
-        let snapshot = store.load()?;
+        // Tiles are read one at a time and kept as their statistics only.
+        let mut tiles: Vec<(JobId, u32, u32, TileStats)> = Vec::new();
+        let mut grids: HashMap<JobId, TileGrid> = HashMap::new();
+        let snapshot = store.load(
+            |job, tile, records| {
+                if !grids.contains_key(&job) {
+                    let record = records.iter().find(|r| r.id == job)?;
+                    grids.insert(job, record.grid());
+                }
+                Some(grids[&job].tile(tile as usize).ok_or_else(|| {
+                    StoreError::Corrupt(format!("job {job} has no tile {tile}"))
+                }))
+            },
+            |job, tile, merged, sums| tiles.push((job, tile, merged, TileStats::of(&sums))),
+        )?;
         let mut jobs = BTreeMap::new();
         // Unfinished jobs are rendered on by this build from now on: a
         // job that another build started says so (`JobRecord::renderers`).
@@ -670,16 +704,11 @@ impl Scheduler {
             }
             txn.commit()?;
         }
-        for (job, tile, merged, bytes) in snapshot.tiles {
+        for (job, tile, merged, stats) in tiles {
             let Some(j) = jobs.get_mut(&job) else {
                 continue;
             };
-            let Some(rect) = j.grid.tile(tile as usize) else {
-                return Err(StoreError::Corrupt(format!("job {job} has no tile {tile}")).into());
-            };
-            let sums = TileSums::decode(rect, &bytes)
-                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))?;
-            j.acc[tile as usize] = Some(sums);
+            j.stats[tile as usize] = stats;
             j.tiles[tile as usize].merged = merged;
         }
         for (job, tile, pass) in snapshot.pending {
@@ -699,6 +728,7 @@ impl Scheduler {
         let epoch = format!("{:08x}", rand::random::<u32>());
         let imports = Arc::new(Semaphore::new(config.max_concurrent_imports.max(1)));
         let inner = Arc::new(Inner {
+            memory: MemoryBudget::new(config.max_memory),
             imports,
             config,
             store,
@@ -1096,6 +1126,11 @@ impl Scheduler {
                 }
             }
         };
+        // The sums, and the tile they are merged into, until the merge.
+        let memory = self.inner.memory.reserve(
+            2 * (rect.pixel_count() * farm_core::ENCODED_PIXEL_BYTES) as u64,
+            &format!("merging the result of lease {}", r.lease_id),
+        )?;
         let sums = TileSums::decode(rect, &r.sums)
             .and_then(|s| s.check_samples(range.count()).map(|()| s))
             .map_err(|e| {
@@ -1125,6 +1160,7 @@ impl Scheduler {
             lease_id: r.lease_id,
             audit,
             reply,
+            _memory: memory,
         };
         self.inner
             .commands
@@ -1513,8 +1549,7 @@ impl Scheduler {
                     let needs: Vec<u32> = (0..j.tiles.len())
                         .map(|t| {
                             let planned = j.tile_target_spp(t);
-                            let (sum, n) = j.acc[t].as_ref().map_or((0.0, 0), tile_noise);
-                            let noise = if n == 0 { 0.0 } else { sum / n as f64 };
+                            let noise = j.stats[t].noise();
                             if noise <= x {
                                 return planned;
                             }
@@ -1655,18 +1690,33 @@ impl Scheduler {
             .collect()
     }
 
-    /// The job's current image and the record describing it.
-    pub fn image(&self, job: JobId) -> Result<(TileSums, JobRecord), FarmError> {
-        let st = lock(&self.inner.state);
-        let j = st
-            .jobs
-            .get(&job)
-            .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
-        let mut image = TileSums::new(j.grid.image());
-        for tile in j.acc.iter().flatten() {
-            image.add(tile).expect("tiles lie inside their image");
-        }
-        Ok((image, j.record.clone()))
+    /// The job's image as it is now, to be read from the store a row of
+    /// tiles at a time ([`crate::images`]). Taken on the committer thread,
+    /// between batches, so the store's snapshot and the job's merge counts
+    /// (its EXR's `spp`) describe the same merges.
+    pub async fn image(&self, job: JobId) -> Result<crate::images::JobImage, FarmError> {
+        self.control(move |inner| {
+            let st = lock(&inner.state);
+            let j = st
+                .jobs
+                .get(&job)
+                .ok_or_else(|| FarmError::UnknownJob(job.to_string()))?;
+            let spp = (0..j.tiles.len()).map(|t| j.tile_spp(t)).min().unwrap_or(0);
+            let (record, grid) = (j.record.clone(), j.grid);
+            drop(st);
+            Ok(crate::images::JobImage {
+                snapshot: inner.store.image_snapshot()?,
+                record,
+                grid,
+                spp,
+            })
+        })
+        .await
+    }
+
+    /// The coordinator's memory budget (`--max-memory`).
+    pub fn memory(&self) -> &MemoryBudget {
+        &self.inner.memory
     }
 
     pub fn workers(&self) -> Vec<WorkerView> {
@@ -1743,8 +1793,9 @@ struct TileWork {
     merged: u32,
     /// Early passes stored after the batch.
     pending: BTreeSet<u32>,
-    /// The tile's accumulated sums after the batch's merges.
-    acc: TileSums,
+    /// The tile's accumulated sums after the batch's merges, read from the
+    /// store when the batch first merges into the tile.
+    acc: Option<TileSums>,
     /// Whether `merged`/`acc` changed (the tile row must be written).
     dirty: bool,
     /// Pixel samples the batch merged into this tile.
@@ -1816,9 +1867,7 @@ impl Inner {
                         rect,
                         merged: t.merged,
                         pending: t.pending.clone(),
-                        acc: j.acc[m.tile as usize]
-                            .clone()
-                            .unwrap_or_else(|| TileSums::new(rect)),
+                        acc: None,
                         dirty: false,
                         samples: 0,
                         done: Vec::new(),
@@ -1837,8 +1886,13 @@ impl Inner {
                 if m.pass < w.merged || w.pending.contains(&m.pass) {
                     *outcome = Outcome::Duplicate;
                 } else if m.pass == w.merged {
+                    if w.acc.is_none() {
+                        let stored = txn.tile(m.job, m.tile, w.rect)?;
+                        w.acc = Some(stored.unwrap_or_else(|| TileSums::new(w.rect)));
+                    }
+                    let acc = w.acc.as_mut().expect("read above");
                     // `add` changes nothing when it fails (overflow).
-                    if let Err(e) = w.acc.add(&m.sums) {
+                    if let Err(e) = acc.add(&m.sums) {
                         *outcome = Outcome::Refused(FarmError::MalformedResult(e.to_string()));
                         continue;
                     }
@@ -1856,8 +1910,7 @@ impl Inner {
                             })?;
                         let sums = TileSums::decode(w.rect, &bytes)
                             .map_err(|e| StoreError::Corrupt(e.to_string()))?;
-                        w.acc
-                            .add(&sums)
+                        acc.add(&sums)
                             .map_err(|e| StoreError::Corrupt(e.to_string()))?;
                         w.samples += sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
                         w.merged += 1;
@@ -1871,8 +1924,8 @@ impl Inner {
                 }
             }
             for ((job, tile), w) in &works {
-                if w.dirty {
-                    txn.put_tile(*job, *tile, w.merged, &w.acc)?;
+                if let (true, Some(acc)) = (w.dirty, &w.acc) {
+                    txn.put_tile(*job, *tile, w.merged, acc)?;
                 }
             }
             // Jobs this batch completes are marked done in the same transaction.
@@ -1923,7 +1976,14 @@ impl Inner {
                 return;
             }
         };
-        // Durable: publish.
+        // Durable: the merged tiles leave memory as their statistics,
+        // computed before the state is locked.
+        let stats: HashMap<(JobId, u32), TileStats> = works
+            .iter_mut()
+            .filter(|(_, w)| w.dirty)
+            .filter_map(|(k, w)| Some((*k, TileStats::of(&w.acc.take()?))))
+            .collect();
+        // Publish.
         let now = Instant::now();
         let mut changed: BTreeSet<JobId> = BTreeSet::new();
         let mut merged_count = 0u64;
@@ -1940,8 +2000,9 @@ impl Inner {
                 if w.dirty {
                     j.rate.add(now, w.samples);
                     samples_count += w.samples;
-                    j.noise.get_mut().unwrap_or_else(|e| e.into_inner())[tile as usize] = None;
-                    j.acc[tile as usize] = Some(w.acc);
+                    if let Some(s) = stats.get(&(job, tile)) {
+                        j.stats[tile as usize] = *s;
+                    }
                 }
                 let target = j.targets[tile as usize];
                 let t = &mut j.tiles[tile as usize];

@@ -15,10 +15,23 @@
 //! Queued/leased task states are not stored: a task is done iff its pass is
 //! merged or pending, so a restart re-queues every other task, leased ones
 //! included. Every commit is `Durability::Immediate` (fsync'd).
+//!
+//! Tile sums live here only: the scheduler reads a tile when it merges into
+//! it, and an image is read a row of tiles at a time from one read
+//! transaction ([`ImageSnapshot`]), so no job's sums stay in memory.
+//!
+//! A write that fails (a full disk, a file-size limit) makes redb fail
+//! every later operation, reads included, until the database is reopened
+//! (its `PreviousIo`). The store therefore reopens the file after a failed
+//! commit, so that what is stored can still be read, and while the disk
+//! stays full it refuses writes at once ([`StoreError::Full`]) and tries a
+//! real one again at most every [`FULL_RETRY`].
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, RwLock};
+use std::time::{Duration, Instant};
 
-use farm_core::{ENCODED_PIXEL_BYTES, TileSums};
+use farm_core::{ENCODED_PIXEL_BYTES, PixelSums, TileRect, TileSums};
 use redb::{Database, ReadableDatabase, ReadableTable, TableDefinition};
 use thiserror::Error;
 
@@ -44,6 +57,41 @@ pub enum StoreError {
     },
     #[error("corrupt store: {0}")]
     Corrupt(String),
+    /// The disk (or the file-size limit) has no room for the write: retry
+    /// when space is freed. What is stored stays readable.
+    #[error(
+        "the store is full ({0}): no new work can be stored until space is freed; stored jobs and images can still be read"
+    )]
+    Full(String),
+    /// The database is being reopened after a failed write.
+    #[error("the store is being reopened after a failed write; retry shortly")]
+    Reopening,
+}
+
+/// How long after a write failed for want of space writes are refused
+/// without trying: each failure costs a reopen of the database.
+const FULL_RETRY: Duration = Duration::from_secs(1);
+
+/// Longest a reopen waits for readers of the failed database to let go.
+const REOPEN_WAIT: Duration = Duration::from_secs(10);
+
+/// redb's page cache. Its default is 1 GiB, which a busy store fills: the
+/// tiles an image or a merge reads are cached by the kernel anyway.
+const CACHE_BYTES: usize = 64 << 20;
+
+impl StoreError {
+    /// Whether the error says the disk or the file-size limit is full.
+    fn is_full(&self) -> bool {
+        let StoreError::Db(redb::Error::Io(e)) = self else {
+            return matches!(self, StoreError::Full(_));
+        };
+        matches!(
+            e.kind(),
+            std::io::ErrorKind::StorageFull
+                | std::io::ErrorKind::FileTooLarge
+                | std::io::ErrorKind::QuotaExceeded
+        )
+    }
 }
 
 macro_rules! from_redb {
@@ -63,21 +111,29 @@ from_redb!(
     redb::CommitError
 );
 
-/// Everything a restarted coordinator resumes from.
+/// Everything a restarted coordinator resumes from, but the tiles' sums
+/// (see [`Store::load`]).
 pub struct Snapshot {
     /// Every job, in id order.
     pub jobs: Vec<JobRecord>,
-    /// (job, tile, merged pass count, encoded accumulated sums).
-    pub tiles: Vec<(JobId, u32, u32, Vec<u8>)>,
     /// (job, tile, pass) of every stored early pass.
     pub pending: Vec<(JobId, u32, u32)>,
 }
 
 pub struct Store {
-    /// The one database file; redb serialises write transactions.
-    db: Database,
-    /// Where that file is, for its size in the metrics.
+    /// The one database file; redb serialises write transactions. `None`
+    /// while it is being reopened after a failed write.
+    db: RwLock<Option<Arc<Database>>>,
+    /// Where that file is, for its size in the metrics and for reopening.
     path: PathBuf,
+    /// When a write last failed for want of space; cleared by a commit.
+    full_since: Mutex<Option<Instant>>,
+}
+
+fn open_db(path: &Path) -> Result<Database, StoreError> {
+    Ok(Database::builder()
+        .set_cache_size(CACHE_BYTES)
+        .create(path)?)
 }
 
 impl Store {
@@ -88,7 +144,7 @@ impl Store {
             source,
         })?;
         let path = dir.join("farm.redb");
-        let db = Database::create(&path)?;
+        let db = open_db(&path)?;
         let txn = db.begin_write()?;
         {
             txn.open_table(SCENES)?;
@@ -99,7 +155,75 @@ impl Store {
             txn.open_table(SCENE_OWNERS)?;
         }
         txn.commit()?;
-        Ok(Store { db, path })
+        Ok(Store {
+            db: RwLock::new(Some(Arc::new(db))),
+            path,
+            full_since: Mutex::new(None),
+        })
+    }
+
+    /// The open database.
+    fn db(&self) -> Result<Arc<Database>, StoreError> {
+        self.db
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+            .ok_or(StoreError::Reopening)
+    }
+
+    /// Whether a write failed for want of space and none has succeeded since.
+    pub fn is_full(&self) -> bool {
+        self.full_since
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .is_some()
+    }
+
+    /// After a failed commit: remembers a full disk, and reopens the
+    /// database, which redb leaves failing every operation after an I/O
+    /// error. Called on the writer's thread, with no transaction open.
+    fn write_failed(&self, e: &StoreError) {
+        if e.is_full() {
+            *self.full_since.lock().unwrap_or_else(|e| e.into_inner()) = Some(Instant::now());
+            metrics::counter!("farm_store_full_total").increment(1);
+        }
+        self.reopen();
+    }
+
+    /// Drops the database once its readers have let go (their reads fail
+    /// after a write error anyway) and opens it again; redb recovers the
+    /// last committed transaction. A reopen that fails leaves the store
+    /// closed until the next write tries again.
+    fn reopen(&self) {
+        let mut slot = self.db.write().unwrap_or_else(|e| e.into_inner());
+        if let Some(db) = slot.take() {
+            let deadline = Instant::now() + REOPEN_WAIT;
+            let mut db = db;
+            loop {
+                match Arc::try_unwrap(db) {
+                    Ok(db) => {
+                        drop(db);
+                        break;
+                    }
+                    Err(still_shared) if Instant::now() < deadline => {
+                        db = still_shared;
+                        std::thread::sleep(Duration::from_millis(10));
+                    }
+                    Err(still_shared) => {
+                        tracing::error!("readers still hold the failed store after {REOPEN_WAIT:?}; reopening later");
+                        *slot = Some(still_shared);
+                        return;
+                    }
+                }
+            }
+        }
+        match open_db(&self.path) {
+            Ok(db) => {
+                tracing::warn!(path = %self.path.display(), "store reopened after a failed write");
+                *slot = Some(Arc::new(db));
+            }
+            Err(e) => tracing::error!(error = %e, "cannot reopen the store; retrying at the next write"),
+        }
     }
 
     /// Size of the store file in bytes.
@@ -109,7 +233,7 @@ impl Store {
 
     /// Whether the store answers a read (for `/readyz`).
     pub fn check(&self) -> Result<(), StoreError> {
-        let txn = self.db.begin_read()?;
+        let txn = self.db()?.begin_read()?;
         txn.open_table(META)?;
         Ok(())
     }
@@ -118,7 +242,7 @@ impl Store {
     /// has no owner at all (stored before tenants existed) and the tenant
     /// is the default one.
     pub fn scene_visible(&self, hash: &str, tenant: &str) -> Result<bool, StoreError> {
-        let txn = self.db.begin_read()?;
+        let txn = self.db()?.begin_read()?;
         let owners = txn.open_table(SCENE_OWNERS)?;
         if owners.get((hash, tenant))?.is_some() {
             return Ok(true);
@@ -131,8 +255,16 @@ impl Store {
         Ok(unowned && tenant == crate::auth::Tenant::default().as_str() && self.has_scene(hash)?)
     }
 
-    pub fn load(&self) -> Result<Snapshot, StoreError> {
-        let txn = self.db.begin_read()?;
+    /// The jobs and early passes, and every tile's merged pass count and
+    /// sums handed to `tile` one at a time, so that loading never holds
+    /// more than one tile's sums. `rect_of` names a tile's rectangle (its
+    /// job's grid), `None` for a tile of no known job (skipped).
+    pub fn load(
+        &self,
+        mut rect_of: impl FnMut(JobId, u32, &[JobRecord]) -> Option<Result<TileRect, StoreError>>,
+        mut tile: impl FnMut(JobId, u32, u32, TileSums),
+    ) -> Result<Snapshot, StoreError> {
+        let txn = self.db()?.begin_read()?;
         let mut jobs = Vec::new();
         for row in txn.open_table(JOBS)?.iter()? {
             let (_, v) = row?;
@@ -140,12 +272,16 @@ impl Store {
                 .map_err(|e| StoreError::Corrupt(format!("job record: {e}")))?;
             jobs.push(record);
         }
-        let mut tiles = Vec::new();
         for row in txn.open_table(TILES)?.iter()? {
             let (k, v) = row?;
-            let (job, tile) = k.value();
-            let (merged, sums) = split_tile_value(v.value())?;
-            tiles.push((JobId(job), tile, merged, unpack(sums)?));
+            let (job, index) = k.value();
+            let Some(rect) = rect_of(JobId(job), index, &jobs).transpose()? else {
+                continue;
+            };
+            let (merged, packed) = split_tile_value(v.value())?;
+            let sums = unpack_sums(rect, packed)
+                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {index}: {e}")))?;
+            tile(JobId(job), index, merged, sums);
         }
         let mut pending = Vec::new();
         for row in txn.open_table(PENDING)?.iter()? {
@@ -153,30 +289,85 @@ impl Store {
             let (job, tile, pass) = k.value();
             pending.push((JobId(job), tile, pass));
         }
-        Ok(Snapshot {
-            jobs,
-            tiles,
-            pending,
+        Ok(Snapshot { jobs, pending })
+    }
+
+    /// A consistent view of the stored tiles for reading an image: later
+    /// commits do not change what it reads.
+    pub fn image_snapshot(&self) -> Result<ImageSnapshot, StoreError> {
+        Ok(ImageSnapshot {
+            txn: self.db()?.begin_read()?,
         })
     }
 
     pub fn scene(&self, hash: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        let txn = self.db.begin_read()?;
+        let txn = self.db()?.begin_read()?;
         let table = txn.open_table(SCENES)?;
         Ok(table.get(hash)?.map(|v| v.value().to_vec()))
     }
 
     pub fn has_scene(&self, hash: &str) -> Result<bool, StoreError> {
-        let txn = self.db.begin_read()?;
+        let txn = self.db()?.begin_read()?;
         let table = txn.open_table(SCENES)?;
         Ok(table.get(hash)?.is_some())
     }
 
-    /// Starts the one write transaction of a batch.
-    pub fn write(&self) -> Result<StoreTxn, StoreError> {
-        Ok(StoreTxn {
-            txn: self.db.begin_write()?,
-        })
+    /// Starts the one write transaction of a batch. Refused at once while
+    /// the disk was found full less than [`FULL_RETRY`] ago.
+    pub fn write(&self) -> Result<StoreTxn<'_>, StoreError> {
+        if let Some(since) = *self.full_since.lock().unwrap_or_else(|e| e.into_inner())
+            && since.elapsed() < FULL_RETRY
+        {
+            return Err(StoreError::Full("a write failed moments ago".into()));
+        }
+        let db = match self.db() {
+            Ok(db) => db,
+            Err(_) => {
+                // Closed by a reopen that failed: try again now.
+                self.reopen();
+                self.db()?
+            }
+        };
+        let txn = db.begin_write().map_err(StoreError::from);
+        match txn {
+            Ok(txn) => Ok(StoreTxn { txn, store: self }),
+            Err(e) => {
+                // A latched failure surfaces here as `PreviousIo`.
+                self.write_failed(&e);
+                Err(self.classify(e))
+            }
+        }
+    }
+
+    /// `e`, called [`StoreError::Full`] when the disk was found full.
+    fn classify(&self, e: StoreError) -> StoreError {
+        if e.is_full() || (self.is_full() && matches!(e, StoreError::Db(redb::Error::PreviousIo)))
+        {
+            StoreError::Full(e.to_string())
+        } else {
+            e
+        }
+    }
+}
+
+/// A read transaction over the tiles, held while an image is encoded.
+pub struct ImageSnapshot {
+    /// redb's snapshot isolation: what was committed when it began.
+    txn: redb::ReadTransaction,
+}
+
+impl ImageSnapshot {
+    /// Tile `tile` of `job` (rectangle `rect`), or `None` if nothing was
+    /// merged into it yet.
+    pub fn tile(&self, job: JobId, tile: u32, rect: TileRect) -> Result<Option<TileSums>, StoreError> {
+        let table = self.txn.open_table(TILES)?;
+        let Some(v) = table.get((job.0, tile))? else {
+            return Ok(None);
+        };
+        let (_, packed) = split_tile_value(v.value())?;
+        unpack_sums(rect, packed)
+            .map(Some)
+            .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
     }
 }
 
@@ -192,12 +383,26 @@ fn split_tile_value(v: &[u8]) -> Result<(u32, &[u8]), StoreError> {
 
 /// A write transaction with the store's typed operations. Dropped without
 /// [`commit`](Self::commit), nothing is written.
-pub struct StoreTxn {
+pub struct StoreTxn<'a> {
     /// The redb transaction everything of the batch goes into.
     txn: redb::WriteTransaction,
+    /// Told when the commit fails (to reopen the database).
+    store: &'a Store,
 }
 
-impl StoreTxn {
+impl StoreTxn<'_> {
+    /// Tile `tile` of `job` as this transaction sees it (what a merge adds to).
+    pub fn tile(&self, job: JobId, tile: u32, rect: TileRect) -> Result<Option<TileSums>, StoreError> {
+        let table = self.txn.open_table(TILES)?;
+        let Some(v) = table.get((job.0, tile))? else {
+            return Ok(None);
+        };
+        let (_, packed) = split_tile_value(v.value())?;
+        unpack_sums(rect, packed)
+            .map(Some)
+            .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
+    }
+
     pub fn put_scene(&mut self, hash: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let mut t = self.txn.open_table(SCENES)?;
         if t.get(hash)?.is_none() {
@@ -296,10 +501,22 @@ impl StoreTxn {
         v.map(|v| unpack(v.value())).transpose()
     }
 
-    /// Makes everything of this transaction durable (fsync) at once.
+    /// Makes everything of this transaction durable (fsync) at once. A
+    /// failed commit stored nothing of it; the store reopens its database.
     pub fn commit(self) -> Result<(), StoreError> {
-        self.txn.commit()?;
-        Ok(())
+        let store = self.store;
+        match self.txn.commit() {
+            Ok(()) => {
+                *store.full_since.lock().unwrap_or_else(|e| e.into_inner()) = None;
+                Ok(())
+            }
+            Err(e) => {
+                let e = StoreError::from(e);
+                tracing::error!(error = %e, "store commit failed");
+                store.write_failed(&e);
+                Err(store.classify(e))
+            }
+        }
     }
 }
 
@@ -319,6 +536,33 @@ pub fn pack(sums: &TileSums, out: &mut Vec<u8>) {
         }
         out.extend_from_slice(&p.count.to_le_bytes());
     }
+}
+
+/// Inverse of [`pack`], straight into the sums of `rect`.
+pub fn unpack_sums(rect: TileRect, mut bytes: &[u8]) -> Result<TileSums, StoreError> {
+    let truncated = || StoreError::Corrupt("truncated packed sums".into());
+    let mut pixels = Vec::with_capacity(rect.pixel_count());
+    while let Some((&w, rest)) = bytes.split_first() {
+        let w = w as usize;
+        if w > 16 {
+            return Err(StoreError::Corrupt(format!("packed width {w} > 16")));
+        }
+        if rest.len() < 4 * w + 4 {
+            return Err(truncated());
+        }
+        let word = |k: usize| {
+            let mut word = [0u8; 16];
+            word[..w].copy_from_slice(&rest[k * w..(k + 1) * w]);
+            i128::from_le_bytes(word)
+        };
+        pixels.push(PixelSums {
+            rgb: [word(0), word(1), word(2)],
+            lum2: word(3),
+            count: u32::from_le_bytes(rest[4 * w..4 * w + 4].try_into().expect("4 bytes")),
+        });
+        bytes = &rest[4 * w + 4..];
+    }
+    TileSums::from_pixels(rect, pixels).map_err(|e| StoreError::Corrupt(e.to_string()))
 }
 
 /// Inverse of [`pack`], into the `TileSums::encode` format.
@@ -406,8 +650,27 @@ mod tests {
             drop(dropped);
         }
         let store = Store::open(dir.path()).unwrap();
-        let snap = store.load().unwrap();
-        assert_eq!(snap.tiles, vec![(JobId(7), 3, 2, sums.encode())]);
+        let rect = sums.rect();
+        let mut tiles = Vec::new();
+        let snap = store
+            .load(|_, _, _| Some(Ok(rect)), |job, tile, merged, s| {
+                tiles.push((job, tile, merged, s))
+            })
+            .unwrap();
+        assert_eq!(tiles, vec![(JobId(7), 3, 2, sums.clone())]);
         assert_eq!(snap.pending, vec![(JobId(7), 3, 5)]);
+        let image = store.image_snapshot().unwrap();
+        assert_eq!(image.tile(JobId(7), 3, rect).unwrap(), Some(sums.clone()));
+        assert_eq!(image.tile(JobId(7), 4, rect).unwrap(), None);
+    }
+
+    #[test]
+    fn unpacking_into_sums_matches_decoding_the_unpacked_bytes() {
+        let rect = TileRect::new(3, 5, 9, 5).unwrap();
+        let sums = sample_sums(rect);
+        let mut packed = Vec::new();
+        pack(&sums, &mut packed);
+        assert_eq!(unpack_sums(rect, &packed).unwrap(), sums);
+        assert!(unpack_sums(TileRect::new(0, 0, 9, 4).unwrap(), &packed).is_err());
     }
 }

@@ -1,9 +1,10 @@
 //! Tonemapped previews: exposure (in stops), the sRGB transfer function
-//! (IEC 61966-2-1), clamp to [0, 1], 8 bits per channel.
+//! (IEC 61966-2-1), clamp to [0, 1], 8 bits per channel. Written row by
+//! row through the `png` crate's stream writer, a band of rows at a time.
 
-use std::io::Cursor;
+use std::io::Write;
 
-use super::OutputError;
+use super::{Bands, OutputError};
 use crate::accum::TileSums;
 
 #[inline]
@@ -29,13 +30,37 @@ pub fn tonemap(sums: &TileSums, exposure: f32) -> Vec<u8> {
 
 /// PNG bytes of the tonemapped mean image.
 pub fn encode(sums: &TileSums, exposure: f32) -> Result<Vec<u8>, OutputError> {
-    let rect = sums.rect();
-    let img = image::RgbImage::from_raw(rect.width(), rect.height(), tonemap(sums, exposure))
-        .ok_or_else(|| OutputError::Png("buffer size mismatch".into()))?;
-    let mut out = Cursor::new(Vec::new());
-    img.write_to(&mut out, image::ImageFormat::Png)
-        .map_err(|e| OutputError::Png(e.to_string()))?;
-    Ok(out.into_inner())
+    let mut out = Vec::new();
+    encode_to(sums, exposure, &mut out)?;
+    Ok(out)
+}
+
+/// Writes the PNG of the image `source` hands out band by band to `out` as
+/// it is compressed, holding one band at a time.
+pub fn encode_to(source: &dyn Bands, exposure: f32, out: impl Write) -> Result<(), OutputError> {
+    let png_error = |e: png::EncodingError| match e {
+        png::EncodingError::IoError(e) => OutputError::Sink(e),
+        e => OutputError::Png(e.to_string()),
+    };
+    let (width, height) = source.size();
+    let mut encoder = png::Encoder::new(out, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Balanced);
+    encoder.set_filter(png::Filter::Adaptive);
+    let mut writer = encoder.write_header().map_err(png_error)?;
+    let mut rows = writer.stream_writer().map_err(png_error)?;
+    let mut y = 0;
+    while y < height {
+        let (first, band) = source.band(y)?;
+        let bytes = tonemap(&band, exposure);
+        let row_bytes = width as usize * 3;
+        let skip = (y - first) as usize * row_bytes;
+        rows.write_all(&bytes[skip..]).map_err(OutputError::Sink)?;
+        y = first + band.rect().height();
+    }
+    rows.finish().map_err(png_error)?;
+    Ok(())
 }
 
 /// Writes [`encode`]'s bytes to `path`.
@@ -45,4 +70,31 @@ pub fn write(path: &std::path::Path, sums: &TileSums, exposure: f32) -> Result<(
         path: path.display().to_string(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::accum::{SampleRange, TileRect};
+    use crate::render::render_tile;
+    use crate::scene::{Scene, SceneDesc};
+    use crate::settings::RenderSettings;
+
+    #[test]
+    fn the_streamed_png_holds_the_tonemapped_pixels() {
+        let scene = Scene::build(&SceneDesc::builtin("cornell-box").unwrap()).unwrap();
+        let (w, h) = (50, 150);
+        let sums = render_tile(
+            &scene,
+            &RenderSettings::new(w, h),
+            TileRect::full(w, h).unwrap(),
+            SampleRange::new(0, 2).unwrap(),
+        );
+        let bytes = encode(&sums, 1.0).unwrap();
+        let decoded = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
+            .unwrap()
+            .into_rgb8();
+        assert_eq!(decoded.dimensions(), (w, h));
+        assert_eq!(decoded.into_raw(), tonemap(&sums, 1.0));
+    }
 }

@@ -13,6 +13,7 @@ mod faults;
 mod limits;
 mod manifests;
 mod overhead;
+mod resources;
 mod scene_upload;
 mod security;
 mod tls;
