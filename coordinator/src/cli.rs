@@ -204,7 +204,11 @@ fn parse_bytes(text: &str) -> Result<u64, String> {
         "M" | "MB" | "MIB" => 20,
         "G" | "GB" | "GIB" => 30,
         "T" | "TB" | "TIB" => 40,
-        other => return Err(format!("unknown unit `{other}` in `{text}`: use K, M, G or T (powers of 1024)")),
+        other => {
+            return Err(format!(
+                "unknown unit `{other}` in `{text}`: use K, M, G or T (powers of 1024)"
+            ));
+        }
     };
     number
         .checked_mul(1 << shift)
@@ -310,6 +314,10 @@ mod tests {
         assert_eq!(parse_bytes("64 kb"), Ok(64 << 10));
         assert!(parse_bytes("0").is_err());
         assert!(parse_bytes("lots").is_err());
-        assert!(parse_bytes("3 parsecs").unwrap_err().contains("unknown unit"));
+        assert!(
+            parse_bytes("3 parsecs")
+                .unwrap_err()
+                .contains("unknown unit")
+        );
     }
 }

@@ -61,7 +61,9 @@ pub struct JobImage {
 pub enum Format {
     Exr,
     /// A tonemapped preview with this exposure in stops.
-    Png { exposure: f32 },
+    Png {
+        exposure: f32,
+    },
 }
 
 impl JobImage {
@@ -80,18 +82,24 @@ impl JobImage {
         self.grid.tile_size().min(MAX_BAND_ROWS)
     }
 
-    /// Memory an encode of this image holds at its peak: a band, the tile
-    /// being read into it, the blocks being compressed (the exr crate
-    /// compresses about one block per core plus two; a block is 16 rows of
-    /// 12 bytes a pixel, held raw and compressed) and the channel's pieces.
+    /// Memory an encode of this image holds at its peak ([`encode_estimate`]).
     pub fn memory_estimate(&self) -> u64 {
-        let width = self.grid.image().width() as u64;
-        let band = width * self.band_rows() as u64 * BAND_BYTES_PER_PIXEL;
-        let tile = (self.grid.tile_size() as u64).pow(2) * farm_core::ENCODED_PIXEL_BYTES as u64;
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
-        let blocks = (cores + 2) * 16 * width * 12 * 2;
-        band + tile + blocks + ((CHANNEL_PIECES + 2) * PIECE_BYTES) as u64
+        encode_estimate(self.grid.image().width(), self.grid.tile_size())
     }
+}
+
+/// Memory an encode of an image `width` pixels wide in tiles of
+/// `tile_size` holds at its peak: a band, the tile being read into it, the
+/// blocks being compressed (the exr crate compresses about one block per
+/// core plus two; a block is 16 rows of 12 bytes a pixel, held raw and
+/// compressed) and the channel's pieces.
+pub fn encode_estimate(width: u32, tile_size: u32) -> u64 {
+    let width = width as u64;
+    let band = width * tile_size.min(MAX_BAND_ROWS) as u64 * BAND_BYTES_PER_PIXEL;
+    let tile = (tile_size as u64).pow(2) * farm_core::ENCODED_PIXEL_BYTES as u64;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
+    let blocks = (cores + 2) * 16 * width * 12 * 2;
+    band + tile + blocks + ((CHANNEL_PIECES + 2) * PIECE_BYTES) as u64
 }
 
 impl Bands for JobImage {

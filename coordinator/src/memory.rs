@@ -68,8 +68,9 @@ impl MemoryBudget {
             .and_then(|t| t.trim().parse::<u64>().ok());
         match (machine, container) {
             (None, None) => FALLBACK_BYTES,
-            (m, c) => (m.unwrap_or(u64::MAX).min(c.unwrap_or(u64::MAX)) as f64 * DEFAULT_SHARE)
-                as u64,
+            (m, c) => {
+                (m.unwrap_or(u64::MAX).min(c.unwrap_or(u64::MAX)) as f64 * DEFAULT_SHARE) as u64
+            }
         }
     }
 

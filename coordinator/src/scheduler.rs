@@ -435,10 +435,9 @@ impl JobRun {
 
     /// Mean relative standard error over the image's pixels.
     fn noise(&self) -> f64 {
-        let (sum, n) = self
-            .stats
-            .iter()
-            .fold((0.0, 0), |(s, n), t| (s + t.relative_error_sum, n + t.pixels));
+        let (sum, n) = self.stats.iter().fold((0.0, 0), |(s, n), t| {
+            (s + t.relative_error_sum, n + t.pixels)
+        });
         if n == 0 { 0.0 } else { sum / n as f64 }
     }
 
@@ -674,18 +673,19 @@ impl Scheduler {
         // Tiles are read one at a time and kept as their statistics only.
         let mut tiles: Vec<(JobId, u32, u32, TileStats)> = Vec::new();
         let mut grids: HashMap<JobId, TileGrid> = HashMap::new();
-        let snapshot = store.load(
-            |job, tile, records| {
-                if !grids.contains_key(&job) {
-                    let record = records.iter().find(|r| r.id == job)?;
-                    grids.insert(job, record.grid());
-                }
-                Some(grids[&job].tile(tile as usize).ok_or_else(|| {
-                    StoreError::Corrupt(format!("job {job} has no tile {tile}"))
-                }))
-            },
-            |job, tile, merged, sums| tiles.push((job, tile, merged, TileStats::of(&sums))),
-        )?;
+        let snapshot =
+            store.load_with(
+                |job, tile, records| {
+                    if !grids.contains_key(&job) {
+                        let record = records.iter().find(|r| r.id == job)?;
+                        grids.insert(job, record.grid());
+                    }
+                    Some(grids[&job].tile(tile as usize).ok_or_else(|| {
+                        StoreError::Corrupt(format!("job {job} has no tile {tile}"))
+                    }))
+                },
+                |job, tile, merged, sums| tiles.push((job, tile, merged, TileStats::of(&sums))),
+            )?;
         let mut jobs = BTreeMap::new();
         // Unfinished jobs are rendered on by this build from now on: a
         // job that another build started says so (`JobRecord::renderers`).

@@ -77,7 +77,7 @@ const REOPEN_WAIT: Duration = Duration::from_secs(10);
 
 /// redb's page cache. Its default is 1 GiB, which a busy store fills: the
 /// tiles an image or a merge reads are cached by the kernel anyway.
-const CACHE_BYTES: usize = 64 << 20;
+const CACHE_BYTES: usize = 16 << 20;
 
 impl StoreError {
     /// Whether the error says the disk or the file-size limit is full.
@@ -210,7 +210,9 @@ impl Store {
                         std::thread::sleep(Duration::from_millis(10));
                     }
                     Err(still_shared) => {
-                        tracing::error!("readers still hold the failed store after {REOPEN_WAIT:?}; reopening later");
+                        tracing::error!(
+                            "readers still hold the failed store after {REOPEN_WAIT:?}; reopening later"
+                        );
                         *slot = Some(still_shared);
                         return;
                     }
@@ -222,7 +224,9 @@ impl Store {
                 tracing::warn!(path = %self.path.display(), "store reopened after a failed write");
                 *slot = Some(Arc::new(db));
             }
-            Err(e) => tracing::error!(error = %e, "cannot reopen the store; retrying at the next write"),
+            Err(e) => {
+                tracing::error!(error = %e, "cannot reopen the store; retrying at the next write")
+            }
         }
     }
 
@@ -255,11 +259,16 @@ impl Store {
         Ok(unowned && tenant == crate::auth::Tenant::default().as_str() && self.has_scene(hash)?)
     }
 
+    /// The jobs and early passes (the tiles are read by [`load_with`](Self::load_with)).
+    pub fn load(&self) -> Result<Snapshot, StoreError> {
+        self.load_with(|_, _, _| None, |_, _, _, _| {})
+    }
+
     /// The jobs and early passes, and every tile's merged pass count and
     /// sums handed to `tile` one at a time, so that loading never holds
     /// more than one tile's sums. `rect_of` names a tile's rectangle (its
     /// job's grid), `None` for a tile of no known job (skipped).
-    pub fn load(
+    pub fn load_with(
         &self,
         mut rect_of: impl FnMut(JobId, u32, &[JobRecord]) -> Option<Result<TileRect, StoreError>>,
         mut tile: impl FnMut(JobId, u32, u32, TileSums),
@@ -341,8 +350,7 @@ impl Store {
 
     /// `e`, called [`StoreError::Full`] when the disk was found full.
     fn classify(&self, e: StoreError) -> StoreError {
-        if e.is_full() || (self.is_full() && matches!(e, StoreError::Db(redb::Error::PreviousIo)))
-        {
+        if e.is_full() || (self.is_full() && matches!(e, StoreError::Db(redb::Error::PreviousIo))) {
             StoreError::Full(e.to_string())
         } else {
             e
@@ -359,7 +367,12 @@ pub struct ImageSnapshot {
 impl ImageSnapshot {
     /// Tile `tile` of `job` (rectangle `rect`), or `None` if nothing was
     /// merged into it yet.
-    pub fn tile(&self, job: JobId, tile: u32, rect: TileRect) -> Result<Option<TileSums>, StoreError> {
+    pub fn tile(
+        &self,
+        job: JobId,
+        tile: u32,
+        rect: TileRect,
+    ) -> Result<Option<TileSums>, StoreError> {
         let table = self.txn.open_table(TILES)?;
         let Some(v) = table.get((job.0, tile))? else {
             return Ok(None);
@@ -392,7 +405,12 @@ pub struct StoreTxn<'a> {
 
 impl StoreTxn<'_> {
     /// Tile `tile` of `job` as this transaction sees it (what a merge adds to).
-    pub fn tile(&self, job: JobId, tile: u32, rect: TileRect) -> Result<Option<TileSums>, StoreError> {
+    pub fn tile(
+        &self,
+        job: JobId,
+        tile: u32,
+        rect: TileRect,
+    ) -> Result<Option<TileSums>, StoreError> {
         let table = self.txn.open_table(TILES)?;
         let Some(v) = table.get((job.0, tile))? else {
             return Ok(None);
@@ -653,9 +671,10 @@ mod tests {
         let rect = sums.rect();
         let mut tiles = Vec::new();
         let snap = store
-            .load(|_, _, _| Some(Ok(rect)), |job, tile, merged, s| {
-                tiles.push((job, tile, merged, s))
-            })
+            .load_with(
+                |_, _, _| Some(Ok(rect)),
+                |job, tile, merged, s| tiles.push((job, tile, merged, s)),
+            )
             .unwrap();
         assert_eq!(tiles, vec![(JobId(7), 3, 2, sums.clone())]);
         assert_eq!(snap.pending, vec![(JobId(7), 3, 5)]);

@@ -285,8 +285,7 @@ impl BandWriter<'_> {
         let (first, sums) = self.channels.source.band(y as u32)?;
         let (width, rows) = (sums.rect().width() as usize, sums.rect().height() as usize);
         let (first, n) = (first as usize, self.channels.part.names().len());
-        if !(first..first + rows).contains(&y) || width != self.channels.source.size().0 as usize
-        {
+        if !(first..first + rows).contains(&y) || width != self.channels.source.size().0 as usize {
             return Err(OutputError::Source(format!(
                 "asked for row {y}, got a band of rows {first}..{} and width {width}",
                 first + rows
@@ -318,7 +317,11 @@ impl ChannelsWriter for BandWriter<'_> {
                 *band = match self.load(y) {
                     Ok(b) => Some(b),
                     Err(e) => {
-                        let mut failure = self.channels.failure.lock().unwrap_or_else(|e| e.into_inner());
+                        let mut failure = self
+                            .channels
+                            .failure
+                            .lock()
+                            .unwrap_or_else(|e| e.into_inner());
                         failure.get_or_insert(e);
                         None
                     }
@@ -391,7 +394,9 @@ impl Write for Patched<'_> {
         let (start, end) = (self.pos, self.pos + buf.len() as u64);
         if end > self.sent {
             if start > self.sent {
-                return Err(std::io::Error::other("the encoder skipped bytes it never wrote"));
+                return Err(std::io::Error::other(
+                    "the encoder skipped bytes it never wrote",
+                ));
             }
             let mut fresh = buf[(self.sent - start) as usize..].to_vec();
             let base = self.sent;
@@ -707,11 +712,17 @@ mod tests {
             }
         }
         let err = encode_to(&Broken, &meta(), Cursor::new(Vec::new())).unwrap_err();
-        assert!(matches!(err, OutputError::Source(ref m) if m.contains("row 0")), "{err}");
+        assert!(
+            matches!(err, OutputError::Source(ref m) if m.contains("row 0")),
+            "{err}"
+        );
         let sums = rendered(8, 40, 1);
         let prepared = prepare(&sums, &meta()).unwrap();
         let err = stream(&sums, &meta(), &prepared, &mut |_| {
-            Err(std::io::Error::new(std::io::ErrorKind::BrokenPipe, "hung up"))
+            Err(std::io::Error::new(
+                std::io::ErrorKind::BrokenPipe,
+                "hung up",
+            ))
         })
         .unwrap_err();
         assert!(matches!(err, OutputError::Sink(_)), "{err}");

@@ -95,8 +95,8 @@ async fn slowest_answer(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_large_job_keeps_no_image_in_memory_and_its_downloads_hold_a_row_of_tiles()
--> Result<()> {
+async fn a_large_job_keeps_no_image_in_memory_and_its_downloads_hold_a_row_of_tiles() -> Result<()>
+{
     let dir = tempfile::tempdir()?;
     let coordinator = ChildProcess::coordinator(
         COORDINATOR,
@@ -201,14 +201,16 @@ async fn a_large_job_keeps_no_image_in_memory_and_its_downloads_hold_a_row_of_ti
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn past_the_memory_budget_a_download_gets_503_and_retry_after_until_memory_frees()
 -> Result<()> {
-    // 512² in 64-pixel tiles: an encode reserves about 6 MiB, so a budget
-    // of 9 MiB holds one download at a time (and the job's merges).
-    let farm = InProcessCoordinator::start(|c| c.scheduler.max_memory = 9 << 20).await?;
+    // 2048² in 64-pixel tiles: its EXR (tens of MB) cannot hide in the
+    // sockets' buffers, so a client that does not read keeps its encode
+    // waiting. The budget holds one encode (and the job's merges), not two.
+    let one = farm_coordinator::images::encode_estimate(2048, 64);
+    let farm = InProcessCoordinator::start(|c| c.scheduler.max_memory = one * 3 / 2).await?;
     let api = farm.api();
     let worker = InProcessWorker::start(&farm.grpc, 2, "w");
     let mut job = large_job();
-    job["width"] = json!(512);
-    job["height"] = json!(512);
+    job["width"] = json!(2048);
+    job["height"] = json!(2048);
     let id = api.submit(&job).await?["id"]
         .as_str()
         .context("job id")?
@@ -220,14 +222,21 @@ async fn past_the_memory_budget_a_download_gets_503_and_retry_after_until_memory
     let mut held = api.client().get(&url).send().await?;
     assert_eq!(held.status(), 200);
     let refused = api.client().get(&url).send().await?;
-    assert_eq!(refused.status(), 503, "a second encode does not fit the budget");
+    assert_eq!(
+        refused.status(),
+        503,
+        "a second encode does not fit the budget"
+    );
     let retry_after: u64 = refused
         .headers()
         .get("retry-after")
         .context("503 without Retry-After")?
         .to_str()?
         .parse()?;
-    assert!((1..=60).contains(&retry_after), "Retry-After: {retry_after}");
+    assert!(
+        (1..=60).contains(&retry_after),
+        "Retry-After: {retry_after}"
+    );
     let body: Value = refused.json().await?;
     let message = body["error"].as_str().context("JSON error")?;
     assert!(message.contains("--max-memory"), "{message}");
@@ -261,7 +270,11 @@ async fn past_the_memory_budget_a_download_gets_503_and_retry_after_until_memory
 /// Sets the running process's file-size limit (soft and hard), as root.
 fn set_file_size_limit(pid: u32, limit: &str) -> Result<()> {
     let out = std::process::Command::new("prlimit")
-        .args(["--pid", &pid.to_string(), &format!("--fsize={limit}:{limit}")])
+        .args([
+            "--pid",
+            &pid.to_string(),
+            &format!("--fsize={limit}:{limit}"),
+        ])
         .output()
         .context("running prlimit")?;
     if !out.status.success() {
@@ -277,7 +290,7 @@ fn file_size(path: &Path) -> Result<u64> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_store_refuses_new_work_serves_what_it_has_and_loses_no_result() -> Result<()> {
     let dir = tempfile::tempdir()?;
-    let coordinator = ChildProcess::coordinator(
+    let mut coordinator = ChildProcess::coordinator(
         COORDINATOR,
         &[
             "--http",
@@ -335,7 +348,10 @@ async fn a_full_store_refuses_new_work_serves_what_it_has_and_loses_no_result() 
     assert_eq!(listed.status(), 200);
     assert_same_image(&api.exr(&done_id).await?, &small_local)?;
     // ... and the coordinator survived SIGXFSZ.
-    assert!(coordinator.child.id().is_some());
+    assert!(
+        coordinator.child.try_wait()?.is_none(),
+        "the coordinator died"
+    );
 
     // Space returns: the refused results are delivered again and the job
     // finishes with every sample, the local render's bits.
