@@ -14,6 +14,7 @@ mod limits;
 mod manifests;
 mod overhead;
 mod quotas;
+mod resources;
 mod scene_upload;
 mod security;
 mod tls;
