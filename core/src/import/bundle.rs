@@ -1,7 +1,9 @@
 //! Scene bundles: a zip (or usdz, which is a zip) holding a scene and the
 //! files it references. Entries are read into memory under
-//! [`ImportLimits`]: declared sizes are checked before inflating, and actual
-//! bytes are capped while inflating, since a zip bomb's headers lie. Entry
+//! [`ImportLimits`]: declared sizes are checked before inflating, and each
+//! entry is inflated through a bound of its declared size plus one byte,
+//! since a zip bomb's headers lie: an entry that inflates past what it
+//! declares is refused after one byte too many, never read to the end. Entry
 //! names must be plain relative paths; symlinks, absolute paths and `..` are
 //! refused rather than skipped, so a user learns why a file is "missing".
 
@@ -9,7 +11,7 @@ use std::collections::BTreeMap;
 use std::io::{Cursor, Read};
 
 use super::limits::{ImportLimits, Limit};
-use super::{ImportError, check_relative_reference};
+use super::{ImportBudget, ImportError, check_relative_reference};
 
 /// The first bytes of every zip archive (a local file header).
 pub(crate) const ZIP_MAGIC: &[u8] = b"PK\x03\x04";
@@ -23,8 +25,9 @@ pub struct Bundle {
 }
 
 impl Bundle {
-    /// Unpacks `bytes` (named `archive` in errors) under `limits`.
-    pub fn read(archive: &str, bytes: &[u8], limits: &ImportLimits) -> Result<Bundle, ImportError> {
+    /// Unpacks `bytes` (named `archive` in errors) under `budget`'s limits.
+    pub fn read(archive: &str, bytes: &[u8], budget: &ImportBudget) -> Result<Bundle, ImportError> {
+        let limits = budget.limits();
         let malformed = |message: String| ImportError::Malformed {
             file: archive.to_string(),
             message,
@@ -86,14 +89,28 @@ impl Bundle {
             if entry.encrypted() {
                 return Err(malformed(format!("entry `{name}` is encrypted")));
             }
+            budget.check_time(archive)?;
             let path = normalise(&name);
-            // Actual bytes, capped: one byte past the remaining budget proves a lie.
-            let budget = limits.max_uncompressed_bytes.saturating_sub(total);
-            let mut data = Vec::new();
+            // Actual bytes, capped at what the entry declares (the declared
+            // total passed the limit above): one byte more proves a lie.
+            let declared = entry.size();
+            let remaining = limits.max_uncompressed_bytes.saturating_sub(total);
+            let cap = declared.min(remaining);
+            let mut data = Vec::with_capacity(usize::try_from(cap).unwrap_or(0));
             (&mut entry)
-                .take(budget.saturating_add(1))
+                .take(cap.saturating_add(1))
                 .read_to_end(&mut data)
                 .map_err(|e| malformed(format!("entry `{name}`: {e}")))?;
+            if data.len() as u64 > declared {
+                return Err(ImportError::Limit {
+                    file: archive.to_string(),
+                    limit: Limit::UncompressedBytes,
+                    message: format!(
+                        "entry `{name}` inflates to more than the {declared} bytes it declares \
+                         (its header lies; the declared sizes are what the limit was checked against)"
+                    ),
+                });
+            }
             total = total.saturating_add(data.len() as u64);
             if total > limits.max_uncompressed_bytes {
                 return Err(uncompressed_limit(archive, total, limits));
@@ -212,7 +229,7 @@ mod tests {
     #[test]
     fn bundle_entries_read_back_in_archive_order() {
         let z = zip_of(&[("scene.obj", b"v 0 0 0\n"), ("./tex/a.png", b"png")]);
-        let b = Bundle::read("b.zip", &z, &ImportLimits::default()).unwrap();
+        let b = Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default())).unwrap();
         assert_eq!(b.paths().collect::<Vec<_>>(), ["scene.obj", "tex/a.png"]);
         assert_eq!(b.get("tex//a.png"), Some(&b"png"[..]));
     }
@@ -221,7 +238,7 @@ mod tests {
     fn escaping_entry_names_are_refused_by_name() {
         for bad in ["../evil.obj", "/etc/passwd", "a/../../b"] {
             let z = zip_of(&[(bad, b"x")]);
-            let err = Bundle::read("b.zip", &z, &ImportLimits::default()).unwrap_err();
+            let err = Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default())).unwrap_err();
             assert!(
                 matches!(&err, ImportError::Reference { reference, .. } if reference == bad),
                 "{bad}: {err}"
@@ -241,7 +258,7 @@ mod tests {
         .unwrap();
         w.write_all(&zeros).unwrap();
         let z = w.finish().unwrap().into_inner();
-        let err = Bundle::read("b.zip", &z, &ImportLimits::default()).unwrap_err();
+        let err = Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default())).unwrap_err();
         assert!(
             matches!(
                 err,
@@ -257,7 +274,7 @@ mod tests {
             max_uncompressed_bytes: 1 << 20,
             ..ImportLimits::default()
         };
-        let err = Bundle::read("b.zip", &z, &limits).unwrap_err();
+        let err = Bundle::read("b.zip", &z, &ImportBudget::new(&limits)).unwrap_err();
         assert!(
             matches!(
                 err,
@@ -278,7 +295,7 @@ mod tests {
             max_entries: 4,
             ..ImportLimits::default()
         };
-        let err = Bundle::read("b.zip", &zip_of(&entries), &limits).unwrap_err();
+        let err = Bundle::read("b.zip", &zip_of(&entries), &ImportBudget::new(&limits)).unwrap_err();
         assert!(
             matches!(
                 err,

@@ -16,16 +16,21 @@
 //! looked up with the texture's `TEXCOORD_n` (v flipped: glTF's v points
 //! down the image); a metal takes its mean linear colour. `NORMAL`s become
 //! shading normals.
+//!
+//! Nodes form a DAG, not a tree, as far as the reader is concerned: a node
+//! may be listed as a child of several nodes (or twice by one), and each
+//! listing is an instance, flattened anew. Before anything is built, the
+//! instances, their triangles and the depth are counted over the DAG in
+//! one pass (each node once), so a hierarchy with 2^60 paths is refused
+//! in microseconds instead of walked.
 
 use glam::{Mat4, Vec3, Vec4};
 
 use super::{
-    ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
+    ImportBudget, ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance,
+    finish,
 };
 use crate::scene::{CameraDesc, LightDesc, MaterialDesc, SceneDesc, ShapeDesc, TextureDesc};
-
-/// Deepest node hierarchy accepted (glTF forbids cycles; this bounds the walk anyway).
-const MAX_DEPTH: usize = 64;
 
 fn malformed(file: &str, message: impl Into<String>) -> ImportError {
     ImportError::Malformed {
@@ -100,7 +105,12 @@ pub fn import(
     bytes: &[u8],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
 ) -> Result<SceneDesc, ImportError> {
-    import_with_limits(file_name, bytes, resolve, &ImportLimits::default())
+    import_with_budget(
+        file_name,
+        bytes,
+        resolve,
+        &ImportBudget::new(&ImportLimits::default()),
+    )
 }
 
 /// The bytes a URI names: a base64 data URI, or a file next to the scene.
@@ -132,7 +142,7 @@ fn base_color_texture(
     m: &gltf::Material,
     buffers: &[Vec<u8>],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
-    limits: &ImportLimits,
+    budget: &ImportBudget,
 ) -> Result<Option<(String, TextureDesc, u32)>, ImportError> {
     let Some(info) = m.pbr_metallic_roughness().base_color_texture() else {
         return Ok(None);
@@ -164,19 +174,139 @@ fn base_color_texture(
         }
         gltf::image::Source::Uri { uri, .. } => uri_bytes(file_name, uri, resolve)?,
     };
-    let texture = super::texture::decode(&label, &bytes, limits)?;
+    let texture = super::texture::decode(&label, &bytes, budget)?;
     Ok(Some((name, texture, info.tex_coord())))
 }
 
-/// [`import`] under `limits` (texture dimensions).
-pub(crate) fn import_with_limits(
+/// Triangles one instance of `mesh` adds, from its accessors' declared
+/// counts (what the reader will read), before any is read.
+fn mesh_triangles(mesh: &gltf::Mesh) -> u64 {
+    mesh.primitives()
+        .filter(|p| p.mode() == gltf::mesh::Mode::Triangles)
+        .map(|p| {
+            let corners = match p.indices() {
+                Some(indices) => indices.count(),
+                None => p.get(&gltf::Semantic::Positions).map_or(0, |a| a.count()),
+            };
+            (corners / 3) as u64
+        })
+        .sum()
+}
+
+/// What flattening one instance of a node's subtree costs.
+#[derive(Clone, Copy, Default)]
+struct Subtree {
+    /// Node instances, the node's own included (saturating).
+    visits: u64,
+    /// Triangles of those instances' meshes (saturating).
+    triangles: u64,
+    /// Levels below and including the node.
+    depth: usize,
+}
+
+/// Counts what flattening `roots` would cost, each node's subtree once
+/// (memoised: a DAG of n nodes costs O(n + edges), whatever its number of
+/// paths), and charges it to `budget` before anything is built. A cycle is
+/// malformed (glTF forbids them); the count is iterative, so a deep
+/// hierarchy cannot overflow the stack.
+fn charge_hierarchy(
+    file_name: &str,
+    document: &gltf::Document,
+    roots: &[gltf::Node],
+    budget: &ImportBudget,
+) -> Result<(), ImportError> {
+    #[derive(Clone, Copy)]
+    enum State {
+        New,
+        Open,
+        Done(Subtree),
+    }
+    let mut state = vec![State::New; document.nodes().len()];
+    let nodes: Vec<gltf::Node> = document.nodes().collect();
+    let mut total = Subtree::default();
+    for root in roots {
+        // (node, whether its children have been pushed)
+        let mut stack = vec![(root.index(), false)];
+        while let Some((i, expanded)) = stack.pop() {
+            if !expanded {
+                match state[i] {
+                    State::Done(_) => continue,
+                    State::Open => {
+                        return Err(malformed(
+                            file_name,
+                            format!("node {i} is its own descendant (a cycle in the node hierarchy)"),
+                        ));
+                    }
+                    State::New => {}
+                }
+                budget.check_time(file_name)?;
+                state[i] = State::Open;
+                stack.push((i, true));
+                for child in nodes[i].children() {
+                    match state[child.index()] {
+                        State::Done(_) => {}
+                        State::Open => {
+                            return Err(malformed(
+                                file_name,
+                                format!(
+                                    "node {} is its own descendant (a cycle in the node hierarchy)",
+                                    child.index()
+                                ),
+                            ));
+                        }
+                        State::New => stack.push((child.index(), false)),
+                    }
+                }
+                continue;
+            }
+            let mut sub = Subtree {
+                visits: 1,
+                triangles: nodes[i].mesh().map_or(0, |m| mesh_triangles(&m)),
+                depth: 1,
+            };
+            for child in nodes[i].children() {
+                let State::Done(c) = state[child.index()] else {
+                    unreachable!("children are done before their parent")
+                };
+                sub.visits = sub.visits.saturating_add(c.visits);
+                sub.triangles = sub.triangles.saturating_add(c.triangles);
+                sub.depth = sub.depth.max(c.depth + 1);
+            }
+            state[i] = State::Done(sub);
+        }
+        let State::Done(r) = state[root.index()] else {
+            unreachable!("the root is done")
+        };
+        total.visits = total.visits.saturating_add(r.visits);
+        total.triangles = total.triangles.saturating_add(r.triangles);
+        total.depth = total.depth.max(r.depth);
+    }
+    // Depth counts the roots as level 0, like the walk.
+    budget.depth(file_name, total.depth.saturating_sub(1), "the node hierarchy is")?;
+    budget.visit(file_name, total.visits)?;
+    budget.triangles(file_name, total.triangles)
+}
+
+/// [`import`] charging `budget` (node instances, triangles, textures, time).
+pub(crate) fn import_with_budget(
     file_name: &str,
     bytes: &[u8],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
-    limits: &ImportLimits,
+    budget: &ImportBudget,
 ) -> Result<SceneDesc, ImportError> {
     let document =
         gltf::Gltf::from_slice(bytes).map_err(|e| malformed(file_name, e.to_string()))?;
+    let scene = document
+        .default_scene()
+        .or_else(|| document.scenes().next())
+        .ok_or_else(|| malformed(file_name, "no scene"))?;
+    // Before buffers, textures or meshes are read: the hierarchy's cost.
+    charge_hierarchy(
+        file_name,
+        &document,
+        &scene.nodes().collect::<Vec<_>>(),
+        budget,
+    )?;
     let mut buffers = Vec::new();
     for buffer in document.buffers() {
         let data = match buffer.source() {
@@ -211,7 +341,7 @@ pub(crate) fn import_with_limits(
     let mut emission_of = std::collections::HashMap::new();
     let mut textures = std::collections::BTreeMap::new();
     for m in document.materials() {
-        let texture = base_color_texture(file_name, &m, &buffers, resolve, limits)?;
+        let texture = base_color_texture(file_name, &m, &buffers, resolve, budget)?;
         let (desc, emission) =
             material_of(&m, texture.as_ref().map(|(name, t, _)| (name.clone(), t)));
         let tex_coord = match (&desc, texture) {
@@ -230,10 +360,6 @@ pub(crate) fn import_with_limits(
         emission_of.insert(m.index(), (name, emission, tex_coord));
     }
 
-    let scene = document
-        .default_scene()
-        .or_else(|| document.scenes().next())
-        .ok_or_else(|| malformed(file_name, "no scene"))?;
     let mut shapes = Vec::new();
     let mut lights = Vec::new();
     let mut camera: Option<CameraDesc> = None;
@@ -241,12 +367,10 @@ pub(crate) fn import_with_limits(
     let mut stack: Vec<(gltf::Node, Mat4, usize)> =
         scene.nodes().map(|n| (n, Mat4::IDENTITY, 0)).collect();
     while let Some((node, parent, depth)) = stack.pop() {
-        if depth > MAX_DEPTH {
-            return Err(malformed(
-                file_name,
-                format!("node hierarchy deeper than {MAX_DEPTH} (a cycle?)"),
-            ));
-        }
+        // Instances, triangles and depth were charged up front; the clock
+        // still runs while they are built.
+        budget.check_time(file_name)?;
+        budget.depth(file_name, depth, "the node hierarchy is")?;
         let world = parent * Mat4::from_cols_array_2d(&node.transform().matrix());
         if !world.is_finite() {
             return Err(malformed(

@@ -11,6 +11,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
+use super::budget::ImportBudget;
 use super::bundle::{Bundle, ZIP_MAGIC, join, normalise, parent};
 use super::limits::{ImportLimits, Limit};
 use super::{ImportError, gltf, obj, usd};
@@ -88,6 +89,37 @@ impl SceneFormat {
 /// hold one.
 pub(crate) trait SceneFiles {
     fn read(&self, path: &str) -> Option<Vec<u8>>;
+
+    /// The size of the file at `path`, without copying it.
+    fn len(&self, path: &str) -> Option<u64> {
+        self.read(path).map(|b| b.len() as u64)
+    }
+}
+
+/// The files of an upload, each read charged to the import's budget
+/// before it is copied: a scene naming one large file many times
+/// (4096 glTF buffers on one `.bin`) is refused, not copied 4096 times.
+struct Metered {
+    /// The files themselves.
+    inner: Rc<dyn SceneFiles>,
+    /// What the reads are charged to.
+    budget: Rc<ImportBudget>,
+    /// The root scene, named in the error.
+    root: String,
+}
+
+impl SceneFiles for Metered {
+    fn read(&self, path: &str) -> Option<Vec<u8>> {
+        let n = self.inner.len(path)?;
+        // Refused reads look like missing files to the readers; the
+        // budget keeps the reason, which `import_root` reports instead.
+        self.budget.referenced(&self.root, n).ok()?;
+        self.inner.read(path)
+    }
+
+    fn len(&self, path: &str) -> Option<u64> {
+        self.inner.len(path)
+    }
 }
 
 /// A single-file upload references nothing.
@@ -102,6 +134,10 @@ impl SceneFiles for NoFiles {
 impl SceneFiles for Bundle {
     fn read(&self, path: &str) -> Option<Vec<u8>> {
         self.get(path).map(<[u8]>::to_vec)
+    }
+
+    fn len(&self, path: &str) -> Option<u64> {
+        self.get(path).map(|b| b.len() as u64)
     }
 }
 
@@ -142,6 +178,19 @@ pub fn load(
     bytes: &[u8],
     limits: &ImportLimits,
 ) -> Result<SceneDesc, ImportError> {
+    load_with(name, bytes, ImportBudget::new(limits))
+}
+
+/// [`load`] charging `budget` (whose limits apply), so a caller can cancel
+/// it through [`ImportBudget::cancelled_by`]. Run it on an
+/// [`import_thread`](super::import_thread): the readers recurse as deep as
+/// the depth limit lets a file nest.
+pub fn load_with(
+    name: Option<&str>,
+    bytes: &[u8],
+    budget: ImportBudget,
+) -> Result<SceneDesc, ImportError> {
+    let budget = Rc::new(budget);
     let name = name
         .and_then(|n| n.rsplit(['/', '\\']).next())
         .filter(|n| !n.is_empty())
@@ -151,7 +200,7 @@ pub fn load(
     // it): a panic must become this upload's error, not take down the
     // coordinator or a worker.
     std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        load_guarded(name, bytes, limits)
+        load_guarded(name, bytes, &budget)
     }))
     .unwrap_or_else(|_| {
         Err(ImportError::Malformed {
@@ -163,7 +212,12 @@ pub fn load(
     })
 }
 
-fn load_guarded(name: &str, bytes: &[u8], limits: &ImportLimits) -> Result<SceneDesc, ImportError> {
+fn load_guarded(
+    name: &str,
+    bytes: &[u8],
+    budget: &Rc<ImportBudget>,
+) -> Result<SceneDesc, ImportError> {
+    let limits = budget.limits();
     if bytes.len() as u64 > limits.max_upload_bytes {
         return Err(ImportError::Limit {
             file: name.to_string(),
@@ -176,12 +230,12 @@ fn load_guarded(name: &str, bytes: &[u8], limits: &ImportLimits) -> Result<Scene
         });
     }
     if SceneFormat::detect(bytes) == Some(SceneFormat::Zip) {
-        let bundle = Bundle::read(name, bytes, limits)?;
+        let bundle = Bundle::read(name, bytes, budget)?;
         let root = bundle_root(name, &bundle)?;
         let root_bytes = bundle.get(&root).unwrap_or_default().to_vec();
-        return import_root(&root, &root_bytes, Rc::new(bundle), limits);
+        return import_root(&root, &root_bytes, Rc::new(bundle), budget);
     }
-    import_root(name, bytes, Rc::new(NoFiles), limits)
+    import_root(name, bytes, Rc::new(NoFiles), budget)
 }
 
 /// The root scene of a bundle: the first entry when it is a scene (the usdz
@@ -224,8 +278,25 @@ fn import_root(
     name: &str,
     bytes: &[u8],
     files: Rc<dyn SceneFiles>,
-    limits: &ImportLimits,
+    budget: &Rc<ImportBudget>,
 ) -> Result<SceneDesc, ImportError> {
+    let files: Rc<dyn SceneFiles> = Rc::new(Metered {
+        inner: files,
+        budget: budget.clone(),
+        root: name.to_string(),
+    });
+    // A bound crossed where a reader could only say "missing" or "failed"
+    // is the real reason, whatever the reader made of it.
+    import_format(name, bytes, files, budget).map_err(|e| budget.tripped().unwrap_or(e))
+}
+
+fn import_format(
+    name: &str,
+    bytes: &[u8],
+    files: Rc<dyn SceneFiles>,
+    budget: &Rc<ImportBudget>,
+) -> Result<SceneDesc, ImportError> {
+    let limits = budget.limits();
     let dir = parent(name).to_string();
     let resolve = |reference: &str| join(&dir, reference).and_then(|p| files.read(&p));
     let format = SceneFormat::detect(bytes).ok_or_else(|| ImportError::Malformed {
@@ -244,15 +315,15 @@ fn import_root(
                         reference: path.clone(),
                         reason: super::NOT_FOUND.into(),
                     })?;
-                    *texture = super::texture::decode(path, &bytes, limits)?;
+                    *texture = super::texture::decode(path, &bytes, budget)?;
                 }
             }
             desc
         }
         SceneFormat::Gltf | SceneFormat::Glb => {
-            gltf::import_with_limits(name, bytes, &resolve, limits)?
+            gltf::import_with_budget(name, bytes, &resolve, budget)?
         }
-        SceneFormat::Obj => obj::import_with_limits(name, bytes, &resolve, limits)?,
+        SceneFormat::Obj => obj::import_with_budget(name, bytes, &resolve, budget)?,
         SceneFormat::Usda | SceneFormat::Usdc => {
             // The USD reader picks its parser by extension.
             let ext = if format == SceneFormat::Usda {
@@ -265,7 +336,7 @@ fn import_root(
             } else {
                 format!("{name}.{ext}")
             };
-            usd::import(&id, bytes, files.clone(), limits)?
+            usd::import(&id, bytes, files.clone(), budget.clone())?
         }
         SceneFormat::Zip => {
             return Err(ImportError::Malformed {
@@ -338,7 +409,12 @@ pub fn load_file(path: &Path, limits: &ImportLimits) -> Result<LoadedFile, Impor
             .to_path_buf(),
         read: RefCell::new(BTreeMap::new()),
     });
-    let desc = import_root(&file_name, &bytes, dir.clone(), limits)?;
+    let desc = import_root(
+        &file_name,
+        &bytes,
+        dir.clone(),
+        &Rc::new(ImportBudget::new(limits)),
+    )?;
     let referenced = dir.read.take();
     if referenced.is_empty() {
         return Ok(LoadedFile {

@@ -4,6 +4,7 @@
 //! resolver, so a caller decides where references may point (a bundle, a
 //! directory) and paths cannot escape it.
 
+mod budget;
 mod bundle;
 pub mod gltf;
 mod limits;
@@ -11,15 +12,35 @@ mod load;
 pub mod obj;
 mod texture;
 mod usd;
+mod usda_scan;
+mod usdc_scan;
 
 use thiserror::Error;
 
-pub use limits::{ImportLimits, Limit};
-pub use load::{LoadedFile, SceneFormat, load, load_file};
+pub use budget::ImportBudget;
+pub use limits::{ImportLimits, Limit, MAX_DEPTH};
+pub use load::{LoadedFile, SceneFormat, load, load_file, load_with};
+
+/// Stack of a thread that imports scenes. The readers recurse once per
+/// nesting level (our USD walk, the USD parser's prim blocks, its
+/// composition), bounded by [`ImportLimits::max_depth`] ≤ [`MAX_DEPTH`]; a
+/// runtime's default 2 MiB does not hold that, and a thread that
+/// overflows its stack aborts the whole process. Only the pages touched
+/// are ever committed.
+pub const IMPORT_STACK_BYTES: usize = 64 << 20;
+
+/// A builder for a thread that runs imports: named `name`, with
+/// [`IMPORT_STACK_BYTES`] of stack. Every caller of [`load`] on untrusted
+/// bytes (the coordinator, a worker, `render`) runs it on one.
+pub fn import_thread(name: &str) -> std::thread::Builder {
+    std::thread::Builder::new()
+        .name(name.to_string())
+        .stack_size(IMPORT_STACK_BYTES)
+}
 
 /// Why a scene file could not be imported. Every variant names the file
 /// (inside a bundle: its path there) and the element at fault.
-#[derive(Debug, Error, PartialEq, Eq)]
+#[derive(Clone, Debug, Error, PartialEq, Eq)]
 pub enum ImportError {
     #[error("{file}: {message}")]
     Malformed { file: String, message: String },

@@ -20,8 +20,8 @@ use std::path::Path;
 use glam::Vec3;
 
 use super::{
-    ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
-    roughness_from_shininess,
+    ImportBudget, ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance,
+    finish, roughness_from_shininess,
 };
 use crate::scene::{MaterialDesc, SceneDesc, ShapeDesc, TextureDesc};
 
@@ -87,7 +87,12 @@ pub fn import(
     obj: &[u8],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
 ) -> Result<SceneDesc, ImportError> {
-    import_with_limits(file_name, obj, resolve, &ImportLimits::default())
+    import_with_budget(
+        file_name,
+        obj,
+        resolve,
+        &ImportBudget::new(&ImportLimits::default()),
+    )
 }
 
 /// A material's `map_Kd`, resolved next to the OBJ: its name (the
@@ -96,7 +101,7 @@ fn diffuse_texture(
     file_name: &str,
     m: &tobj::Material,
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
-    limits: &ImportLimits,
+    budget: &ImportBudget,
 ) -> Result<Option<(String, TextureDesc)>, ImportError> {
     let Some(reference) = m.diffuse_texture.as_deref() else {
         return Ok(None);
@@ -108,16 +113,16 @@ fn diffuse_texture(
     };
     check_relative_reference(reference).map_err(reference_error)?;
     let bytes = resolve(reference).ok_or_else(|| reference_error(super::NOT_FOUND.into()))?;
-    let texture = super::texture::decode(reference, &bytes, limits)?;
+    let texture = super::texture::decode(reference, &bytes, budget)?;
     Ok(Some((reference.to_string(), texture)))
 }
 
-/// [`import`] under `limits` (texture dimensions).
-pub(crate) fn import_with_limits(
+/// [`import`] charging `budget` (triangles, textures, time).
+pub(crate) fn import_with_budget(
     file_name: &str,
     obj: &[u8],
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
-    limits: &ImportLimits,
+    budget: &ImportBudget,
 ) -> Result<SceneDesc, ImportError> {
     let options = tobj::LoadOptions {
         triangulate: true,
@@ -170,7 +175,7 @@ pub(crate) fn import_with_limits(
     let mut emissions = BTreeMap::new();
     let mut textures = BTreeMap::new();
     for (i, m) in materials.iter().enumerate() {
-        let texture = diffuse_texture(file_name, m, resolve, limits)?;
+        let texture = diffuse_texture(file_name, m, resolve, budget)?;
         let (desc, emission) = material_of(m, texture.as_ref().map(|(n, t)| (n.clone(), t)));
         if let (MaterialDesc::DiffuseTexture { .. }, Some((name, t))) = (&desc, texture) {
             textures.insert(name, t);
@@ -183,6 +188,8 @@ pub(crate) fn import_with_limits(
     let mut shapes = Vec::new();
     for model in &models {
         let mesh = &model.mesh;
+        budget.check_time(file_name)?;
+        budget.triangles(file_name, (mesh.indices.len() / 3) as u64)?;
         if mesh.positions.len() % 3 != 0 || mesh.indices.len() % 3 != 0 {
             return Err(ImportError::Malformed {
                 file: file_name.to_string(),

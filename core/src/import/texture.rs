@@ -6,16 +6,17 @@
 
 use std::io::Cursor;
 
-use super::ImportError;
-use super::limits::{ImportLimits, Limit};
+use super::limits::Limit;
+use super::{ImportBudget, ImportError};
 use crate::scene::TextureDesc;
 
 /// Decodes the image `file` (`bytes`) into texels, alpha dropped.
 pub(crate) fn decode(
     file: &str,
     bytes: &[u8],
-    limits: &ImportLimits,
+    budget: &ImportBudget,
 ) -> Result<TextureDesc, ImportError> {
+    let limits = budget.limits();
     let malformed = |message: String| ImportError::Malformed {
         file: file.to_string(),
         message,
@@ -34,6 +35,9 @@ pub(crate) fn decode(
             message: format!("texture is {w}×{h} pixels, at most {max}×{max} allowed"),
         });
     }
+    // Every decode counts, so a texture named by many materials is paid for each time.
+    budget.check_time(file)?;
+    budget.texels(file, u64::from(w) * u64::from(h))?;
     let image = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| malformed(format!("texture: {e}")))?
@@ -96,6 +100,7 @@ pub(crate) fn mean_linear_rgb(texture: &TextureDesc) -> [f32; 3] {
 
 #[cfg(test)]
 mod tests {
+    use super::super::ImportLimits;
     use super::*;
 
     fn png(w: u32, h: u32, rgb: [u8; 3]) -> Vec<u8> {
@@ -107,7 +112,11 @@ mod tests {
 
     #[test]
     fn a_decoded_texture_keeps_its_texels_and_has_a_mean_linear_colour() {
-        let t = decode("t.png", &png(4, 2, [255, 188, 0]), &ImportLimits::default()).unwrap();
+        let t = decode(
+            "t.png",
+            &png(4, 2, [255, 188, 0]),
+            &ImportBudget::new(&ImportLimits::default()),
+        ).unwrap();
         let TextureDesc::Rgb8 {
             width,
             height,
@@ -133,6 +142,7 @@ mod tests {
             max_texture_dimension: 8,
             ..ImportLimits::default()
         };
+        let limits = ImportBudget::new(&limits);
         let err = decode("big.png", &png(9, 1, [0; 3]), &limits).unwrap_err();
         assert!(
             matches!(
@@ -148,5 +158,27 @@ mod tests {
         truncated.truncate(truncated.len() / 2);
         assert!(decode("t.png", &truncated, &limits).is_err());
         assert!(decode("t.png", b"not an image", &limits).is_err());
+    }
+
+    #[test]
+    fn texels_are_summed_over_every_decode_against_max_texels() {
+        let budget = ImportBudget::new(&ImportLimits {
+            max_texels: 40,
+            ..ImportLimits::default()
+        });
+        let image = png(4, 4, [9; 3]);
+        decode("a.png", &image, &budget).unwrap();
+        decode("a.png", &image, &budget).unwrap();
+        let err = decode("a.png", &image, &budget).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ImportError::Limit {
+                    limit: Limit::Texels,
+                    ..
+                }
+            ),
+            "{err}"
+        );
     }
 }

@@ -52,12 +52,10 @@ use openusd::{ar, gf, sdf};
 
 use super::load::SceneFiles;
 use super::{
-    ImportError, ImportLimits, check_relative_reference, conductor_with_reflectance, finish,
+    ImportBudget, ImportError, Limit, check_relative_reference, conductor_with_reflectance, finish,
 };
 use crate::scene::{CameraDesc, LightDesc, MaterialDesc, SceneDesc, ShapeDesc, TransformDesc};
 
-/// Deepest prim namespace walked (bounds recursion on hostile files).
-const MAX_DEPTH: usize = 256;
 /// Segments of a `DiskLight`'s polygon.
 const DISK_SEGMENTS: u32 = 32;
 /// UsdPreviewSurface's default `diffuseColor`.
@@ -72,12 +70,12 @@ pub(crate) fn import(
     name: &str,
     bytes: &[u8],
     files: Rc<dyn SceneFiles>,
-    limits: &ImportLimits,
+    budget: Rc<ImportBudget>,
 ) -> Result<SceneDesc, ImportError> {
     // `openusd` is young; a parser panic on a hostile file must become an
     // error for this one upload, not take down the coordinator or a worker.
     let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-        import_stage(name, bytes, files, limits)
+        import_stage(name, bytes, files, &budget)
     }));
     outcome.unwrap_or_else(|_| {
         Err(malformed(
@@ -96,19 +94,78 @@ fn malformed(file: &str, message: impl Into<String>) -> ImportError {
 
 /// Serves layers and assets from the upload only; remembers what it refused.
 struct BundleResolver {
+    /// The root layer's path inside the upload.
     root: String,
+    /// The root layer's bytes (not among `files` for a single-file upload).
     root_bytes: Vec<u8>,
+    /// The rest of the upload.
     files: Rc<dyn SceneFiles>,
+    /// References refused (outside the upload), with why.
     refused: Rc<RefCell<Vec<(String, String)>>>,
+    /// Charged for every layer opened, and the keeper of the depth limit
+    /// that every layer is checked against before `openusd` parses it.
+    budget: Rc<ImportBudget>,
 }
 
 impl BundleResolver {
+    /// A layer's bytes, refused (with the reason kept in the budget) when
+    /// the USD parser could not be trusted with them: USDA nested deeper
+    /// than the depth limit, whose recursive parse would overflow the
+    /// stack, or a zip (a `.usdz` referenced from a layer, which `openusd`
+    /// would unpack itself, outside our bundle limits).
     fn bytes(&self, id: &str) -> Option<Vec<u8>> {
-        if id == self.root {
-            Some(self.root_bytes.clone())
+        let bytes = if id == self.root {
+            self.root_bytes.clone()
         } else {
-            self.files.read(id)
+            self.files.read(id)?
+        };
+        if bytes.starts_with(super::bundle::ZIP_MAGIC) {
+            self.refused.borrow_mut().push((
+                id.to_string(),
+                "is a zip (.usdz); a package inside an upload is not supported, unpack it into the bundle".into(),
+            ));
+            return None;
         }
+        let limits = self.budget.limits();
+        if bytes.starts_with(b"PXR-USDC") {
+            use super::usdc_scan::{Refusal, check};
+            let (limit, message) = match check(&bytes, limits.max_depth, limits.max_nodes) {
+                // Unreadable: the parser says what is wrong.
+                Ok(()) | Err(Refusal::Unreadable(_)) => return Some(bytes),
+                Err(Refusal::Deep) => (
+                    Limit::Depth,
+                    format!(
+                        "dictionary or time-sample values nested deeper than {} (or in a cycle)",
+                        limits.max_depth
+                    ),
+                ),
+                Err(Refusal::Many(n)) => (
+                    Limit::Nodes,
+                    format!(
+                        "a field's nested values expand to {n}, more than {}",
+                        limits.max_nodes
+                    ),
+                ),
+            };
+            self.budget.refuse(id, limit, message);
+            return None;
+        }
+        let text = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(&bytes);
+        if text.trim_ascii_start().starts_with(b"#usda") {
+            let max = limits.max_depth;
+            if let Err(deep) = super::usda_scan::check_nesting(text, max) {
+                let place = if deep.in_expression {
+                    "an expression's brackets"
+                } else {
+                    "blocks ({ }, ( ), [ ])"
+                };
+                let _ = self
+                    .budget
+                    .depth(id, max + 1, &format!("line {}: {place} are", deep.line));
+                return None;
+            }
+        }
+        Some(bytes)
     }
 }
 
@@ -132,7 +189,7 @@ impl ar::Resolver for BundleResolver {
             return None;
         }
         let id = super::bundle::normalise(asset_path);
-        (id == self.root || self.files.read(&id).is_some()).then(|| ar::ResolvedPath::new(id))
+        (id == self.root || self.files.len(&id).is_some()).then(|| ar::ResolvedPath::new(id))
     }
 
     fn resolve_for_new_asset(&self, _asset_path: &str) -> Option<ar::ResolvedPath> {
@@ -259,7 +316,7 @@ struct Reader<'a> {
     file: &'a str,
     stage: &'a Stage,
     files: Rc<dyn SceneFiles>,
-    limits: &'a ImportLimits,
+    budget: &'a ImportBudget,
     time: TimeCode,
     materials: BTreeMap<String, MaterialDesc>,
     /// Decoded diffuse textures by their path inside the upload.
@@ -356,9 +413,11 @@ impl Reader<'_> {
         binding: Option<String>,
         depth: usize,
     ) -> Result<(), ImportError> {
-        if depth > MAX_DEPTH {
-            return Err(self.err(prim, format!("namespace deeper than {MAX_DEPTH}")));
-        }
+        let at = format!("prim {}: the namespace is", prim.path().as_str());
+        self.budget.depth(self.file, depth, &at)?;
+        // Composition (references, instances) can multiply prims far
+        // beyond what the layers hold: every one composed is counted.
+        self.budget.visit(self.file, 1)?;
         let active = prim.is_active().map_err(|e| self.err(prim, e))?;
         let defined = prim.is_defined().map_err(|e| self.err(prim, e))?;
         // `class` prims are templates for others to inherit or reference, not geometry.
@@ -575,7 +634,7 @@ impl Reader<'_> {
                 reference: file.to_string(),
                 reason: super::NOT_FOUND.into(),
             })?;
-        let decoded = super::texture::decode(&resolved, &bytes, self.limits)?;
+        let decoded = super::texture::decode(&resolved, &bytes, self.budget)?;
         Ok((resolved, decoded))
     }
 
@@ -596,12 +655,6 @@ impl Reader<'_> {
         world: &DMat4,
         binding: Option<&str>,
     ) -> Result<(), ImportError> {
-        let points = match self.value(prim, "points")? {
-            Some(v) => {
-                vec3_array_of(&v).ok_or_else(|| self.err(prim, "`points` is not a point3 array"))?
-            }
-            None => return Ok(()), // an empty mesh
-        };
         let counts = self
             .value(prim, "faceVertexCounts")?
             .map(|v| {
@@ -610,6 +663,16 @@ impl Reader<'_> {
             })
             .transpose()?
             .unwrap_or_default();
+        let points = match self.value(prim, "points")? {
+            Some(v) => {
+                vec3_array_of(&v).ok_or_else(|| self.err(prim, "`points` is not a point3 array"))?
+            }
+            None => return Ok(()), // an empty mesh
+        };
+        // Charged before anything is built: an instanced mesh costs its
+        // triangles at every instance.
+        let triangles: u64 = counts.iter().map(|&c| (c.max(2) - 2) as u64).sum();
+        self.budget.triangles(self.file, triangles)?;
         let indices = self
             .value(prim, "faceVertexIndices")?
             .map(|v| {
@@ -938,6 +1001,7 @@ impl Reader<'_> {
             let c = m.transform_point3(Vec3::new(s(4), s(2), s(1)));
             self.grow(c);
         }
+        self.budget.triangles(self.file, 12)?;
         let (material, emission) = self.material(prim, binding)?;
         self.shapes.push(ShapeDesc::Cube {
             material,
@@ -1273,7 +1337,7 @@ fn import_stage(
     name: &str,
     bytes: &[u8],
     files: Rc<dyn SceneFiles>,
-    limits: &ImportLimits,
+    budget: &Rc<ImportBudget>,
 ) -> Result<SceneDesc, ImportError> {
     let refused = Rc::new(RefCell::new(Vec::new()));
     let resolver = BundleResolver {
@@ -1281,11 +1345,9 @@ fn import_stage(
         root_bytes: bytes.to_vec(),
         files: files.clone(),
         refused: refused.clone(),
+        budget: budget.clone(),
     };
-    let stage = Stage::builder()
-        .resolver(resolver)
-        .open(name)
-        .map_err(|e| malformed(name, format!("{e:#}")))?;
+    let stage = Stage::builder().resolver(resolver).open(name);
     let check_refused = || match refused.borrow().first() {
         Some((reference, reason)) => Err(ImportError::Reference {
             file: name.to_string(),
@@ -1294,6 +1356,14 @@ fn import_stage(
         }),
         None => Ok(()),
     };
+    // A layer refused for its depth or as a package reads as a failed
+    // open to `openusd`: that refusal is the reason to report.
+    let stage = stage.map_err(|e| {
+        budget
+            .tripped()
+            .or_else(|| check_refused().err())
+            .unwrap_or_else(|| malformed(name, format!("{e:#}")))
+    })?;
     check_refused()?;
 
     let meta = |field: &str| {
@@ -1338,7 +1408,7 @@ fn import_stage(
         file: name,
         stage: &stage,
         files,
-        limits,
+        budget,
         time: TimeCode::new(stage.start_time_code()),
         materials: BTreeMap::new(),
         textures: BTreeMap::new(),

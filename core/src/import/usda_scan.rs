@@ -1,0 +1,165 @@
+//! A lexical pre-scan of USDA text for how deeply its brackets nest,
+//! before the `openusd` parser sees it. That parser is recursive descent
+//! with no depth bound: a prim body `{`, a metadata block `(`, an array
+//! `[`, a dictionary and a variant set each cost it a few stack frames
+//! (`read_prim` → `read_prim_body` → `parse_block` → `read_prim`, and
+//! `parse_dictionary` likewise), and a variable expression in a backquoted
+//! string (`"`${A}`"`) is parsed recursively too. Every recursion there
+//! opens a bracket, so bounding bracket nesting bounds its stack; this
+//! scan is a loop with O(1) state, one pass over the bytes.
+
+/// Where a layer's nesting first passes the limit.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) struct TooDeep {
+    /// 1-based line of the bracket that went one level too deep.
+    pub line: usize,
+    /// Whether it was inside a string (a variable expression).
+    pub in_expression: bool,
+}
+
+/// Checks that brackets (`{`, `(`, `[`) nest at most `max` deep in the
+/// USDA `text`, outside comments, strings and asset paths, and inside
+/// backquoted expression strings (counted on their own, from zero).
+pub(crate) fn check_nesting(text: &[u8], max: usize) -> Result<(), TooDeep> {
+    let mut depth = 0usize;
+    let mut line = 1usize;
+    let mut i = 0usize;
+    let n = text.len();
+    while i < n {
+        let c = text[i];
+        match c {
+            b'\n' => line += 1,
+            b'#' => {
+                // A comment (the `#usda 1.0` header is one) runs to the line's end.
+                while i < n && text[i] != b'\n' {
+                    i += 1;
+                }
+                continue;
+            }
+            b'"' | b'\'' => {
+                let triple = i + 2 < n && text[i + 1] == c && text[i + 2] == c;
+                let open = if triple { 3 } else { 1 };
+                let start = i + open;
+                let expression = text.get(start) == Some(&b'`');
+                let mut inner = 0usize;
+                let mut j = start;
+                loop {
+                    if j >= n {
+                        return Ok(()); // unterminated: the parser reports it
+                    }
+                    let d = text[j];
+                    if d == b'\\' {
+                        j += 2;
+                        continue;
+                    }
+                    if d == b'\n' {
+                        line += 1;
+                    }
+                    let closes = if triple {
+                        j + 2 < n && d == c && text[j + 1] == c && text[j + 2] == c
+                    } else {
+                        d == c
+                    };
+                    if closes {
+                        i = j + open;
+                        break;
+                    }
+                    if expression {
+                        match d {
+                            b'{' | b'(' | b'[' => {
+                                inner += 1;
+                                if inner > max {
+                                    return Err(TooDeep {
+                                        line,
+                                        in_expression: true,
+                                    });
+                                }
+                            }
+                            b'}' | b')' | b']' => inner = inner.saturating_sub(1),
+                            _ => {}
+                        }
+                    }
+                    j += 1;
+                }
+                continue;
+            }
+            b'@' => {
+                // An asset path: `@path@`, or `@@@path@@@` (which may hold `@`).
+                let triple = text[i..].starts_with(b"@@@");
+                let (open, close): (usize, &[u8]) = if triple { (3, b"@@@") } else { (1, b"@") };
+                let mut j = i + open;
+                while j < n && !text[j..].starts_with(close) {
+                    if text[j] == b'\n' {
+                        line += 1;
+                    }
+                    j += 1;
+                }
+                i = j + open;
+                continue;
+            }
+            b'{' | b'(' | b'[' => {
+                depth += 1;
+                if depth > max {
+                    return Err(TooDeep {
+                        line,
+                        in_expression: false,
+                    });
+                }
+            }
+            b'}' | b')' | b']' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+        i += 1;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn nested_prims(n: usize) -> String {
+        let mut s = String::from("#usda 1.0\n");
+        for i in 0..n {
+            s += &format!("def Xform \"x{i}\" {{\n");
+        }
+        s += &"}\n".repeat(n);
+        s
+    }
+
+    #[test]
+    fn nested_prim_blocks_count_one_level_each() {
+        let text = nested_prims(10);
+        assert_eq!(check_nesting(text.as_bytes(), 10), Ok(()));
+        assert_eq!(
+            check_nesting(text.as_bytes(), 9),
+            Err(TooDeep {
+                line: 11,
+                in_expression: false
+            })
+        );
+    }
+
+    #[test]
+    fn brackets_in_comments_strings_and_asset_paths_do_not_count() {
+        let text = "#usda 1.0 ((((\n# {{{{\ndef \"a\" (doc = \"(((\" \n customData = { string s = '''{{\n{{''' }\n) {\n asset p = @a{b}.usda@\n asset q = @@@c(@)@@@\n}\n";
+        assert_eq!(check_nesting(text.as_bytes(), 2), Ok(()));
+        assert!(check_nesting(text.as_bytes(), 1).is_err());
+    }
+
+    #[test]
+    fn expressions_in_backquoted_strings_are_bounded_too() {
+        let deep = format!("#usda 1.0\n(\n expressionVariables = {{ string A = \"`{}`\" }}\n)\n", "(".repeat(50));
+        assert_eq!(
+            check_nesting(deep.as_bytes(), 49),
+            Err(TooDeep {
+                line: 3,
+                in_expression: true
+            })
+        );
+        assert_eq!(check_nesting(deep.as_bytes(), 50), Ok(()));
+        // Parentheses in ordinary strings are prose.
+        let prose = format!("#usda 1.0\n( doc = \"{}\" )\n", "(".repeat(50));
+        assert_eq!(check_nesting(prose.as_bytes(), 1), Ok(()));
+    }
+}
