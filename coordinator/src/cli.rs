@@ -84,6 +84,25 @@ pub struct Args {
     /// Largest texture width or height in pixels (bounds decoded image memory).
     #[arg(long, env = "FARM_MAX_TEXTURE_DIMENSION", default_value_t = ImportLimits::default().max_texture_dimension)]
     pub max_texture_dimension: u32,
+    /// Deepest nesting of glTF nodes, USD prims and USDA brackets (bounds
+    /// the readers' recursion; at most 1024).
+    #[arg(long, env = "FARM_MAX_SCENE_DEPTH", default_value_t = ImportLimits::default().max_depth)]
+    pub max_scene_depth: usize,
+    /// Most node (glTF) or prim (USD) instances a scene flattens to; a node
+    /// listed twice counts twice (bounds hierarchies with exponentially many paths).
+    #[arg(long, env = "FARM_MAX_SCENE_NODES", default_value_t = ImportLimits::default().max_nodes)]
+    pub max_scene_nodes: u64,
+    /// Most texels decoded, summed over a scene's textures (bounds texture memory).
+    #[arg(long, env = "FARM_MAX_SCENE_TEXELS", default_value_t = ImportLimits::default().max_texels)]
+    pub max_scene_texels: u64,
+    /// Most bytes of referenced files (buffers, layers, images) a scene's
+    /// import reads, each read counted (bounds copies of a file named many times).
+    #[arg(long, env = "FARM_MAX_SCENE_REFERENCED_BYTES", default_value_t = ImportLimits::default().max_referenced_bytes)]
+    pub max_scene_referenced_bytes: u64,
+    /// Longest one scene import may take, in seconds; it is stopped inside
+    /// its loops and its import slot freed.
+    #[arg(long, env = "FARM_MAX_SCENE_IMPORT_SECONDS", default_value_t = ImportLimits::default().max_import_time.as_secs_f64())]
+    pub max_scene_import_seconds: f64,
     /// File of tenants' REST tokens, one `tenant:token` a line. With no
     /// tokens at all the REST API is open (fine on loopback only).
     #[arg(long, env = "FARM_TOKENS_FILE")]
@@ -165,6 +184,13 @@ impl Args {
             max_compression_ratio: self.max_scene_compression_ratio.max(1),
             max_triangles: self.max_scene_triangles,
             max_texture_dimension: self.max_texture_dimension.max(1),
+            max_depth: self.max_scene_depth.clamp(1, farm_core::import::MAX_DEPTH),
+            max_nodes: self.max_scene_nodes.max(1),
+            max_texels: self.max_scene_texels.max(1),
+            max_referenced_bytes: self.max_scene_referenced_bytes,
+            // Too large to represent is no deadline; NaN or ≤ 0 is the shortest.
+            max_import_time: Duration::try_from_secs_f64(self.max_scene_import_seconds.max(0.001))
+                .unwrap_or(Duration::MAX),
         };
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
         c.scheduler.forget_workers_after = Duration::from_secs(self.forget_workers_after_s.max(1));

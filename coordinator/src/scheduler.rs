@@ -44,6 +44,16 @@ impl Drop for ImportGauge {
     }
 }
 
+/// Raises an import's cancel flag when its request ends, however it ends
+/// (answered, timed out, or dropped by a client that went away).
+struct CancelOnDrop(Arc<std::sync::atomic::AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
 /// Built-in scene names a job may use instead of a hash.
 pub const BUILTIN_SCENES: [&str; 3] = ["cornell-box", "cornell-seed", "furnace"];
 
@@ -1271,26 +1281,43 @@ impl Scheduler {
             ))
         })?
         .map_err(|_| FarmError::ShuttingDown)?;
-        let check = tokio::task::spawn_blocking(move || {
-            // Held by the thread, not the request: released when the import
-            // really ends, even after the request has timed out.
-            let _slot = slot;
-            let _running = ImportGauge::start();
-            let desc = import::load(name.as_deref(), &bytes, &limits).map_err(|e| match &e {
-                import::ImportError::Limit { limit, .. } if limit.is_size() => {
-                    FarmError::TooLarge(e.to_string())
-                }
-                _ => FarmError::Invalid(e.to_string()),
-            })?;
-            Scene::build(&desc).map_err(|e| FarmError::Invalid(e.to_string()))?;
-            Ok::<_, FarmError>(bytes)
-        });
-        let bytes = match tokio::time::timeout(SCENE_CHECK_TIMEOUT, check).await {
+        // The import runs on its own thread with a stack sized for the
+        // deepest nesting the limits let through (tokio's blocking threads
+        // have 2 MiB, and a thread that overflows aborts the coordinator).
+        // The budget's deadline stops the import inside its loops; a
+        // request that times out or goes away raises `cancel`, which stops
+        // it at its next check, so its slot is freed instead of held by a
+        // thread nobody waits for.
+        let cancel = CancelOnDrop(Arc::new(std::sync::atomic::AtomicBool::new(false)));
+        let budget = import::ImportBudget::new(&limits).cancelled_by(cancel.0.clone());
+        let (done, checked) = oneshot::channel();
+        import::import_thread("scene-import")
+            .spawn(move || {
+                // Held by the thread, not the request: released when the import
+                // really ends.
+                let _slot = slot;
+                let _running = ImportGauge::start();
+                let check = || {
+                    let desc = import::load_with(name.as_deref(), &bytes, budget).map_err(|e| {
+                        match &e {
+                            import::ImportError::Limit { limit, .. } if limit.is_size() => {
+                                FarmError::TooLarge(e.to_string())
+                            }
+                            _ => FarmError::Invalid(e.to_string()),
+                        }
+                    })?;
+                    Scene::build(&desc).map_err(|e| FarmError::Invalid(e.to_string()))?;
+                    Ok::<_, FarmError>(())
+                };
+                let _ = done.send(check().map(|()| bytes));
+            })
+            .map_err(|e| FarmError::Busy(format!("cannot start a scene import thread: {e}")))?;
+        let bytes = match tokio::time::timeout(SCENE_CHECK_TIMEOUT, checked).await {
             Ok(Ok(checked)) => checked?,
-            Ok(Err(e)) => {
-                return Err(FarmError::Invalid(format!(
-                    "the scene could not be imported (the importer failed: {e})"
-                )));
+            Ok(Err(_)) => {
+                return Err(FarmError::Invalid(
+                    "the scene could not be imported (the importer failed)".into(),
+                ));
             }
             Err(_) => {
                 return Err(FarmError::Invalid(format!(

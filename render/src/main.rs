@@ -117,8 +117,15 @@ fn load_scene(name: &str) -> Result<(SceneDesc, Vec<u8>), Failure> {
             BUILTIN_NAMES.join(", ")
         )));
     }
-    // References resolve next to the scene file only (checked by the loader).
-    let loaded = farm_core::import::load_file(path, &ImportLimits::default())
+    // References resolve next to the scene file only (checked by the
+    // loader), on an import thread: its stack is sized for the deepest
+    // nesting the limits allow, which the main thread's need not be.
+    let path = path.to_path_buf();
+    let loaded = farm_core::import::import_thread("scene-import")
+        .spawn(move || farm_core::import::load_file(&path, &ImportLimits::default()))
+        .map_err(|e| Failure::Scene(format!("cannot start the import thread: {e}")))?
+        .join()
+        .map_err(|_| Failure::Scene(format!("the importer failed on `{name}`")))?
         .map_err(|e| Failure::Scene(e.to_string()))?;
     Ok((loaded.desc, loaded.upload))
 }

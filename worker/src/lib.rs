@@ -542,15 +542,25 @@ impl Worker {
             )));
         }
         let t = Instant::now();
-        let scene = tokio::task::spawn_blocking(move || {
-            // The coordinator checked the upload against its limits; any format it took loads here.
-            let desc = farm_core::import::load(None, &bytes, &ImportLimits::already_checked())
-                .map_err(|e| e.to_string())?;
-            Scene::build(&desc).map_err(|e| e.to_string())
-        })
-        .await
-        .map_err(|e| SceneFetchError::Invalid(format!("scene build thread failed: {e}")))?
-        .map_err(|e| SceneFetchError::Invalid(format!("scene {hash}: {e}")))?;
+        // On an import thread, whose stack holds the deepest nesting a
+        // coordinator may accept (a blocking-pool thread's 2 MiB does not).
+        let (done, built) = tokio::sync::oneshot::channel();
+        farm_core::import::import_thread("scene-import")
+            .spawn(move || {
+                // The coordinator checked the upload against its limits; any format it took loads here.
+                let build = || {
+                    let desc =
+                        farm_core::import::load(None, &bytes, &ImportLimits::already_checked())
+                            .map_err(|e| e.to_string())?;
+                    Scene::build(&desc).map_err(|e| e.to_string())
+                };
+                let _ = done.send(build());
+            })
+            .map_err(|e| SceneFetchError::Invalid(format!("scene build thread: {e}")))?;
+        let scene = built
+            .await
+            .map_err(|_| SceneFetchError::Invalid("scene build thread failed".into()))?
+            .map_err(|e| SceneFetchError::Invalid(format!("scene {hash}: {e}")))?;
         tracing::info!(
             hash,
             build_ms = t.elapsed().as_millis() as u64,

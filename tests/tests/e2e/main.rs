@@ -10,6 +10,7 @@
 mod capacity;
 mod farm;
 mod faults;
+mod hostile_imports;
 mod limits;
 mod manifests;
 mod overhead;
