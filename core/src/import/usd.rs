@@ -663,16 +663,6 @@ impl Reader<'_> {
             })
             .transpose()?
             .unwrap_or_default();
-        let points = match self.value(prim, "points")? {
-            Some(v) => {
-                vec3_array_of(&v).ok_or_else(|| self.err(prim, "`points` is not a point3 array"))?
-            }
-            None => return Ok(()), // an empty mesh
-        };
-        // Charged before anything is built: an instanced mesh costs its
-        // triangles at every instance.
-        let triangles: u64 = counts.iter().map(|&c| (c.max(2) - 2) as u64).sum();
-        self.budget.triangles(self.file, triangles)?;
         let indices = self
             .value(prim, "faceVertexIndices")?
             .map(|v| {
@@ -691,6 +681,16 @@ impl Reader<'_> {
                 ),
             ));
         }
+        let points = match self.value(prim, "points")? {
+            Some(v) => {
+                vec3_array_of(&v).ok_or_else(|| self.err(prim, "`points` is not a point3 array"))?
+            }
+            None => return Ok(()), // an empty mesh
+        };
+        // Charged before anything is built: an instanced mesh costs its
+        // triangles at every instance.
+        let triangles: u64 = counts.iter().map(|&c| (c.max(2) - 2) as u64).sum();
+        self.budget.triangles(self.file, triangles)?;
         if let Some((i, bad)) = out_of_range(&indices, points.len()) {
             return Err(self.err(
                 prim,
