@@ -43,6 +43,32 @@ impl Default for JobLimits {
     }
 }
 
+/// The largest seed: 2^53 - 1, the largest integer every JSON client (a
+/// JavaScript `Number`, a double) holds exactly, so a seed is echoed back
+/// as given. Seeds are hashed into the sampler, so this range is as good
+/// as u64's.
+pub const MAX_SEED: u64 = (1 << 53) - 1;
+
+/// A number a request gives where an integer is wanted. Taken as any JSON
+/// number, so that one out of range or not whole is refused by name and
+/// range (`width must be an integer between 1 and 16384`) instead of by
+/// serde's type error (`invalid type: floating point 1.8e19, expected u64`).
+#[derive(Clone, Debug, Deserialize)]
+#[serde(transparent)]
+pub struct Integer(serde_json::Number);
+
+impl From<u64> for Integer {
+    fn from(v: u64) -> Self {
+        Integer(v.into())
+    }
+}
+
+/// Raw bytes: a scene file as uploaded, or an encoded image.
+// Named in the OpenAPI document only.
+#[derive(ToSchema)]
+#[schema(value_type = String, format = Binary)]
+pub struct SceneFile(pub Vec<u8>);
+
 /// Default samples per pass: a pass of a 64² tile of the reference scenes
 /// takes a second or two on a few cores.
 pub const DEFAULT_PASS_SPP: u32 = 32;
@@ -56,26 +82,38 @@ pub struct CreateJobRequest {
     /// A built-in scene name (`cornell-box`, `cornell-seed`, `furnace`) or
     /// the hash returned by `POST /api/v1/scenes`.
     pub scene: String,
-    pub width: u64,
-    pub height: u64,
+    /// Image width in pixels.
+    #[schema(value_type = u32, minimum = 1)]
+    pub width: Integer,
+    /// Image height in pixels.
+    #[schema(value_type = u32, minimum = 1)]
+    pub height: Integer,
     /// Target samples per pixel.
-    pub spp: u64,
+    #[schema(value_type = u32, minimum = 1)]
+    pub spp: Integer,
     /// Maximum path segments (default 8).
-    pub max_depth: Option<u64>,
+    #[schema(value_type = Option<u32>, minimum = 1)]
+    pub max_depth: Option<Integer>,
     /// Russian roulette start depth (default 5).
-    pub rr_depth: Option<u64>,
+    #[schema(value_type = Option<u32>, minimum = 1)]
+    pub rr_depth: Option<Integer>,
     /// `direct`, `path-bsdf`, `path-nee` or `path` (default).
     pub integrator: Option<String>,
     /// `solid-angle` (default) or `area`.
     pub rect_light_sampling: Option<String>,
-    pub seed: Option<u64>,
+    /// Sampler seed (default 0), at most 2^53 - 1 so every JSON client
+    /// holds it exactly.
+    #[schema(value_type = Option<u64>, minimum = 0, maximum = 9007199254740991_u64)]
+    pub seed: Option<Integer>,
     /// Replaces the scene's camera.
     #[schema(value_type = Option<Object>)]
     pub camera: Option<serde_json::Value>,
     /// Samples per pass (default 32).
-    pub pass_spp: Option<u64>,
+    #[schema(value_type = Option<u32>, minimum = 1)]
+    pub pass_spp: Option<Integer>,
     /// Tile edge in pixels (default 64).
-    pub tile_size: Option<u64>,
+    #[schema(value_type = Option<u32>, minimum = 8, maximum = 512)]
+    pub tile_size: Option<Integer>,
     /// Higher runs first (default 0).
     pub priority: Option<i32>,
     /// A label for the job.
@@ -97,25 +135,40 @@ pub struct JobSpec {
     pub name: Option<String>,
 }
 
-fn bounded(field: &str, value: u64, min: u64, max: u64) -> Result<u32, FarmError> {
-    if value < min || value > max {
-        return Err(FarmError::Invalid(format!(
-            "{field} must be between {min} and {max}, got {value}"
-        )));
+/// `value` as an integer in `min..=max` (`max` at most `u32::MAX`), or a
+/// message naming the field and its range.
+pub fn bounded(field: &str, value: &Integer, min: u64, max: u64) -> Result<u32, FarmError> {
+    let max = max.min(u32::MAX as u64);
+    match value.0.as_u64() {
+        Some(v) if (min..=max).contains(&v) => Ok(v as u32),
+        _ => Err(FarmError::Invalid(format!(
+            "{field} must be an integer between {min} and {max}, got {}",
+            value.0
+        ))),
     }
-    Ok(value as u32)
+}
+
+/// The seed, bounded by [`MAX_SEED`].
+fn seed(value: &Integer) -> Result<u64, FarmError> {
+    match value.0.as_u64() {
+        Some(v) if v <= MAX_SEED => Ok(v),
+        _ => Err(FarmError::Invalid(format!(
+            "seed must be an integer between 0 and {MAX_SEED} (2^53 - 1, the largest integer every JSON client holds exactly), got {}",
+            value.0
+        ))),
+    }
 }
 
 impl CreateJobRequest {
     pub fn validate(self, tenant: Tenant, limits: &JobLimits) -> Result<JobSpec, FarmError> {
-        let width = bounded("width", self.width, 1, limits.render.max_width as u64)?;
-        let height = bounded("height", self.height, 1, limits.render.max_height as u64)?;
-        let spp = bounded("spp", self.spp, 1, limits.max_spp as u64)?;
+        let width = bounded("width", &self.width, 1, limits.render.max_width as u64)?;
+        let height = bounded("height", &self.height, 1, limits.render.max_height as u64)?;
+        let spp = bounded("spp", &self.spp, 1, limits.max_spp as u64)?;
         let mut settings = RenderSettings::new(width, height);
-        if let Some(d) = self.max_depth {
+        if let Some(d) = &self.max_depth {
             settings.max_depth = bounded("max_depth", d, 1, limits.render.max_depth as u64)?;
         }
-        if let Some(d) = self.rr_depth {
+        if let Some(d) = &self.rr_depth {
             settings.rr_depth = bounded("rr_depth", d, 1, u32::MAX as u64)?;
         }
         if let Some(name) = &self.integrator {
@@ -132,7 +185,7 @@ impl CreateJobRequest {
                     ))
                 })?;
         }
-        settings.seed = self.seed.unwrap_or(0);
+        settings.seed = self.seed.as_ref().map(seed).transpose()?.unwrap_or(0);
         if let Some(camera) = self.camera {
             let camera: CameraDesc = serde_json::from_value(camera)
                 .map_err(|e| FarmError::Invalid(format!("camera: {e}")))?;
@@ -141,11 +194,11 @@ impl CreateJobRequest {
         settings
             .validate(&limits.render)
             .map_err(|e| FarmError::Invalid(e.to_string()))?;
-        let pass_spp = match self.pass_spp {
+        let pass_spp = match &self.pass_spp {
             Some(p) => bounded("pass_spp", p, 1, limits.max_spp as u64)?,
             None => DEFAULT_PASS_SPP.min(spp),
         };
-        let tile_size = match self.tile_size {
+        let tile_size = match &self.tile_size {
             Some(t) => bounded(
                 "tile_size",
                 t,
@@ -182,17 +235,43 @@ pub fn tasks_of(width: u32, height: u32, tile_size: u32, spp: u32, pass_spp: u32
     tiles * spp.div_ceil(pass_spp) as u64
 }
 
-/// `POST /api/v1/jobs/{id}/extend`: exactly one of the two.
-#[derive(Debug, Deserialize, ToSchema)]
+/// `POST /api/v1/jobs/{id}/extend`: exactly one of the three (its schema
+/// is [`ExtendBody`]; this struct lets the handler say which is missing or
+/// doubled rather than serde's "no variant matched").
+#[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExtendRequest {
     /// The new total spp.
-    pub spp: Option<u64>,
+    pub spp: Option<Integer>,
     /// Samples per pixel to add to the current target.
-    pub add_spp: Option<u64>,
+    pub add_spp: Option<Integer>,
     /// A noise target (mean relative standard error of a tile's pixels,
     /// e.g. 0.02): only tiles above it get more passes.
     pub noise: Option<f64>,
+}
+
+/// The OpenAPI schema of [`ExtendRequest`]: exactly one of its fields.
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(untagged)]
+#[schema(as = ExtendRequest)]
+pub enum ExtendBody {
+    /// A new total spp, above the current target.
+    Total {
+        #[schema(minimum = 1)]
+        spp: u32,
+    },
+    /// Samples per pixel to add to the current target.
+    Add {
+        #[schema(minimum = 1)]
+        add_spp: u32,
+    },
+    /// A noise target (mean relative standard error of a tile's pixels,
+    /// e.g. 0.02): only tiles above it get more passes, and only if the
+    /// spp it would take stays within the farm's limit.
+    Noise {
+        #[schema(exclusive_minimum = 0.0)]
+        noise: f64,
+    },
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, ToSchema)]

@@ -202,11 +202,43 @@ pub struct Access {
     pub metrics_token: Option<Token>,
 }
 
+/// What a request's `Authorization` header holds.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Presented<'a> {
+    /// No header at all.
+    Missing,
+    /// A header with bytes outside visible ASCII: no token can match it.
+    NotAscii,
+    /// A header of another scheme (`Basic ...`) or without a token.
+    NotBearer,
+    /// The token of `Bearer <token>`.
+    Bearer(&'a str),
+}
+
+/// Reads the `Authorization` header, telling each way it can be wrong.
+pub fn presented(headers: &HeaderMap) -> Presented<'_> {
+    let Some(value) = headers.get(header::AUTHORIZATION) else {
+        return Presented::Missing;
+    };
+    let Ok(value) = value.to_str() else {
+        return Presented::NotAscii;
+    };
+    match value.split_once(' ') {
+        Some((scheme, token))
+            if scheme.eq_ignore_ascii_case("bearer") && !token.trim().is_empty() =>
+        {
+            Presented::Bearer(token.trim())
+        }
+        _ => Presented::NotBearer,
+    }
+}
+
 /// The token of an `Authorization: Bearer <token>` header.
 pub fn bearer(headers: &HeaderMap) -> Option<&str> {
-    let value = headers.get(header::AUTHORIZATION)?.to_str().ok()?;
-    let (scheme, token) = value.split_once(' ')?;
-    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
+    match presented(headers) {
+        Presented::Bearer(t) => Some(t),
+        _ => None,
+    }
 }
 
 fn unauthorized(message: &str) -> Response {
@@ -226,13 +258,23 @@ pub async fn require_tenant(
     let tenant = if tokens.is_empty() {
         Tenant::default()
     } else {
-        match bearer(request.headers()) {
-            None => {
+        match presented(request.headers()) {
+            Presented::Missing => {
                 return unauthorized(
                     "missing bearer token: send `Authorization: Bearer <token>` with your tenant's token",
                 );
             }
-            Some(t) => match tokens.tenant_of(t) {
+            Presented::NotAscii => {
+                return unauthorized(
+                    "the bearer token is not valid ASCII: tokens are visible ASCII characters; check that the header holds the token your farm administrator gave you",
+                );
+            }
+            Presented::NotBearer => {
+                return unauthorized(
+                    "the Authorization header is not `Bearer <token>`: send your tenant's token with the Bearer scheme",
+                );
+            }
+            Presented::Bearer(t) => match tokens.tenant_of(t) {
                 Some(tenant) => tenant,
                 None => {
                     return unauthorized(
@@ -366,5 +408,13 @@ mod tests {
         assert_eq!(bearer(&h), Some("abc"));
         h.insert(header::AUTHORIZATION, "Basic abc".parse().unwrap());
         assert_eq!(bearer(&h), None);
+        assert_eq!(presented(&h), Presented::NotBearer);
+        h.insert(
+            header::AUTHORIZATION,
+            HeaderValue::from_bytes("Bearer t\u{f6}ken".as_bytes()).unwrap(),
+        );
+        assert_eq!(presented(&h), Presented::NotAscii);
+        h.remove(header::AUTHORIZATION);
+        assert_eq!(presented(&h), Presented::Missing);
     }
 }

@@ -103,6 +103,31 @@ pub struct Args {
     /// REST requests handled at once; more are refused with 429.
     #[arg(long, env = "FARM_MAX_CONCURRENT_REQUESTS", default_value_t = 256)]
     pub max_concurrent_requests: usize,
+    /// REST requests one tenant may have in handlers at once (its share of
+    /// --max-concurrent-requests); more are refused with 429.
+    #[arg(long, env = "FARM_MAX_CONCURRENT_REQUESTS_PER_TENANT", default_value_t = 64)]
+    pub max_concurrent_requests_per_tenant: usize,
+    /// Largest REST request head (request line and headers) in bytes; more gets 431.
+    #[arg(long, env = "FARM_MAX_HEADER_BYTES", default_value_t = 64 << 10)]
+    pub max_header_bytes: usize,
+    /// Milliseconds a client has to send a request head, from its first
+    /// byte (or from connecting); slower connections are closed.
+    #[arg(long, env = "FARM_HEADER_TIMEOUT_MS", default_value_t = 10_000)]
+    pub header_timeout_ms: u64,
+    /// Milliseconds a REST request body may take to arrive after its head
+    /// (408 after that); gRPC calls get this plus the longest lease long-poll.
+    #[arg(long, env = "FARM_BODY_TIMEOUT_MS", default_value_t = 60_000)]
+    pub body_timeout_ms: u64,
+    /// Milliseconds a connection may sit with no request in progress and
+    /// nothing from its peer before it is closed.
+    #[arg(long, env = "FARM_IDLE_TIMEOUT_MS", default_value_t = 60_000)]
+    pub idle_timeout_ms: u64,
+    /// Connections open at once on both listeners; never more than the
+    /// descriptor limit (ulimit -n) less a reserve. When all are in use,
+    /// the longest-idle REST connection is closed for a new one, or the new
+    /// one is refused (REST: 503).
+    #[arg(long, env = "FARM_MAX_CONNECTIONS", default_value_t = 4096)]
+    pub max_connections: usize,
     /// Jobs each tenant may submit per second (sustained); unset: unlimited.
     #[arg(long, env = "FARM_SUBMIT_RATE")]
     pub submit_rate: Option<f64>,
@@ -143,6 +168,18 @@ impl Args {
         c.access.metrics_token = self.metrics_token.as_deref().map(Token::new).transpose()?;
         c.limits.max_request_bytes = self.max_request_bytes.max(1);
         c.limits.max_concurrent_requests = self.max_concurrent_requests.max(1);
+        c.limits.max_concurrent_requests_per_tenant =
+            self.max_concurrent_requests_per_tenant.max(1);
+        // Below what hyper buffers, so an oversized head gets our JSON 431.
+        c.limits.max_header_bytes = self
+            .max_header_bytes
+            .clamp(1 << 10, crate::serve::HEADER_BUFFER_BYTES / 2);
+        c.limits.body_timeout = Duration::from_millis(self.body_timeout_ms.max(1));
+        c.limits.connections = crate::serve::ConnectionLimits {
+            header_timeout: Duration::from_millis(self.header_timeout_ms.max(1)),
+            idle_timeout: Duration::from_millis(self.idle_timeout_ms.max(1)),
+            max_connections: Some(self.max_connections.max(1)),
+        };
         c.limits.submit_rate = self.submit_rate;
         c.limits.submit_burst = self.submit_burst.max(1);
         c.limits.grpc_max_message_bytes = self.grpc_max_message_bytes.max(1 << 16);

@@ -2,17 +2,24 @@
 //! readiness and Prometheus metrics.
 //!
 //! Everything under `/api/v1` except `healthz` and `openapi.json` goes
-//! through the tenant's bearer token (`auth`) and the concurrency limit
-//! (`limits`); `/healthz`, `/readyz` and `/metrics` stay reachable for
-//! probes and scrapers (`/metrics` may have a token of its own).
+//! through the tenant's bearer token (`auth`), then its admission (`limits`:
+//! the body read under a deadline, then a permit of the tenant's and of the
+//! coordinator's); `/healthz`, `/readyz` and `/metrics` stay reachable for
+//! probes and scrapers (`/metrics` may have a token of its own). Every
+//! request's head is bounded first, and every error answer is JSON, the
+//! framework's own included.
+//!
+//! [`ROUTES`] says which statuses each operation can answer; the OpenAPI
+//! document adds those of the middleware ([`MIDDLEWARE_STATUSES`]) to every
+//! operation, and the e2e suite holds the served document to both.
 
 use std::convert::Infallible;
-use std::sync::{Arc, OnceLock};
+use std::sync::OnceLock;
 use std::time::Instant;
 
 use axum::extract::rejection::{BytesRejection, JsonRejection};
 use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Path, Query, Request, State};
-use axum::http::{StatusCode, header};
+use axum::http::{Method, StatusCode, header};
 use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
@@ -24,12 +31,13 @@ use futures_util::Stream;
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 use serde::Deserialize;
 use serde::de::DeserializeOwned;
-use tokio::sync::{Semaphore, broadcast, watch};
-use utoipa::OpenApi;
+use tokio::sync::{broadcast, watch};
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme};
+use utoipa::{Modify, OpenApi};
 
 use crate::api::{
-    CreateJobRequest, ErrorBody, ExtendRequest, JobStateView, JobView, SceneCreated, TaskView,
-    WorkerView,
+    CreateJobRequest, ErrorBody, ExtendBody, ExtendRequest, JobStateView, JobView, SceneCreated,
+    SceneFile, TaskView, WorkerView,
 };
 use crate::auth::{self, Access, Tenant};
 use crate::error::{ApiError, FarmError};
@@ -115,9 +123,10 @@ pub fn metrics_handle() -> PrometheusHandle {
         healthz,
         readyz
     ),
+    modifiers(&Documented),
     components(schemas(
         CreateJobRequest,
-        ExtendRequest,
+        ExtendBody,
         JobView,
         JobStateView,
         WorkerView,
@@ -128,9 +137,198 @@ pub fn metrics_handle() -> PrometheusHandle {
 )]
 struct ApiDoc;
 
+/// One operation of the API as [`ROUTES`] lists it.
+#[derive(Clone, Copy, Debug)]
+pub struct RouteStatuses {
+    /// Lower-case HTTP method, as OpenAPI spells it.
+    pub method: &'static str,
+    /// The path template, as OpenAPI spells it.
+    pub path: &'static str,
+    /// Behind `auth::require_tenant` and `limits::admit`.
+    pub protected: bool,
+    /// What its handler and extractors can answer (the middleware's are
+    /// [`MIDDLEWARE_STATUSES`]).
+    pub statuses: &'static [u16],
+}
+
+const fn route(
+    method: &'static str,
+    path: &'static str,
+    protected: bool,
+    statuses: &'static [u16],
+) -> RouteStatuses {
+    RouteStatuses {
+        method,
+        path,
+        protected,
+        statuses,
+    }
+}
+
+/// Every operation and the statuses its handler can answer: 400 for a path
+/// segment that is not UTF-8 or a malformed query or JSON, 404 for an id
+/// the tenant does not own, 409 for a job state that forbids the action,
+/// 415 for a JSON body without its content type, 422 for a request the
+/// farm refuses, 429 for the submission rate, 503 while shutting down or
+/// out of import slots.
+pub const ROUTES: &[RouteStatuses] = &[
+    route("post", "/api/v1/scenes", true, &[201, 400, 413, 422, 503]),
+    route("get", "/api/v1/scenes/{hash}", true, &[200, 400, 404]),
+    route(
+        "post",
+        "/api/v1/jobs",
+        true,
+        &[201, 400, 404, 415, 422, 429, 503],
+    ),
+    route("get", "/api/v1/jobs", true, &[200]),
+    route("get", "/api/v1/jobs/{id}", true, &[200, 400, 404]),
+    route("delete", "/api/v1/jobs/{id}", true, &[204, 400, 404, 503]),
+    route(
+        "post",
+        "/api/v1/jobs/{id}/extend",
+        true,
+        &[200, 400, 404, 409, 415, 422, 503],
+    ),
+    route(
+        "post",
+        "/api/v1/jobs/{id}/cancel",
+        true,
+        &[200, 400, 404, 409, 503],
+    ),
+    route("get", "/api/v1/jobs/{id}/image.exr", true, &[200, 400, 404]),
+    route(
+        "get",
+        "/api/v1/jobs/{id}/image.png",
+        true,
+        &[200, 400, 404, 422],
+    ),
+    route("get", "/api/v1/jobs/{id}/events", true, &[200, 400, 404]),
+    route("get", "/api/v1/workers", true, &[200]),
+    route("get", "/api/v1/healthz", false, &[200]),
+    route("get", "/readyz", false, &[200, 503]),
+];
+
+/// What the middleware and the connection layer can answer on any
+/// operation (`(status, protected operations only)`): 401 without a known
+/// token, 408 for a body slower than the body deadline, 413 for a body over
+/// the limit, 429 when the tenant's or the coordinator's permits are in use
+/// (`limits::admit`); 431 for an oversized head (`limits::limit_head`); 500
+/// for a store failure; 503 when every connection is busy (`serve`).
+pub const MIDDLEWARE_STATUSES: &[(u16, bool)] = &[
+    (401, true),
+    (408, true),
+    (413, true),
+    (429, true),
+    (431, false),
+    (500, false),
+    (503, false),
+];
+
+/// Every status `method path` can answer; `None` for an unknown operation.
+pub fn statuses_of(method: &str, path: &str) -> Option<Vec<u16>> {
+    let r = ROUTES
+        .iter()
+        .find(|r| r.method == method && r.path == path)?;
+    let mut all: Vec<u16> = r.statuses.to_vec();
+    all.extend(
+        MIDDLEWARE_STATUSES
+            .iter()
+            .filter(|(_, protected_only)| r.protected || !protected_only)
+            .map(|(s, _)| *s),
+    );
+    all.sort_unstable();
+    all.dedup();
+    Some(all)
+}
+
+/// The routes whose bodies are scene uploads (the rest are JSON requests).
+static UPLOAD_ROUTES: [(Method, &str); 1] = [(Method::POST, "/api/v1/scenes")];
+
+/// The document's security scheme, applied to the protected operations,
+/// and the middleware's statuses added to every operation.
+struct Documented;
+
+impl Modify for Documented {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::schema::{AdditionalProperties, Schema};
+        use utoipa::openapi::{RefOr, ResponseBuilder, content::ContentBuilder};
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some(
+                        "the tenant's token (--tokens-file / FARM_TOKENS); a farm without tokens is open",
+                    ))
+                    .build(),
+            ),
+        );
+        // The server refuses unknown fields in an extend body, as in every
+        // other: say so in each alternative (utoipa reads serde's
+        // `deny_unknown_fields` on structs only).
+        if let Some(RefOr::T(Schema::OneOf(one_of))) = components.schemas.get_mut("ExtendRequest")
+        {
+            for item in &mut one_of.items {
+                if let RefOr::T(Schema::Object(o)) = item {
+                    o.additional_properties = Some(Box::new(AdditionalProperties::FreeForm(false)));
+                }
+            }
+        }
+        for (path, item) in openapi.paths.paths.iter_mut() {
+            let operations = [
+                ("get", item.get.as_mut()),
+                ("post", item.post.as_mut()),
+                ("delete", item.delete.as_mut()),
+            ];
+            for (method, op) in operations {
+                let Some(op) = op else { continue };
+                let Some(r) = ROUTES.iter().find(|r| r.method == method && r.path == path) else {
+                    continue;
+                };
+                if r.protected {
+                    op.security = Some(vec![SecurityRequirement::new(
+                        "bearer",
+                        Vec::<String>::new(),
+                    )]);
+                }
+                for (status, protected_only) in MIDDLEWARE_STATUSES {
+                    if *protected_only && !r.protected {
+                        continue;
+                    }
+                    let key = status.to_string();
+                    if op.responses.responses.contains_key(&key) {
+                        continue;
+                    }
+                    let reason = StatusCode::from_u16(*status)
+                        .ok()
+                        .and_then(|s| s.canonical_reason())
+                        .unwrap_or("error");
+                    let response = ResponseBuilder::new()
+                        .description(format!("{reason}: the `error` field says why"))
+                        .content(
+                            "application/json",
+                            ContentBuilder::new()
+                                .schema(Some(RefOr::Ref(utoipa::openapi::Ref::from_schema_name(
+                                    "ErrorBody",
+                                ))))
+                                .build(),
+                        )
+                        .build();
+                    op.responses.responses.insert(key, RefOr::T(response));
+                }
+            }
+        }
+    }
+}
+
 pub fn router(state: AppState) -> Router {
     let scene_limit = state.max_scene_bytes;
-    let permits = Arc::new(Semaphore::new(state.limits.max_concurrent_requests.max(1)));
+    let admission = limits::Admission::new(&state.limits, &UPLOAD_ROUTES, scene_limit);
+    let head = limits::HeadLimits {
+        max_bytes: state.limits.max_header_bytes,
+        max_fields: state.limits.max_header_count,
+    };
     let protected = Router::new()
         .route(
             "/scenes",
@@ -145,11 +343,12 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}/image.png", get(image_png))
         .route("/jobs/{id}/events", get(job_events))
         .route("/workers", get(list_workers))
+        // Inside out: the tenant is known before its body is read.
+        .route_layer(middleware::from_fn_with_state(admission, limits::admit))
         .route_layer(middleware::from_fn_with_state(
             state.access.tenants.clone(),
             auth::require_tenant,
-        ))
-        .route_layer(middleware::from_fn_with_state(permits, limits::concurrency));
+        ));
     let api = protected
         .route("/healthz", get(healthz))
         .route("/openapi.json", get(openapi));
@@ -170,7 +369,43 @@ pub fn router(state: AppState) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.limits.max_request_bytes))
+        .layer(middleware::from_fn_with_state(head, limits::limit_head))
+        .layer(middleware::from_fn(json_errors))
         .with_state(state)
+}
+
+/// Middleware: every error answer is JSON (`{"error": ...}`). The handlers'
+/// already are; this converts the framework's own, whose bodies are plain
+/// text or empty (a path segment that is not UTF-8, a query that does not
+/// parse), keeping their status and headers (`Allow`, `Retry-After`).
+async fn json_errors(request: Request, next: Next) -> Response {
+    let response = next.run(request).await;
+    let status = response.status();
+    let is_json = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return response;
+    }
+    let (parts, body) = response.into_parts();
+    let text = axum::body::to_bytes(body, 64 << 10)
+        .await
+        .map(|b| String::from_utf8_lossy(&b).trim().to_string())
+        .unwrap_or_default();
+    let message = if text.is_empty() {
+        status.canonical_reason().unwrap_or("error").to_string()
+    } else {
+        text
+    };
+    let mut converted = ApiError::request(status, message).into_response();
+    for (name, value) in &parts.headers {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            converted.headers_mut().insert(name, value.clone());
+        }
+    }
+    converted
 }
 
 /// Middleware: every request's latency, by route template and status.
@@ -269,8 +504,13 @@ struct UploadQuery {
 
 #[utoipa::path(post, path = "/api/v1/scenes",
     params(("name" = Option<String>, Query, description = "file name, for error messages")),
-    request_body(content = Vec<u8>, description = "one scene file (our JSON, glTF, GLB, OBJ, USDA, USDC) or a zip/usdz bundle holding the scene first and the files it references", content_type = "application/octet-stream"),
-    responses((status = 201, body = SceneCreated), (status = 422, body = ErrorBody), (status = 413, body = ErrorBody)))]
+    request_body(content = inline(SceneFile), description = "one scene file (our JSON, glTF, GLB, OBJ, USDA, USDC) or a zip/usdz bundle holding the scene first and the files it references", content_type = "application/octet-stream"),
+    responses(
+        (status = 201, description = "stored (or already stored): name the scene by `hash` in jobs", body = SceneCreated),
+        (status = 400, description = "a query parameter does not parse", body = ErrorBody),
+        (status = 413, description = "the upload, or what it decompresses to, is over a limit", body = ErrorBody),
+        (status = 422, description = "the scene does not load: the message says where", body = ErrorBody),
+        (status = 503, description = "every import slot is busy, or the coordinator is stopping: retry", body = ErrorBody)))]
 async fn upload_scene(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -289,8 +529,11 @@ async fn upload_scene(
     Ok((StatusCode::CREATED, Json(SceneCreated { hash })))
 }
 
-#[utoipa::path(get, path = "/api/v1/scenes/{hash}", params(("hash" = String, Path)),
-    responses((status = 200, description = "the scene description"), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/scenes/{hash}", params(("hash" = String, Path, description = "the scene's SHA-256, as uploading returned it")),
+    responses(
+        (status = 200, description = "the scene's bytes as uploaded", content_type = "application/octet-stream", body = inline(SceneFile)),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
+        (status = 404, description = "no scene of this tenant has this hash", body = ErrorBody)))]
 async fn get_scene(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -311,7 +554,14 @@ async fn get_scene(
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs", request_body = CreateJobRequest,
-    responses((status = 201, body = JobView), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 422, body = ErrorBody), (status = 429, body = ErrorBody)))]
+    responses(
+        (status = 201, description = "the job, queued", body = JobView),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 404, description = "no such scene", body = ErrorBody),
+        (status = 415, description = "the body is not sent as `application/json`", body = ErrorBody),
+        (status = 422, description = "the request asks for something this farm will not render: the message names the field", body = ErrorBody),
+        (status = 429, description = "the tenant submits faster than its rate; `Retry-After` says when to retry", body = ErrorBody),
+        (status = 503, description = "the coordinator is stopping", body = ErrorBody)))]
 async fn create_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -342,13 +592,16 @@ async fn create_job(
     Ok((StatusCode::CREATED, Json(view)))
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs", responses((status = 200, body = Vec<JobView>)))]
+#[utoipa::path(get, path = "/api/v1/jobs", responses((status = 200, description = "the tenant's jobs", body = Vec<JobView>)))]
 async fn list_jobs(State(app): State<AppState>, tenant: Tenant) -> Json<Vec<JobView>> {
     Json(app.scheduler.jobs(&tenant))
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path)),
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path, description = "the job's id")),
+    responses(
+        (status = 200, description = "the job", body = JobView),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody)))]
 async fn get_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -357,8 +610,15 @@ async fn get_job(
     Ok(Json(app.scheduler.job(app.job_of(&tenant, &id)?)?))
 }
 
-#[utoipa::path(post, path = "/api/v1/jobs/{id}/extend", params(("id" = String, Path)), request_body = ExtendRequest,
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)))]
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/extend", params(("id" = String, Path, description = "the job's id")), request_body = ExtendBody,
+    responses(
+        (status = 200, description = "the job with its new target", body = JobView),
+        (status = 400, description = "the path is not valid UTF-8 or the body is not JSON", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody),
+        (status = 409, description = "the job failed or was cancelled", body = ErrorBody),
+        (status = 415, description = "the body is not sent as `application/json`", body = ErrorBody),
+        (status = 422, description = "not exactly one field, or a target the farm will not render: the message says which", body = ErrorBody),
+        (status = 503, description = "the coordinator is stopping", body = ErrorBody)))]
 async fn extend_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -366,9 +626,17 @@ async fn extend_job(
     ApiJson(request): ApiJson<ExtendRequest>,
 ) -> Result<Json<JobView>, ApiError> {
     let job = app.job_of(&tenant, &id)?;
+    let limits = app.scheduler.config().limits;
     let to = match (request.spp, request.add_spp, request.noise) {
-        (Some(spp), None, None) => ExtendTo::Total(spp),
-        (None, Some(add), None) => ExtendTo::Add(add),
+        (Some(spp), None, None) => {
+            ExtendTo::Total(crate::api::bounded("spp", &spp, 1, limits.max_spp as u64)? as u64)
+        }
+        (None, Some(add), None) => ExtendTo::Add(crate::api::bounded(
+            "add_spp",
+            &add,
+            1,
+            limits.max_spp as u64,
+        )? as u64),
         (None, None, Some(noise)) => ExtendTo::Noise(noise),
         _ => {
             return Err(FarmError::Invalid(
@@ -380,8 +648,13 @@ async fn extend_job(
     Ok(Json(app.scheduler.extend(job, to).await?))
 }
 
-#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", params(("id" = String, Path)),
-    responses((status = 200, body = JobView), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)))]
+#[utoipa::path(post, path = "/api/v1/jobs/{id}/cancel", params(("id" = String, Path, description = "the job's id")),
+    responses(
+        (status = 200, description = "the job, cancelled", body = JobView),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody),
+        (status = 409, description = "the job has already ended", body = ErrorBody),
+        (status = 503, description = "the coordinator is stopping", body = ErrorBody)))]
 async fn cancel_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -390,8 +663,12 @@ async fn cancel_job(
     Ok(Json(app.scheduler.cancel(app.job_of(&tenant, &id)?).await?))
 }
 
-#[utoipa::path(delete, path = "/api/v1/jobs/{id}", params(("id" = String, Path)),
-    responses((status = 204), (status = 404, body = ErrorBody)))]
+#[utoipa::path(delete, path = "/api/v1/jobs/{id}", params(("id" = String, Path, description = "the job's id")),
+    responses(
+        (status = 204, description = "deleted with its image"),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody),
+        (status = 503, description = "the coordinator is stopping", body = ErrorBody)))]
 async fn delete_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -401,8 +678,11 @@ async fn delete_job(
     Ok(StatusCode::NO_CONTENT)
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.exr", params(("id" = String, Path)),
-    responses((status = 200, description = "OpenEXR: beauty, variance and sample-count layers", content_type = "image/x-exr"), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.exr", params(("id" = String, Path, description = "the job's id")),
+    responses(
+        (status = 200, description = "OpenEXR: beauty, variance and sample-count layers", content_type = "image/x-exr", body = inline(SceneFile)),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody)))]
 async fn image_exr(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -437,8 +717,12 @@ struct PngQuery {
     exposure: Option<f32>,
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path), ("exposure" = Option<f32>, Query)),
-    responses((status = 200, description = "tonemapped sRGB preview", content_type = "image/png"), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path, description = "the job's id"), ("exposure" = Option<f32>, Query, description = "exposure in stops (default 0)")),
+    responses(
+        (status = 200, description = "tonemapped sRGB preview", content_type = "image/png", body = inline(SceneFile)),
+        (status = 400, description = "the path is not valid UTF-8 or `exposure` is not a number", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody),
+        (status = 422, description = "`exposure` is not finite", body = ErrorBody)))]
 async fn image_png(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -465,8 +749,11 @@ async fn image_png(
     Ok(([(header::CONTENT_TYPE, "image/png")], bytes).into_response())
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/events", params(("id" = String, Path)),
-    responses((status = 200, description = "server-sent events: one JobView per change, named by the job state", content_type = "text/event-stream"), (status = 404, body = ErrorBody)))]
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/events", params(("id" = String, Path, description = "the job's id")),
+    responses(
+        (status = 200, description = "server-sent events: one JobView per change, named by the job state", content_type = "text/event-stream"),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
+        (status = 404, description = "the tenant has no such job", body = ErrorBody)))]
 async fn job_events(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -520,7 +807,7 @@ fn view_event(view: &JobView) -> Event {
         .data(serde_json::to_string(view).expect("views serialise"))
 }
 
-#[utoipa::path(get, path = "/api/v1/workers", responses((status = 200, body = Vec<WorkerView>)))]
+#[utoipa::path(get, path = "/api/v1/workers", responses((status = 200, description = "the registered workers", body = Vec<WorkerView>)))]
 async fn list_workers(State(app): State<AppState>) -> Json<Vec<WorkerView>> {
     Json(app.scheduler.workers())
 }
@@ -532,7 +819,7 @@ async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({ "status": "ok", "renderer": farm_core::RENDERER }))
 }
 
-#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "store open, accepting work"), (status = 503, body = ErrorBody)))]
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "store open, accepting work"), (status = 503, description = "stopping, or the store does not answer", body = ErrorBody)))]
 async fn readyz(State(app): State<AppState>) -> Result<Json<serde_json::Value>, ApiError> {
     if *app.shutdown.borrow() {
         return Err(FarmError::ShuttingDown.into());

@@ -14,6 +14,7 @@ pub mod http;
 pub mod job;
 pub mod limits;
 pub mod scheduler;
+pub mod serve;
 pub mod store;
 pub mod tls;
 
@@ -157,6 +158,15 @@ pub async fn run(
         })
     };
 
+    // One budget of connections for both listeners, below the descriptor
+    // limit.
+    let connections = serve::Connections::new(config.limits.connections);
+    tracing::info!(
+        max_connections = connections.max(),
+        "connection budget (both listeners)"
+    );
+    let timeouts = config.limits.connections;
+
     let max_message = config.limits.grpc_max_message_bytes;
     let service = InterceptedService::new(
         FarmServer::new(grpc::FarmService::new(scheduler.clone()))
@@ -164,7 +174,15 @@ pub async fn run(
             .max_encoding_message_size(max_message),
         auth::WorkerAuth::new(config.access.worker_token.clone()),
     );
-    let mut grpc_builder = tonic::transport::Server::builder();
+    // A call must end within the body deadline plus the longest lease
+    // long-poll it may legitimately wait; pings every third of the idle
+    // timeout keep live workers' connections from looking idle (the
+    // `serve` layer closes silent ones) and find dead peers.
+    let ping = (timeouts.idle_timeout / 3).max(Duration::from_millis(100));
+    let mut grpc_builder = tonic::transport::Server::builder()
+        .timeout(config.limits.body_timeout + config.scheduler.max_lease_wait)
+        .http2_keepalive_interval(Some(ping))
+        .http2_keepalive_timeout(Some(ping));
     if let Some(m) = &tls {
         grpc_builder = grpc_builder.tls_config(m.grpc_config())?;
     }
@@ -172,10 +190,10 @@ pub async fn run(
         grpc_builder
             .add_service(service)
             .serve_with_incoming_shutdown(
-                // No Nagle: small responses would otherwise wait for the
-                // client's delayed ACK (~40 ms per call).
-                tonic::transport::server::TcpIncoming::from(listeners.grpc)
-                    .with_nodelay(Some(true)),
+                // No Nagle (set per socket there): small responses would
+                // otherwise wait for the client's delayed ACK (~40 ms per
+                // call).
+                serve::grpc_incoming(listeners.grpc, connections.clone()),
                 stopped(servers_rx.clone()),
             ),
     );
@@ -197,22 +215,14 @@ pub async fn run(
         limits: config.limits.clone(),
     };
     let router = http::router(state);
-    let http_stop = stopped(servers_rx.clone());
-    let http_server = match &tls {
-        Some(m) => tokio::spawn(
-            axum::serve(
-                tls::TlsListener::new(listeners.http, m.http_acceptor()?)?,
-                router,
-            )
-            .with_graceful_shutdown(http_stop)
-            .into_future(),
-        ),
-        None => tokio::spawn(
-            axum::serve(listeners.http, router)
-                .with_graceful_shutdown(http_stop)
-                .into_future(),
-        ),
-    };
+    let acceptor = tls.as_ref().map(|m| m.http_acceptor()).transpose()?;
+    let http_server = tokio::spawn(serve::serve_http(
+        listeners.http,
+        acceptor,
+        router,
+        connections,
+        servers_rx.clone(),
+    ));
 
     let mut workers = Vec::new();
     if config.local_workers > 0 {

@@ -1,16 +1,19 @@
-//! Limits that protect the coordinator from its callers: how many REST
-//! requests run at once, and how fast each tenant may submit jobs. Body and
-//! gRPC message sizes are set where the servers are built (`http`, `run`).
+//! Limits that protect the coordinator from its callers: request heads and
+//! bodies (sizes and deadlines), how many REST requests run at once in all
+//! and per tenant, and how fast each tenant may submit jobs. Connection
+//! deadlines and the connection budget are enforced in `serve`; gRPC message
+//! sizes where the gRPC server is built (`run`).
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use axum::extract::{Request, State};
-use axum::http::{HeaderValue, StatusCode, header};
+use axum::body::Body;
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{HeaderValue, Method, StatusCode, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::auth::Tenant;
 use crate::error::ApiError;
@@ -22,8 +25,23 @@ pub struct ServiceLimits {
     /// anything near this is a mistake or an attack.
     pub max_request_bytes: usize,
     /// REST requests handled at once; more get 429 at once instead of
-    /// queueing unboundedly in memory.
+    /// queueing unboundedly in memory. Counted once a request's body has
+    /// arrived, so slow senders hold none.
     pub max_concurrent_requests: usize,
+    /// REST requests one tenant may have in handlers at once: its share of
+    /// `max_concurrent_requests`, so one tenant cannot take them all.
+    pub max_concurrent_requests_per_tenant: usize,
+    /// Largest request head (request line and header fields) the REST API
+    /// reads; more gets a JSON 431.
+    pub max_header_bytes: usize,
+    /// Most header fields in a REST request; more gets a JSON 431.
+    pub max_header_count: usize,
+    /// A REST request's body must have arrived within this of its head
+    /// (408 otherwise); a gRPC call must end within this plus the longest
+    /// lease long-poll.
+    pub body_timeout: Duration,
+    /// Connection deadlines and the connection budget (`serve`).
+    pub connections: crate::serve::ConnectionLimits,
     /// Jobs a tenant may submit per second, sustained; `None`: unlimited.
     pub submit_rate: Option<f64>,
     /// Jobs a tenant may submit in a burst above the sustained rate.
@@ -37,6 +55,15 @@ impl Default for ServiceLimits {
         Self {
             max_request_bytes: 1 << 20,
             max_concurrent_requests: 256,
+            max_concurrent_requests_per_tenant: 64,
+            max_header_bytes: 64 << 10,
+            max_header_count: 128,
+            body_timeout: Duration::from_secs(60),
+            connections: crate::serve::ConnectionLimits {
+                header_timeout: Duration::from_secs(10),
+                idle_timeout: Duration::from_secs(60),
+                max_connections: Some(4096),
+            },
             submit_rate: None,
             submit_burst: 10,
             grpc_max_message_bytes: farm_proto::MAX_MESSAGE_BYTES,
@@ -44,20 +71,168 @@ impl Default for ServiceLimits {
     }
 }
 
-/// Middleware: at most the semaphore's permits of requests in a handler at
-/// once; one more is refused with 429 rather than queued.
-pub async fn concurrency(
-    State(permits): State<Arc<Semaphore>>,
-    request: Request,
-    next: Next,
-) -> Response {
-    let Ok(_permit) = permits.try_acquire() else {
+/// The REST admission of one request, after authentication: its body read
+/// in full under a deadline and a size limit, then a permit of its tenant
+/// and one of the coordinator taken (429 when either is used up) and held
+/// until the handler returns. Reading first means a client that dribbles
+/// its body holds no permit, only its connection, which `serve` bounds.
+#[derive(Clone)]
+pub struct Admission {
+    /// The coordinator's permits.
+    global: Arc<Semaphore>,
+    /// Permits of each tenant.
+    per_tenant: usize,
+    /// Each tenant's semaphore, made at its first request (tenants are
+    /// the configured ones, so this stays small).
+    tenants: Arc<Mutex<HashMap<Tenant, Arc<Semaphore>>>>,
+    /// Body deadline.
+    body_timeout: Duration,
+    /// Body size limit of JSON routes.
+    request_bytes: usize,
+    /// Routes (method, template) whose bodies are scene uploads, and their
+    /// limit.
+    uploads: (&'static [(Method, &'static str)], usize),
+}
+
+impl Admission {
+    pub fn new(
+        limits: &ServiceLimits,
+        uploads: &'static [(Method, &'static str)],
+        upload_bytes: usize,
+    ) -> Self {
+        Self {
+            global: Arc::new(Semaphore::new(limits.max_concurrent_requests.max(1))),
+            per_tenant: limits.max_concurrent_requests_per_tenant.max(1),
+            tenants: Arc::default(),
+            body_timeout: limits.body_timeout,
+            request_bytes: limits.max_request_bytes,
+            uploads: (uploads, upload_bytes),
+        }
+    }
+
+    fn body_limit(&self, method: &Method, route: Option<&MatchedPath>) -> usize {
+        let (uploads, bytes) = self.uploads;
+        let is_upload = route.is_some_and(|r| {
+            uploads
+                .iter()
+                .any(|(m, path)| m == method && *path == r.as_str())
+        });
+        if is_upload { bytes } else { self.request_bytes }
+    }
+
+    fn tenant_permit(&self, tenant: &Tenant) -> Option<OwnedSemaphorePermit> {
+        let semaphore = self
+            .tenants
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(tenant.clone())
+            .or_insert_with(|| Arc::new(Semaphore::new(self.per_tenant)))
+            .clone();
+        semaphore.try_acquire_owned().ok()
+    }
+}
+
+/// Middleware: [`Admission`] of every authenticated REST request.
+pub async fn admit(State(admission): State<Admission>, request: Request, next: Next) -> Response {
+    let limit = admission.body_limit(request.method(), request.extensions().get::<MatchedPath>());
+    let tenant = request
+        .extensions()
+        .get::<Tenant>()
+        .cloned()
+        .unwrap_or_default();
+    let (parts, body) = request.into_parts();
+    let bytes = match tokio::time::timeout(
+        admission.body_timeout,
+        axum::body::to_bytes(body, limit),
+    )
+    .await
+    {
+        Ok(Ok(bytes)) => bytes,
+        Ok(Err(e)) => return body_error(&e, limit),
+        Err(_) => {
+            metrics::counter!("farm_http_refused_total", "reason" => "body_timeout").increment(1);
+            return ApiError::request(
+                StatusCode::REQUEST_TIMEOUT,
+                format!(
+                    "the request body did not arrive within {} s of its headers: send it at the speed of a healthy link",
+                    admission.body_timeout.as_secs_f64()
+                ),
+            )
+            .into_response();
+        }
+    };
+    let Some(_tenant_permit) = admission.tenant_permit(&tenant) else {
+        metrics::counter!("farm_http_refused_total", "reason" => "tenant_concurrency").increment(1);
+        return too_many(
+            &format!(
+                "tenant `{tenant}` already has {} requests in progress, the most one tenant may have at once; retry when some have finished",
+                admission.per_tenant
+            ),
+            Duration::from_secs(1),
+        );
+    };
+    let Ok(_permit) = admission.global.clone().try_acquire_owned() else {
         metrics::counter!("farm_http_refused_total", "reason" => "concurrency").increment(1);
         return too_many(
             "too many concurrent requests to this coordinator; retry shortly",
             Duration::from_secs(1),
         );
     };
+    next.run(Request::from_parts(parts, Body::from(bytes))).await
+}
+
+/// A body that could not be read: over its limit (413) or broken off (400).
+fn body_error(e: &axum::Error, limit: usize) -> Response {
+    let too_large = std::error::Error::source(e)
+        .is_some_and(|s| s.is::<http_body_util::LengthLimitError>());
+    if too_large {
+        ApiError::request(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            format!("request body too large: this endpoint takes at most {limit} bytes"),
+        )
+        .into_response()
+    } else {
+        ApiError::request(
+            StatusCode::BAD_REQUEST,
+            format!("the request body could not be read: {e}"),
+        )
+        .into_response()
+    }
+}
+
+/// Limits on a REST request's head, checked before anything else: the
+/// connection layer lets hyper buffer far larger heads than this so that
+/// the answer to one is this JSON 431, not hyper's empty one.
+#[derive(Clone, Copy, Debug)]
+pub struct HeadLimits {
+    /// Largest request line plus header fields, in bytes.
+    pub max_bytes: usize,
+    /// Most header fields.
+    pub max_fields: usize,
+}
+
+/// Middleware: [`HeadLimits`].
+pub async fn limit_head(State(limits): State<HeadLimits>, request: Request, next: Next) -> Response {
+    let headers = request.headers();
+    let bytes = request.method().as_str().len()
+        + request.uri().to_string().len()
+        + headers
+            .iter()
+            .map(|(name, value)| name.as_str().len() + value.len() + 4)
+            .sum::<usize>();
+    if bytes > limits.max_bytes || headers.len() > limits.max_fields {
+        metrics::counter!("farm_http_refused_total", "reason" => "header_size").increment(1);
+        return ApiError::request(
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            format!(
+                "the request head has {bytes} bytes in {} header fields; this coordinator reads at most {} bytes in {} fields",
+                headers.len(),
+                limits.max_bytes,
+                limits.max_fields
+            ),
+        )
+        .into_response();
+    }
     next.run(request).await
 }
 

@@ -1510,6 +1510,12 @@ impl Scheduler {
                     let j = &st.jobs[&job];
                     // Noise falls as 1/sqrt(spp): a tile above the target
                     // needs spp * (noise / target)^2; the others keep theirs.
+                    // A target no tile can reach within the spp limit is
+                    // refused, saying the estimate and the lowest target
+                    // the limit reaches, rather than silently rendering
+                    // every noisy tile to the limit.
+                    let max_spp = limits.max_spp as f64;
+                    let mut worst: Option<f64> = None;
                     let needs: Vec<u32> = (0..j.tiles.len())
                         .map(|t| {
                             let planned = j.tile_target_spp(t);
@@ -1520,9 +1526,28 @@ impl Scheduler {
                             }
                             let have = j.tile_spp(t).max(1) as f64;
                             let need = (have * (noise / x).powi(2)).ceil();
-                            (need.min(limits.max_spp as f64) as u32).max(planned)
+                            if need > max_spp && worst.is_none_or(|w| need > w) {
+                                worst = Some(need);
+                            }
+                            (need.min(max_spp) as u32).max(planned)
                         })
                         .collect();
+                    if let Some(need) = worst {
+                        // The noise the limit reaches in the worst tile.
+                        let reachable = (0..j.tiles.len())
+                            .filter_map(|t| {
+                                let (sum, n) = j.acc[t].as_ref().map_or((0.0, 0), tile_noise);
+                                let noise = if n == 0 { 0.0 } else { sum / n as f64 };
+                                let have = j.tile_spp(t).max(1) as f64;
+                                (noise > x).then(|| noise * (have / max_spp).sqrt())
+                            })
+                            .fold(0.0f64, f64::max);
+                        return Err(FarmError::Invalid(format!(
+                            "reaching noise {x} would take an estimated {need:.3e} spp in the noisiest tile, more than this farm's limit of {} spp: ask for a noise target of at least {:.3e}, the lowest the limit reaches, or extend by `spp` or `add_spp`",
+                            limits.max_spp,
+                            reachable * 1.000_001
+                        )));
+                    }
                     if needs.iter().enumerate().all(|(t, &n)| n <= j.tile_target_spp(t)) {
                         return Err(FarmError::Invalid(format!(
                             "every tile is already at or below noise {x} (or at the spp limit): nothing to add"

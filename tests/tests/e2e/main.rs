@@ -10,8 +10,10 @@
 mod capacity;
 mod farm;
 mod faults;
+mod hygiene;
 mod limits;
 mod manifests;
+mod openapi;
 mod overhead;
 mod scene_upload;
 mod security;
