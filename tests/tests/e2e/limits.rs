@@ -9,7 +9,6 @@ use farm_proto::{FarmClient, v1};
 use farm_tests::{Api, InProcessCoordinator, Render, register_by_hand};
 use reqwest::StatusCode;
 use serde_json::{Value, json};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 #[tokio::test]
 async fn a_body_over_the_request_limit_is_413_with_a_message() -> Result<()> {
@@ -96,31 +95,40 @@ async fn submissions_over_a_tenants_rate_are_429_and_other_tenants_are_unaffecte
 
 #[tokio::test]
 async fn requests_over_the_concurrency_limit_are_429() -> Result<()> {
-    let farm = InProcessCoordinator::start(|c| c.limits.max_concurrent_requests = 1).await?;
-    let api = farm.api();
-    // One request holds the only slot: its headers are in, its body is not.
-    let addr = farm.http.trim_start_matches("http://").to_string();
-    let mut slow = tokio::net::TcpStream::connect(&addr).await?;
-    let body = serde_json::to_vec(&Render::small().job_body())?;
-    slow.write_all(
-        format!(
-            "POST /api/v1/jobs HTTP/1.1\r\nhost: {addr}\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
-            body.len()
-        )
-        .as_bytes(),
-    )
+    let farm = InProcessCoordinator::start(|c| {
+        c.limits.max_concurrent_requests = 1;
+        c.scheduler.max_concurrent_imports = 1;
+    })
     .await?;
-    slow.write_all(&body[..1]).await?;
+    let api = farm.api();
+    // An upload being imported holds the only slot while its handler runs.
+    // (A body still arriving holds none: see `hygiene::slow_bodies_...`.)
+    let mut obj = String::new();
+    for i in 0..200_000 {
+        let (x, y) = ((i % 1000) as f32, (i / 1000) as f32);
+        obj.push_str(&format!("v {x} {y} 0\nv {} {y} 0\nv {x} {} 0\n", x + 1.0, y + 1.0));
+        obj.push_str(&format!("f {} {} {}\n", 3 * i + 1, 3 * i + 2, 3 * i + 3));
+    }
+    let upload = {
+        let api = api.clone();
+        tokio::spawn(async move {
+            api.client()
+                .post(api.url("/api/v1/scenes?name=big.obj"))
+                .body(obj)
+                .send()
+                .await
+        })
+    };
     let deadline = Instant::now() + Duration::from_secs(30);
     let refused = loop {
         let r = api.client().get(api.url("/api/v1/jobs")).send().await?;
         if r.status() == StatusCode::TOO_MANY_REQUESTS {
             break r;
         }
-        if Instant::now() > deadline {
-            bail!("the held request never took the slot");
+        if upload.is_finished() || Instant::now() > deadline {
+            bail!("the upload never held the slot");
         }
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        tokio::time::sleep(Duration::from_millis(5)).await;
     };
     assert!(refused.headers().contains_key("retry-after"));
     let v: Value = refused.json().await?;
@@ -136,11 +144,8 @@ async fn requests_over_the_concurrency_limit_are_429() -> Result<()> {
         api.client().get(api.url("/healthz")).send().await?.status(),
         200
     );
-    // The held request completes normally once its body arrives.
-    slow.write_all(&body[1..]).await?;
-    let mut answer = String::new();
-    slow.read_to_string(&mut answer).await?;
-    assert!(answer.starts_with("HTTP/1.1 201"), "{answer}");
+    // The upload completes normally, and gives its slot back.
+    assert_eq!(upload.await??.status(), 201);
     assert_eq!(
         api.client()
             .get(api.url("/api/v1/jobs"))
