@@ -1,0 +1,105 @@
+//! What the coverage-guided fuzzer (`fuzz/`, docs/fuzzing.md) found: each
+//! file in `fuzz/regressions/` is an upload that once crashed, hung or
+//! exhausted memory in `import::load` or `Scene::build`. Loaded under the
+//! coordinator's default limits, on a thread with the 2 MiB stack the
+//! coordinator and the worker import on, each must come back as a scene
+//! that builds or as an error, within a time bound, without panicking
+//! anywhere (not even a panic that `load`'s safety net would catch: that
+//! is a bug the net hides, and the user gets a vague error).
+//! Findings not fixed yet are `#[ignore]`d with what they are.
+
+use std::cell::Cell;
+use std::path::PathBuf;
+use std::sync::{Once, mpsc};
+use std::time::{Duration, Instant};
+
+use farm_core::Scene;
+use farm_core::import::{ImportLimits, load};
+
+/// The coordinator's and the worker's import threads (tokio's blocking
+/// pool) have 2 MiB stacks.
+const IMPORT_STACK_BYTES: usize = 2 << 20;
+
+/// Far above what a valid upload of this size needs, far below a hang.
+const TIME_BOUND: Duration = Duration::from_secs(10);
+
+thread_local! {
+    /// Whether a panic started on this thread (set by the hook, even when
+    /// the panic is caught later).
+    static PANICKED: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Chains a hook that notes every panic on the thread where it starts.
+fn note_panics() {
+    static HOOK: Once = Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            PANICKED.with(|p| p.set(true));
+            previous(info);
+        }));
+    });
+}
+
+fn regression(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../fuzz/regressions")
+        .join(name)
+}
+
+/// How loading (and, when it loads, building) `fuzz/regressions/NAME`
+/// ended: `Ok(true)` built, `Ok(false)` an error; `Err` says what went wrong.
+fn load_regression(name: &str) -> Result<bool, String> {
+    note_panics();
+    let bytes = std::fs::read(regression(name)).map_err(|e| format!("{name}: {e}"))?;
+    let (send, receive) = mpsc::channel();
+    let start = Instant::now();
+    std::thread::Builder::new()
+        .name(format!("import {name}"))
+        .stack_size(IMPORT_STACK_BYTES)
+        .spawn(move || {
+            let outcome = std::panic::catch_unwind(|| {
+                match load(Some(name), &bytes, &ImportLimits::default()) {
+                    Ok(desc) => Scene::build(&desc)
+                        .map(|_| true)
+                        .map_err(|e| format!("loaded, but does not build: {e}")),
+                    Err(_) => Ok(false),
+                }
+            });
+            let outcome = match outcome {
+                Err(_) => Err("panicked".to_string()),
+                Ok(_) if PANICKED.with(Cell::get) => {
+                    Err("panicked (caught by load's safety net)".to_string())
+                }
+                Ok(outcome) => outcome,
+            };
+            let _ = send.send(outcome);
+        })
+        .map_err(|e| e.to_string())?;
+    let outcome = receive
+        .recv_timeout(TIME_BOUND)
+        .map_err(|_| format!("{name}: no answer within {TIME_BOUND:?}"))?;
+    outcome.map_err(|e| format!("{name}: {e} after {:?}", start.elapsed()))
+}
+
+/// Asserts that `name` loads cleanly: a scene that builds, or an error.
+fn assert_clean(name: &str) {
+    if let Err(e) = load_regression(name) {
+        panic!("{e}");
+    }
+}
+
+/// Every regression file has a test below (a file nobody loads guards nothing).
+#[test]
+fn every_regression_file_is_tested() {
+    let source = include_str!("fuzz_regressions.rs");
+    let dir = regression("");
+    let mut untested = Vec::new();
+    for entry in std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())) {
+        let name = entry.unwrap().file_name().to_string_lossy().to_string();
+        if name != "README.md" && !source.contains(&format!("assert_clean(\"{name}\")")) {
+            untested.push(name);
+        }
+    }
+    assert!(untested.is_empty(), "untested regression files: {untested:?}");
+}
