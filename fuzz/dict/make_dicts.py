@@ -1,3 +1,5 @@
+"""Writes the AFL dictionaries in this directory: python3 make_dicts.py (run here).
+Each token is one the fuzzer would take long to guess byte by byte."""
 def write(name, header, words):
     with open(name, 'w') as f:
         f.write(header)
