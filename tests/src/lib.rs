@@ -17,6 +17,8 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
+pub mod chaos;
+
 /// The registration a hand-driven test worker sends: one thread, version
 /// "test", this build's renderer (the tests that drive the protocol
 /// themselves use it).
