@@ -13,6 +13,7 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
+use futures_util::StreamExt;
 use farm_tests::chaos::process::{Program, ROLE_ENV};
 use farm_tests::chaos::report::Report;
 use farm_tests::chaos::run::Bench;
@@ -54,6 +55,10 @@ struct Args {
     /// Print each schedule's plan before running it.
     #[arg(long)]
     verbose: bool,
+    /// Schedules run at once, each with its own coordinator, workers and
+    /// proxy (faults wait on the clock more than on the CPU).
+    #[arg(long, default_value_t = 1)]
+    parallel: usize,
 }
 
 fn main() -> ExitCode {
@@ -121,13 +126,21 @@ async fn bench(args: Args) -> ExitCode {
     };
     let mut report = Report::new(args.seed);
     let started = Instant::now();
-    for (n, &index) in indices.iter().enumerate() {
-        let schedule = Schedule::generate(args.seed, index);
-        if args.verbose {
-            eprintln!("schedule {index}: {}", schedule.describe());
-        }
-        let head = format!("[{:>3}/{}] #{index}", n + 1, indices.len());
-        match bench.run(&schedule).await {
+    let (bench, seed, verbose) = (&bench, args.seed, args.verbose);
+    let mut runs = futures_util::stream::iter(indices.iter().copied())
+        .map(|index| async move {
+            let schedule = Schedule::generate(seed, index);
+            if verbose {
+                eprintln!("schedule {index}: {}", schedule.describe());
+            }
+            (index, bench.run(&schedule).await)
+        })
+        .buffer_unordered(args.parallel.max(1));
+    let mut n = 0;
+    while let Some((index, result)) = runs.next().await {
+        n += 1;
+        let head = format!("[{n:>3}/{}] #{index}", indices.len());
+        match result {
             Ok(outcome) => {
                 let faults: Vec<String> = outcome
                     .faults
@@ -162,6 +175,7 @@ async fn bench(args: Args) -> ExitCode {
             }
         }
     }
+    drop(runs);
     report.elapsed = started.elapsed();
     if args.json {
         println!("{}", report.json());

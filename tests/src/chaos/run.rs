@@ -6,6 +6,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
@@ -28,8 +29,9 @@ pub struct Bench {
     /// Keep every schedule's logs and store under this directory (failed
     /// schedules' are always kept, in the system temporary directory).
     pub keep_dir: Option<PathBuf>,
-    /// Local renders by what an image depends on, computed once.
-    references: HashMap<ReferenceKey, Vec<u8>>,
+    /// Local renders by what an image depends on, computed once (shared by
+    /// the schedules that run at once).
+    references: Mutex<HashMap<ReferenceKey, Arc<Vec<u8>>>>,
 }
 
 /// What a reference image depends on (the determinism contract): not the
@@ -108,13 +110,13 @@ impl Bench {
             worker,
             lost_after,
             keep_dir: None,
-            references: HashMap::new(),
+            references: Mutex::new(HashMap::new()),
         }
     }
 
     /// Runs `schedule` and reports what it found. An `Err` is the bench
     /// failing to set up (a port, a spawn), not the farm failing a job.
-    pub async fn run(&mut self, schedule: &Schedule) -> Result<Outcome> {
+    pub async fn run(&self, schedule: &Schedule) -> Result<Outcome> {
         let started = Instant::now();
         let dir = tempfile::Builder::new()
             .prefix(&format!("chaos-{}-{}-", schedule.seed, schedule.index))
@@ -142,7 +144,7 @@ impl Bench {
         result.map(|()| outcome)
     }
 
-    async fn drive(&mut self, s: &Schedule, dir: &Path, out: &mut Outcome) -> Result<()> {
+    async fn drive(&self, s: &Schedule, dir: &Path, out: &mut Outcome) -> Result<()> {
         let log = dir.join("farm.log");
         let mut coordinator = Coordinator::start(
             self.coordinator.clone(),
@@ -415,7 +417,7 @@ impl Bench {
     }
 
     /// The job's EXR against the local render of its final settings.
-    async fn check_image(&mut self, api: &Api, job: &Tracked) -> Result<()> {
+    async fn check_image(&self, api: &Api, job: &Tracked) -> Result<()> {
         let view = api.job(&job.id).await?;
         if view["spp_reached"] != job.render.spp {
             anyhow::bail!(
@@ -427,11 +429,19 @@ impl Bench {
         let farm = api.exr(&job.id).await?;
         let r = &job.render;
         let key = (r.scene, r.width, r.height, r.spp, r.max_depth, r.seed);
-        if !self.references.contains_key(&key) {
-            let local = r.local_exr().await?;
-            self.references.insert(key, local);
-        }
-        assert_same_image(&farm, &self.references[&key])
+        let cached = self.references.lock().expect("references lock").get(&key).cloned();
+        let local = match cached {
+            Some(local) => local,
+            None => {
+                let local = Arc::new(r.local_exr().await?);
+                self.references
+                    .lock()
+                    .expect("references lock")
+                    .insert(key, local.clone());
+                local
+            }
+        };
+        assert_same_image(&farm, &local)
     }
 }
 

@@ -8,6 +8,7 @@
 //! Run one contract with `cargo test -p farm-tests --test e2e <module>::`.
 
 mod capacity;
+mod chaos_smoke;
 mod farm;
 mod faults;
 mod limits;
