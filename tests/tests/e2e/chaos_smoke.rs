@@ -20,7 +20,7 @@ async fn three_chaos_schedules_lose_no_job_and_match_the_local_render() -> Resul
         path: CHAOS.into(),
         role: Some(role),
     };
-    let mut bench = Bench::new(
+    let bench = Bench::new(
         program("coordinator"),
         program("worker"),
         Duration::from_secs(120),
