@@ -54,12 +54,13 @@ fn load_regression(name: &str) -> Result<bool, String> {
     let bytes = std::fs::read(regression(name)).map_err(|e| format!("{name}: {e}"))?;
     let (send, receive) = mpsc::channel();
     let start = Instant::now();
+    let file = name.to_string();
     std::thread::Builder::new()
         .name(format!("import {name}"))
         .stack_size(IMPORT_STACK_BYTES)
         .spawn(move || {
             let outcome = std::panic::catch_unwind(|| {
-                match load(Some(name), &bytes, &ImportLimits::default()) {
+                match load(Some(&file), &bytes, &ImportLimits::default()) {
                     Ok(desc) => Scene::build(&desc)
                         .map(|_| true)
                         .map_err(|e| format!("loaded, but does not build: {e}")),
