@@ -157,7 +157,11 @@ pub struct Args {
     pub max_concurrent_requests: usize,
     /// REST requests one tenant may have in handlers at once (its share of
     /// --max-concurrent-requests); more are refused with 429.
-    #[arg(long, env = "FARM_MAX_CONCURRENT_REQUESTS_PER_TENANT", default_value_t = 64)]
+    #[arg(
+        long,
+        env = "FARM_MAX_CONCURRENT_REQUESTS_PER_TENANT",
+        default_value_t = 64
+    )]
     pub max_concurrent_requests_per_tenant: usize,
     /// Largest REST request head (request line and headers) in bytes; more gets 431.
     #[arg(long, env = "FARM_MAX_HEADER_BYTES", default_value_t = 64 << 10)]

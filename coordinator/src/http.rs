@@ -173,35 +173,56 @@ const fn route(
 /// farm refuses, 429 for the submission rate, 503 while shutting down or
 /// out of import slots.
 pub const ROUTES: &[RouteStatuses] = &[
-    route("post", "/api/v1/scenes", true, &[201, 400, 413, 422, 503]),
+    route(
+        "post",
+        "/api/v1/scenes",
+        true,
+        &[201, 400, 403, 413, 422, 503, 507],
+    ),
     route("get", "/api/v1/scenes/{hash}", true, &[200, 400, 404]),
+    route(
+        "delete",
+        "/api/v1/scenes/{hash}",
+        true,
+        &[204, 400, 404, 409, 503, 507],
+    ),
     route(
         "post",
         "/api/v1/jobs",
         true,
-        &[201, 400, 404, 415, 422, 429, 503],
+        &[201, 400, 403, 404, 415, 422, 429, 503, 507],
     ),
     route("get", "/api/v1/jobs", true, &[200]),
     route("get", "/api/v1/jobs/{id}", true, &[200, 400, 404]),
-    route("delete", "/api/v1/jobs/{id}", true, &[204, 400, 404, 503]),
+    route(
+        "delete",
+        "/api/v1/jobs/{id}",
+        true,
+        &[204, 400, 404, 503, 507],
+    ),
     route(
         "post",
         "/api/v1/jobs/{id}/extend",
         true,
-        &[200, 400, 404, 409, 415, 422, 503],
+        &[200, 400, 403, 404, 409, 415, 422, 503, 507],
     ),
     route(
         "post",
         "/api/v1/jobs/{id}/cancel",
         true,
-        &[200, 400, 404, 409, 503],
+        &[200, 400, 404, 409, 503, 507],
     ),
-    route("get", "/api/v1/jobs/{id}/image.exr", true, &[200, 400, 404]),
+    route(
+        "get",
+        "/api/v1/jobs/{id}/image.exr",
+        true,
+        &[200, 400, 404, 503],
+    ),
     route(
         "get",
         "/api/v1/jobs/{id}/image.png",
         true,
-        &[200, 400, 404, 422],
+        &[200, 400, 404, 422, 503],
     ),
     route("get", "/api/v1/jobs/{id}/events", true, &[200, 400, 404]),
     route("get", "/api/v1/workers", true, &[200]),
@@ -268,8 +289,7 @@ impl Modify for Documented {
         // The server refuses unknown fields in an extend body, as in every
         // other: say so in each alternative (utoipa reads serde's
         // `deny_unknown_fields` on structs only).
-        if let Some(RefOr::T(Schema::OneOf(one_of))) = components.schemas.get_mut("ExtendRequest")
-        {
+        if let Some(RefOr::T(Schema::OneOf(one_of))) = components.schemas.get_mut("ExtendRequest") {
             for item in &mut one_of.items {
                 if let RefOr::T(Schema::Object(o)) = item {
                     o.additional_properties = Some(Box::new(AdditionalProperties::FreeForm(false)));
@@ -555,15 +575,14 @@ async fn get_scene(
     Ok(([(header::CONTENT_TYPE, content_type)], bytes).into_response())
 }
 
-#[utoipa::path(delete, path = "/api/v1/scenes/{hash}", params(("hash" = String, Path)),
+#[utoipa::path(delete, path = "/api/v1/scenes/{hash}", params(("hash" = String, Path, description = "the scene's SHA-256, as its upload returned it")),
     responses(
         (status = 204, description = "the scene is no longer the caller's (its bytes are deleted once no tenant owns it and no job uses it)"),
-        (status = 401, description = "missing or unknown bearer token", body = ErrorBody),
+        (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
         (status = 404, description = "no such scene of the caller's", body = ErrorBody),
         (status = 409, description = "a job of the caller uses the scene (delete the job first), or the scene is a built-in", body = ErrorBody),
-        (status = 429, description = "too many concurrent requests", body = ErrorBody),
-        (status = 500, description = "the store failed", body = ErrorBody),
-        (status = 503, description = "the coordinator is shutting down", body = ErrorBody)))]
+        (status = 503, description = "the coordinator is shutting down", body = ErrorBody),
+        (status = 507, description = "the store's disk is full: the scene is unchanged", body = ErrorBody)))]
 async fn delete_scene(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -655,12 +674,9 @@ async fn extend_job(
         (Some(spp), None, None) => {
             ExtendTo::Total(crate::api::bounded("spp", &spp, 1, limits.max_spp as u64)? as u64)
         }
-        (None, Some(add), None) => ExtendTo::Add(crate::api::bounded(
-            "add_spp",
-            &add,
-            1,
-            limits.max_spp as u64,
-        )? as u64),
+        (None, Some(add), None) => {
+            ExtendTo::Add(crate::api::bounded("add_spp", &add, 1, limits.max_spp as u64)? as u64)
+        }
         (None, None, Some(noise)) => ExtendTo::Noise(noise),
         _ => {
             return Err(FarmError::Invalid(
@@ -678,7 +694,8 @@ async fn extend_job(
         (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
         (status = 404, description = "the tenant has no such job", body = ErrorBody),
         (status = 409, description = "the job has already ended", body = ErrorBody),
-        (status = 503, description = "the coordinator is stopping", body = ErrorBody)))]
+        (status = 503, description = "the coordinator is stopping", body = ErrorBody),
+        (status = 507, description = "the store's disk is full: the job is unchanged", body = ErrorBody)))]
 async fn cancel_job(
     State(app): State<AppState>,
     tenant: Tenant,
@@ -692,7 +709,8 @@ async fn cancel_job(
         (status = 204, description = "deleted with its image"),
         (status = 400, description = "the path is not valid UTF-8", body = ErrorBody),
         (status = 404, description = "the tenant has no such job", body = ErrorBody),
-        (status = 503, description = "the coordinator is stopping", body = ErrorBody)))]
+        (status = 503, description = "the coordinator is stopping", body = ErrorBody),
+        (status = 507, description = "the store's disk is full: the job is unchanged", body = ErrorBody)))]
 async fn delete_job(
     State(app): State<AppState>,
     tenant: Tenant,

@@ -178,13 +178,14 @@ pub async fn admit(State(admission): State<Admission>, request: Request, next: N
             Duration::from_secs(1),
         );
     };
-    next.run(Request::from_parts(parts, Body::from(bytes))).await
+    next.run(Request::from_parts(parts, Body::from(bytes)))
+        .await
 }
 
 /// A body that could not be read: over its limit (413) or broken off (400).
 fn body_error(e: &axum::Error, limit: usize) -> Response {
-    let too_large = std::error::Error::source(e)
-        .is_some_and(|s| s.is::<http_body_util::LengthLimitError>());
+    let too_large =
+        std::error::Error::source(e).is_some_and(|s| s.is::<http_body_util::LengthLimitError>());
     if too_large {
         ApiError::request(
             StatusCode::PAYLOAD_TOO_LARGE,
@@ -212,7 +213,11 @@ pub struct HeadLimits {
 }
 
 /// Middleware: [`HeadLimits`].
-pub async fn limit_head(State(limits): State<HeadLimits>, request: Request, next: Next) -> Response {
+pub async fn limit_head(
+    State(limits): State<HeadLimits>,
+    request: Request,
+    next: Next,
+) -> Response {
     let headers = request.headers();
     let bytes = request.method().as_str().len()
         + request.uri().to_string().len()

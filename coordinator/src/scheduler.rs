@@ -21,8 +21,8 @@ use crate::api::{JobLimits, JobSpec, JobStateView, JobView, TaskView, WorkerView
 use crate::auth::Tenant;
 use crate::error::FarmError;
 use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
-use crate::quota::{self, Quotas, SceneUsage};
 use crate::memory::{MemoryBudget, Reservation};
+use crate::quota::{self, Quotas, SceneUsage};
 use crate::store::{Store, StoreError};
 
 /// Longest an upload's import and BVH build may take before the request is
@@ -1384,14 +1384,15 @@ impl Scheduler {
                 let _slot = slot;
                 let _running = ImportGauge::start();
                 let check = || {
-                    let desc = import::load_with(name.as_deref(), &bytes, budget).map_err(|e| {
-                        match &e {
-                            import::ImportError::Limit { limit, .. } if limit.is_size() => {
-                                FarmError::TooLarge(e.to_string())
-                            }
-                            _ => FarmError::Invalid(e.to_string()),
-                        }
-                    })?;
+                    let desc =
+                        import::load_with(name.as_deref(), &bytes, budget).map_err(
+                            |e| match &e {
+                                import::ImportError::Limit { limit, .. } if limit.is_size() => {
+                                    FarmError::TooLarge(e.to_string())
+                                }
+                                _ => FarmError::Invalid(e.to_string()),
+                            },
+                        )?;
                     Scene::build(&desc).map_err(|e| FarmError::Invalid(e.to_string()))?;
                     Ok::<_, FarmError>(())
                 };
@@ -2148,11 +2149,14 @@ impl Inner {
             Err(e) => {
                 tracing::error!(error = %e, "commit failed; results refused");
                 for m in batch {
-                    let _ = m
-                        .reply
-                        .send(Err(FarmError::Store(StoreError::Corrupt(format!(
-                            "commit failed: {e}"
-                        )))));
+                    // A full disk stays `Full` (UNAVAILABLE: the worker
+                    // retries); anything else is the store's failure.
+                    let refused = match &e {
+                        StoreError::Full(m) => StoreError::Full(m.clone()),
+                        StoreError::Reopening => StoreError::Reopening,
+                        e => StoreError::Corrupt(format!("commit failed: {e}")),
+                    };
+                    let _ = m.reply.send(Err(FarmError::Store(refused)));
                 }
                 return;
             }

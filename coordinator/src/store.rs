@@ -132,6 +132,10 @@ pub struct Store {
     path: PathBuf,
     /// When a write last failed for want of space; cleared by a commit.
     full_since: Mutex<Option<Instant>>,
+    /// Set when a transaction failed on I/O and was dropped: redb fails
+    /// every operation after that until the database is reopened, which
+    /// the next write does first.
+    reopen_before_write: std::sync::atomic::AtomicBool,
 }
 
 fn open_db(path: &Path) -> Result<Database, StoreError> {
@@ -164,6 +168,7 @@ impl Store {
             db: RwLock::new(Some(Arc::new(db))),
             path,
             full_since: Mutex::new(None),
+            reopen_before_write: std::sync::atomic::AtomicBool::new(false),
         })
     }
 
@@ -193,6 +198,18 @@ impl Store {
             metrics::counter!("farm_store_full_total").increment(1);
         }
         self.reopen();
+    }
+
+    /// After a transaction whose operation failed on I/O, dropped without
+    /// its commit: remembers a full disk, and has the next write reopen the
+    /// database (it cannot be reopened while that transaction is alive).
+    fn failed_in_transaction(&self, full: bool) {
+        if full {
+            *self.full_since.lock().unwrap_or_else(|e| e.into_inner()) = Some(Instant::now());
+            metrics::counter!("farm_store_full_total").increment(1);
+        }
+        self.reopen_before_write
+            .store(true, std::sync::atomic::Ordering::Relaxed);
     }
 
     /// Drops the database once its readers have let go (their reads fail
@@ -347,6 +364,12 @@ impl Store {
     /// Starts the one write transaction of a batch. Refused at once while
     /// the disk was found full less than [`FULL_RETRY`] ago.
     pub fn write(&self) -> Result<StoreTxn<'_>, StoreError> {
+        if self
+            .reopen_before_write
+            .swap(false, std::sync::atomic::Ordering::Relaxed)
+        {
+            self.reopen();
+        }
         if let Some(since) = *self.full_since.lock().unwrap_or_else(|e| e.into_inner())
             && since.elapsed() < FULL_RETRY
         {
@@ -361,8 +384,14 @@ impl Store {
             }
         };
         let txn = db.begin_write().map_err(StoreError::from);
+        // The reopen below waits for every holder of the database to let go.
+        drop(db);
         match txn {
-            Ok(txn) => Ok(StoreTxn { txn, store: self }),
+            Ok(txn) => Ok(StoreTxn {
+                inner: Some(txn),
+                store: self,
+                failed: std::cell::Cell::new(None),
+            }),
             Err(e) => {
                 // A latched failure surfaces here as `PreviousIo`.
                 self.write_failed(&e);
@@ -444,13 +473,51 @@ fn split_tile_value(v: &[u8]) -> Result<(u32, &[u8]), StoreError> {
 /// A write transaction with the store's typed operations. Dropped without
 /// [`commit`](Self::commit), nothing is written.
 pub struct StoreTxn<'a> {
-    /// The redb transaction everything of the batch goes into.
-    txn: redb::WriteTransaction,
+    /// The redb transaction everything of the batch goes into (taken by
+    /// the commit).
+    inner: Option<redb::WriteTransaction>,
     /// Told when the commit fails (to reopen the database).
     store: &'a Store,
+    /// Whether an operation failed on I/O (`Some(true)`: for want of
+    /// space): redb then fails every later operation until the database
+    /// is reopened, which the store does at its next write.
+    failed: std::cell::Cell<Option<bool>>,
+}
+
+impl Drop for StoreTxn<'_> {
+    fn drop(&mut self) {
+        if let Some(full) = self.failed.get() {
+            self.store.failed_in_transaction(full);
+        }
+    }
 }
 
 impl StoreTxn<'_> {
+    fn txn(&self) -> &redb::WriteTransaction {
+        self.inner
+            .as_ref()
+            .expect("a transaction is open until its commit")
+    }
+
+    /// `r`, noting an I/O failure for [`Drop`]; a full disk is called
+    /// [`StoreError::Full`].
+    fn note<T>(&self, r: Result<T, StoreError>) -> Result<T, StoreError> {
+        r.map_err(|e| {
+            let io = matches!(
+                e,
+                StoreError::Db(redb::Error::Io(_) | redb::Error::PreviousIo)
+            );
+            if io || e.is_full() {
+                let full = e.is_full() || self.store.is_full();
+                self.failed.set(Some(full));
+                if full {
+                    return StoreError::Full(e.to_string());
+                }
+            }
+            e
+        })
+    }
+
     /// Tile `tile` of `job` as this transaction sees it (what a merge adds to).
     pub fn tile(
         &self,
@@ -458,112 +525,148 @@ impl StoreTxn<'_> {
         tile: u32,
         rect: TileRect,
     ) -> Result<Option<TileSums>, StoreError> {
-        let table = self.txn.open_table(TILES)?;
-        let Some(v) = table.get((job.0, tile))? else {
-            return Ok(None);
-        };
-        let (_, packed) = split_tile_value(v.value())?;
-        unpack_sums(rect, packed)
-            .map(Some)
-            .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
+        let r = (|| -> Result<Option<TileSums>, StoreError> {
+            let table = self.txn().open_table(TILES)?;
+            let Some(v) = table.get((job.0, tile))? else {
+                return Ok(None);
+            };
+            let (_, packed) = split_tile_value(v.value())?;
+            unpack_sums(rect, packed)
+                .map(Some)
+                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
+        })();
+        self.note(r)
     }
 
     pub fn put_scene(&mut self, hash: &str, bytes: &[u8]) -> Result<(), StoreError> {
-        let mut t = self.txn.open_table(SCENES)?;
-        if t.get(hash)?.is_none() {
-            t.insert(hash, bytes)?;
-            self.txn
-                .open_table(SCENE_SIZES)?
-                .insert(hash, bytes.len() as u64)?;
-        }
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            let mut t = self.txn().open_table(SCENES)?;
+            if t.get(hash)?.is_none() {
+                t.insert(hash, bytes)?;
+                self.txn()
+                    .open_table(SCENE_SIZES)?
+                    .insert(hash, bytes.len() as u64)?;
+            }
+            Ok(())
+        })();
+        self.note(r)
     }
 
     /// Lets `tenant` use the stored scene `hash`.
     pub fn add_scene_owner(&mut self, hash: &str, tenant: &str) -> Result<(), StoreError> {
-        self.txn
-            .open_table(SCENE_OWNERS)?
-            .insert((hash, tenant), ())?;
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            self.txn()
+                .open_table(SCENE_OWNERS)?
+                .insert((hash, tenant), ())?;
+            Ok(())
+        })();
+        self.note(r)
     }
 
     /// Whether `tenant` owns scene `hash`.
     pub fn owns_scene(&self, hash: &str, tenant: &str) -> Result<bool, StoreError> {
-        Ok(self
-            .txn
-            .open_table(SCENE_OWNERS)?
-            .get((hash, tenant))?
-            .is_some())
+        let r = (|| -> Result<bool, StoreError> {
+            Ok(self
+                .txn()
+                .open_table(SCENE_OWNERS)?
+                .get((hash, tenant))?
+                .is_some())
+        })();
+        self.note(r)
     }
 
     /// Takes scene `hash` away from `tenant`; whether it owned it.
     pub fn remove_scene_owner(&mut self, hash: &str, tenant: &str) -> Result<bool, StoreError> {
-        Ok(self
-            .txn
-            .open_table(SCENE_OWNERS)?
-            .remove((hash, tenant))?
-            .is_some())
+        let r = (|| -> Result<bool, StoreError> {
+            Ok(self
+                .txn()
+                .open_table(SCENE_OWNERS)?
+                .remove((hash, tenant))?
+                .is_some())
+        })();
+        self.note(r)
     }
 
     /// Whether any tenant owns scene `hash`.
     pub fn scene_has_owners(&self, hash: &str) -> Result<bool, StoreError> {
-        let owners = self.txn.open_table(SCENE_OWNERS)?;
-        let first = owners.range((hash, "")..)?.next().transpose()?;
-        Ok(first.is_some_and(|(k, _)| k.value().0 == hash))
+        let r = (|| -> Result<bool, StoreError> {
+            let owners = self.txn().open_table(SCENE_OWNERS)?;
+            let first = owners.range((hash, "")..)?.next().transpose()?;
+            Ok(first.is_some_and(|(k, _)| k.value().0 == hash))
+        })();
+        self.note(r)
     }
 
     /// The stored scene's length in bytes, without reading it.
     pub fn scene_size(&self, hash: &str) -> Result<Option<u64>, StoreError> {
-        Ok(self
-            .txn
-            .open_table(SCENE_SIZES)?
-            .get(hash)?
-            .map(|v| v.value()))
+        let r = (|| -> Result<Option<u64>, StoreError> {
+            Ok(self
+                .txn()
+                .open_table(SCENE_SIZES)?
+                .get(hash)?
+                .map(|v| v.value()))
+        })();
+        self.note(r)
     }
 
     /// Removes scene `hash`'s bytes (its owners are the caller's business).
     pub fn delete_scene(&mut self, hash: &str) -> Result<(), StoreError> {
-        self.txn.open_table(SCENES)?.remove(hash)?;
-        self.txn.open_table(SCENE_SIZES)?.remove(hash)?;
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            self.txn().open_table(SCENES)?.remove(hash)?;
+            self.txn().open_table(SCENE_SIZES)?.remove(hash)?;
+            Ok(())
+        })();
+        self.note(r)
     }
 
     /// Allocates the next job id.
     pub fn next_job_id(&mut self) -> Result<JobId, StoreError> {
-        let mut t = self.txn.open_table(META)?;
-        let next = t.get(NEXT_JOB_ID)?.map(|v| v.value()).unwrap_or(1);
-        t.insert(NEXT_JOB_ID, next + 1)?;
-        Ok(JobId(next))
+        let r = (|| -> Result<JobId, StoreError> {
+            let mut t = self.txn().open_table(META)?;
+            let next = t.get(NEXT_JOB_ID)?.map(|v| v.value()).unwrap_or(1);
+            t.insert(NEXT_JOB_ID, next + 1)?;
+            Ok(JobId(next))
+        })();
+        self.note(r)
     }
 
     pub fn job(&self, id: JobId) -> Result<Option<JobRecord>, StoreError> {
-        let t = self.txn.open_table(JOBS)?;
-        let Some(v) = t.get(id.0)? else {
-            return Ok(None);
-        };
-        serde_json::from_slice(v.value())
-            .map(Some)
-            .map_err(|e| StoreError::Corrupt(format!("job record: {e}")))
+        let r = (|| -> Result<Option<JobRecord>, StoreError> {
+            let t = self.txn().open_table(JOBS)?;
+            let Some(v) = t.get(id.0)? else {
+                return Ok(None);
+            };
+            serde_json::from_slice(v.value())
+                .map(Some)
+                .map_err(|e| StoreError::Corrupt(format!("job record: {e}")))
+        })();
+        self.note(r)
     }
 
     pub fn put_job(&mut self, job: &JobRecord) -> Result<(), StoreError> {
-        let json = serde_json::to_vec(job).expect("job records serialise");
-        self.txn
-            .open_table(JOBS)?
-            .insert(job.id.0, json.as_slice())?;
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            let json = serde_json::to_vec(job).expect("job records serialise");
+            self.txn()
+                .open_table(JOBS)?
+                .insert(job.id.0, json.as_slice())?;
+            Ok(())
+        })();
+        self.note(r)
     }
 
     /// Removes the job and all its sums.
     pub fn delete_job(&mut self, id: JobId) -> Result<(), StoreError> {
-        self.txn.open_table(JOBS)?.remove(id.0)?;
-        self.txn
-            .open_table(TILES)?
-            .retain_in((id.0, 0)..=(id.0, u32::MAX), |_, _| false)?;
-        self.txn
-            .open_table(PENDING)?
-            .retain_in((id.0, 0, 0)..=(id.0, u32::MAX, u32::MAX), |_, _| false)?;
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            self.txn().open_table(JOBS)?.remove(id.0)?;
+            self.txn()
+                .open_table(TILES)?
+                .retain_in((id.0, 0)..=(id.0, u32::MAX), |_, _| false)?;
+            self.txn()
+                .open_table(PENDING)?
+                .retain_in((id.0, 0, 0)..=(id.0, u32::MAX, u32::MAX), |_, _| false)?;
+            Ok(())
+        })();
+        self.note(r)
     }
 
     /// The tile's state: `merged` passes merged in order, their sum `sums`.
@@ -574,13 +677,16 @@ impl StoreTxn<'_> {
         merged: u32,
         sums: &TileSums,
     ) -> Result<(), StoreError> {
-        let mut value = Vec::with_capacity(4 + sums.pixels().len() * 32);
-        value.extend_from_slice(&merged.to_le_bytes());
-        pack(sums, &mut value);
-        self.txn
-            .open_table(TILES)?
-            .insert((job.0, tile), value.as_slice())?;
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            let mut value = Vec::with_capacity(4 + sums.pixels().len() * 32);
+            value.extend_from_slice(&merged.to_le_bytes());
+            pack(sums, &mut value);
+            self.txn()
+                .open_table(TILES)?
+                .insert((job.0, tile), value.as_slice())?;
+            Ok(())
+        })();
+        self.note(r)
     }
 
     pub fn put_pending(
@@ -590,12 +696,15 @@ impl StoreTxn<'_> {
         pass: u32,
         sums: &TileSums,
     ) -> Result<(), StoreError> {
-        let mut value = Vec::with_capacity(sums.pixels().len() * 32);
-        pack(sums, &mut value);
-        self.txn
-            .open_table(PENDING)?
-            .insert((job.0, tile, pass), value.as_slice())?;
-        Ok(())
+        let r = (|| -> Result<(), StoreError> {
+            let mut value = Vec::with_capacity(sums.pixels().len() * 32);
+            pack(sums, &mut value);
+            self.txn()
+                .open_table(PENDING)?
+                .insert((job.0, tile, pass), value.as_slice())?;
+            Ok(())
+        })();
+        self.note(r)
     }
 
     /// Removes and returns a stored early pass, in `TileSums::encode` form.
@@ -605,16 +714,27 @@ impl StoreTxn<'_> {
         tile: u32,
         pass: u32,
     ) -> Result<Option<Vec<u8>>, StoreError> {
-        let mut t = self.txn.open_table(PENDING)?;
-        let v = t.remove((job.0, tile, pass))?;
-        v.map(|v| unpack(v.value())).transpose()
+        let r = (|| -> Result<Option<Vec<u8>>, StoreError> {
+            let mut t = self.txn().open_table(PENDING)?;
+            let v = t.remove((job.0, tile, pass))?;
+            v.map(|v| unpack(v.value())).transpose()
+        })();
+        self.note(r)
     }
 
     /// Makes everything of this transaction durable (fsync) at once. A
     /// failed commit stored nothing of it; the store reopens its database.
-    pub fn commit(self) -> Result<(), StoreError> {
+    pub fn commit(mut self) -> Result<(), StoreError> {
         let store = self.store;
-        match self.txn.commit() {
+        // What failed before the commit is reported by `drop`, not here.
+        let txn = self.inner.take().expect("a transaction commits once");
+        if self.failed.get().is_some() {
+            drop(txn);
+            return Err(StoreError::Corrupt(
+                "an operation of this transaction failed; nothing was written".into(),
+            ));
+        }
+        match txn.commit() {
             Ok(()) => {
                 *store.full_since.lock().unwrap_or_else(|e| e.into_inner()) = None;
                 Ok(())
@@ -787,7 +907,7 @@ mod tests {
             txn.put_scene("old", b"1234567").unwrap();
             txn.add_scene_owner("old", "alice").unwrap();
             // What an older build left: the blob, no size.
-            txn.txn
+            txn.txn()
                 .open_table(SCENE_SIZES)
                 .unwrap()
                 .remove("old")

@@ -102,5 +102,8 @@ fn every_regression_file_is_tested() {
             untested.push(name);
         }
     }
-    assert!(untested.is_empty(), "untested regression files: {untested:?}");
+    assert!(
+        untested.is_empty(),
+        "untested regression files: {untested:?}"
+    );
 }

@@ -164,11 +164,7 @@ fn a_usdz_referenced_from_a_layer_is_refused_rather_than_unpacked_unchecked() {
 fn a_gltf_listing_children_twice_is_refused_by_node_visits_without_walking_its_paths() {
     let t = Instant::now();
     let gltf = doubled_children_gltf(63, 0);
-    let (limit, message) = refused_by(load(
-        Some("dag.gltf"),
-        &gltf,
-        &ImportLimits::default(),
-    ));
+    let (limit, message) = refused_by(load(Some("dag.gltf"), &gltf, &ImportLimits::default()));
     assert_eq!(limit, Limit::Nodes);
     assert!(message.contains("1000000"), "{message}");
     // 2^63 paths; counted over 64 nodes. Generous for a loaded machine.
@@ -180,11 +176,7 @@ fn a_gltf_dag_is_refused_by_its_instanced_triangles_before_any_is_built() {
     // 1024 triangles under 2^15 paths: 33 554 432 triangles, counted in
     // full up front (a running count would stop just past the limit).
     let gltf = doubled_children_gltf(15, 1024);
-    let (limit, message) = refused_by(load(
-        Some("dag.gltf"),
-        &gltf,
-        &ImportLimits::default(),
-    ));
+    let (limit, message) = refused_by(load(Some("dag.gltf"), &gltf, &ImportLimits::default()));
     assert_eq!(limit, Limit::Triangles);
     assert!(message.contains("33554432"), "{message}");
 

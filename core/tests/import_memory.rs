@@ -88,7 +88,8 @@ fn refused_scenes_allocate_little_of_what_they_ask_for() {
     // instanced (about 1.6 GB of scene description if it were built).
     let gltf = dag_gltf(15, 1024);
     assert!(gltf.len() < 64 << 10, "{} bytes", gltf.len());
-    let (limit, peak) = peak_during(|| limit_of(load(Some("dag.gltf"), &gltf, &ImportLimits::default())));
+    let (limit, peak) =
+        peak_during(|| limit_of(load(Some("dag.gltf"), &gltf, &ImportLimits::default())));
     assert_eq!(limit, Limit::Triangles);
     assert!(peak < BOUND, "the refused glTF allocated {peak} bytes");
 
@@ -107,7 +108,8 @@ fn refused_scenes_allocate_little_of_what_they_ask_for() {
     zip[local + 22..local + 26].copy_from_slice(&1000u32.to_le_bytes());
     let central = find(&zip, b"PK\x01\x02");
     zip[central + 24..central + 28].copy_from_slice(&1000u32.to_le_bytes());
-    let (limit, peak) = peak_during(|| limit_of(load(Some("lie.zip"), &zip, &ImportLimits::default())));
+    let (limit, peak) =
+        peak_during(|| limit_of(load(Some("lie.zip"), &zip, &ImportLimits::default())));
     assert_eq!(limit, Limit::UncompressedBytes);
     assert!(peak < BOUND, "the lying zip allocated {peak} bytes");
 }

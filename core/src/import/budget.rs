@@ -88,7 +88,11 @@ impl ImportBudget {
 
     /// Errs once the deadline has passed or the import was cancelled.
     pub fn check_time(&self, file: &str) -> Result<(), ImportError> {
-        if self.cancel.as_ref().is_some_and(|c| c.load(Ordering::Relaxed)) {
+        if self
+            .cancel
+            .as_ref()
+            .is_some_and(|c| c.load(Ordering::Relaxed))
+        {
             return Err(self.trip(
                 file,
                 Limit::ImportTime,
@@ -201,7 +205,10 @@ mod tests {
         b.triangles("f", 2).unwrap();
         assert_eq!(limit_of(b.triangles("f", 2).unwrap_err()), Limit::Triangles);
         b.triangles("f", 1).unwrap(); // a refused charge was not added
-        assert_eq!(limit_of(b.texels("f", u64::MAX).unwrap_err()), Limit::Texels);
+        assert_eq!(
+            limit_of(b.texels("f", u64::MAX).unwrap_err()),
+            Limit::Texels
+        );
         assert_eq!(
             limit_of(b.referenced("f", 4).unwrap_err()),
             Limit::ReferencedBytes

@@ -238,7 +238,8 @@ mod tests {
     fn escaping_entry_names_are_refused_by_name() {
         for bad in ["../evil.obj", "/etc/passwd", "a/../../b"] {
             let z = zip_of(&[(bad, b"x")]);
-            let err = Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default())).unwrap_err();
+            let err = Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default()))
+                .unwrap_err();
             assert!(
                 matches!(&err, ImportError::Reference { reference, .. } if reference == bad),
                 "{bad}: {err}"
@@ -258,7 +259,8 @@ mod tests {
         .unwrap();
         w.write_all(&zeros).unwrap();
         let z = w.finish().unwrap().into_inner();
-        let err = Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default())).unwrap_err();
+        let err =
+            Bundle::read("b.zip", &z, &ImportBudget::new(&ImportLimits::default())).unwrap_err();
         assert!(
             matches!(
                 err,
@@ -295,7 +297,8 @@ mod tests {
             max_entries: 4,
             ..ImportLimits::default()
         };
-        let err = Bundle::read("b.zip", &zip_of(&entries), &ImportBudget::new(&limits)).unwrap_err();
+        let err =
+            Bundle::read("b.zip", &zip_of(&entries), &ImportBudget::new(&limits)).unwrap_err();
         assert!(
             matches!(
                 err,

@@ -234,7 +234,9 @@ fn charge_hierarchy(
                     State::Open => {
                         return Err(malformed(
                             file_name,
-                            format!("node {i} is its own descendant (a cycle in the node hierarchy)"),
+                            format!(
+                                "node {i} is its own descendant (a cycle in the node hierarchy)"
+                            ),
                         ));
                     }
                     State::New => {}
@@ -282,7 +284,11 @@ fn charge_hierarchy(
         total.depth = total.depth.max(r.depth);
     }
     // Depth counts the roots as level 0, like the walk.
-    budget.depth(file_name, total.depth.saturating_sub(1), "the node hierarchy is")?;
+    budget.depth(
+        file_name,
+        total.depth.saturating_sub(1),
+        "the node hierarchy is",
+    )?;
     budget.visit(file_name, total.visits)?;
     budget.triangles(file_name, total.triangles)
 }

@@ -116,7 +116,8 @@ mod tests {
             "t.png",
             &png(4, 2, [255, 188, 0]),
             &ImportBudget::new(&ImportLimits::default()),
-        ).unwrap();
+        )
+        .unwrap();
         let TextureDesc::Rgb8 {
             width,
             height,

@@ -149,7 +149,10 @@ mod tests {
 
     #[test]
     fn expressions_in_backquoted_strings_are_bounded_too() {
-        let deep = format!("#usda 1.0\n(\n expressionVariables = {{ string A = \"`{}`\" }}\n)\n", "(".repeat(50));
+        let deep = format!(
+            "#usda 1.0\n(\n expressionVariables = {{ string A = \"`{}`\" }}\n)\n",
+            "(".repeat(50)
+        );
         assert_eq!(
             check_nesting(deep.as_bytes(), 49),
             Err(TooDeep {

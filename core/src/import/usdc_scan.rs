@@ -46,7 +46,9 @@ fn nested(rep: u64) -> Option<u64> {
 
 fn u64_at(bytes: &[u8], at: i128) -> Option<u64> {
     let at = usize::try_from(at).ok()?;
-    Some(u64::from_le_bytes(bytes.get(at..at.checked_add(8)?)?.try_into().ok()?))
+    Some(u64::from_le_bytes(
+        bytes.get(at..at.checked_add(8)?)?.try_into().ok()?,
+    ))
 }
 
 /// The payloads of the values nested directly in the value at `payload`

@@ -13,11 +13,11 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
-use futures_util::StreamExt;
 use farm_tests::chaos::process::{Program, ROLE_ENV};
 use farm_tests::chaos::report::Report;
 use farm_tests::chaos::run::Bench;
 use farm_tests::chaos::schedule::Schedule;
+use futures_util::StreamExt;
 
 #[derive(Debug, Parser)]
 #[command(

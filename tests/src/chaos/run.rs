@@ -429,7 +429,12 @@ impl Bench {
         let farm = api.exr(&job.id).await?;
         let r = &job.render;
         let key = (r.scene, r.width, r.height, r.spp, r.max_depth, r.seed);
-        let cached = self.references.lock().expect("references lock").get(&key).cloned();
+        let cached = self
+            .references
+            .lock()
+            .expect("references lock")
+            .get(&key)
+            .cloned();
         let local = match cached {
             Some(local) => local,
             None => {

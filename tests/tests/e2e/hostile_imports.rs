@@ -76,7 +76,11 @@ async fn still_serving(farm: &mut ChildProcess) -> Result<()> {
     }
     let api = Api::new(&farm.http);
     let health = api.client().get(api.url("/healthz")).send().await?;
-    anyhow::ensure!(health.status().is_success(), "/healthz: {}", health.status());
+    anyhow::ensure!(
+        health.status().is_success(),
+        "/healthz: {}",
+        health.status()
+    );
     let (status, body) = upload(&api, "triangle.obj", TRIANGLE_OBJ.to_vec()).await?;
     anyhow::ensure!(status == 201, "the next upload got {status}: {body}");
     Ok(())
@@ -238,8 +242,7 @@ async fn an_import_past_its_deadline_is_stopped_and_the_next_upload_is_served() 
 }
 
 #[tokio::test]
-async fn a_dag_gltf_is_refused_by_its_instanced_triangles_before_it_spends_memory() -> Result<()>
-{
+async fn a_dag_gltf_is_refused_by_its_instanced_triangles_before_it_spends_memory() -> Result<()> {
     let (mut farm, _dir) = coordinator(&[]).await?;
     let api = Api::new(&farm.http);
     // 50 KB: 1 024 triangles under 2^15 paths, 33.5 M triangles

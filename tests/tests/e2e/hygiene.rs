@@ -196,7 +196,11 @@ async fn a_tenant_is_bounded_by_its_share_of_the_request_permits() -> Result<()>
     let mut obj = String::new();
     for i in 0..200_000 {
         let (x, y) = ((i % 1000) as f32, (i / 1000) as f32);
-        obj.push_str(&format!("v {x} {y} 0\nv {} {y} 0\nv {x} {} 0\n", x + 1.0, y + 1.0));
+        obj.push_str(&format!(
+            "v {x} {y} 0\nv {} {y} 0\nv {x} {} 0\n",
+            x + 1.0,
+            y + 1.0
+        ));
         obj.push_str(&format!("f {} {} {}\n", 3 * i + 1, 3 * i + 2, 3 * i + 3));
     }
     let upload = {
@@ -273,13 +277,13 @@ async fn a_client_dribbling_its_head_is_cut_at_the_header_deadline() -> Result<(
 }
 
 #[tokio::test]
-async fn a_full_connection_budget_evicts_idle_connections_then_refuses_with_json_503()
--> Result<()> {
+async fn a_full_connection_budget_evicts_idle_connections_then_refuses_with_json_503() -> Result<()>
+{
     // Item 5: under a 256-descriptor limit, 300 idle connections stopped
     // all new connections. The budget (8 here) stays below the descriptor
     // limit, and idle connections make room for new ones.
-    let farm = InProcessCoordinator::start(|c| c.limits.connections.max_connections = Some(8))
-        .await?;
+    let farm =
+        InProcessCoordinator::start(|c| c.limits.connections.max_connections = Some(8)).await?;
     let addr = addr(&farm);
     let mut idle = Vec::new();
     for _ in 0..8 {
@@ -322,7 +326,10 @@ async fn a_full_connection_budget_evicts_idle_connections_then_refuses_with_json
         }
     };
     assert!(refused.head.contains("retry-after"), "{}", refused.head);
-    let error = refused.json()?["error"].as_str().unwrap_or_default().to_string();
+    let error = refused.json()?["error"]
+        .as_str()
+        .unwrap_or_default()
+        .to_string();
     assert!(error.contains("connections in use"), "{error}");
     drop(busy);
     farm.stop().await
@@ -335,12 +342,18 @@ async fn a_header_over_the_limit_gets_a_json_431() -> Result<()> {
     let big = "a".repeat(1_000_000);
     let r = raw(
         &addr(&farm),
-        format!("GET /api/v1/jobs HTTP/1.1\r\nhost: x\r\nx-big: {big}\r\nconnection: close\r\n\r\n")
-            .as_bytes(),
+        format!(
+            "GET /api/v1/jobs HTTP/1.1\r\nhost: x\r\nx-big: {big}\r\nconnection: close\r\n\r\n"
+        )
+        .as_bytes(),
     )
     .await?;
     assert_eq!(r.status, 431);
-    assert!(r.head.contains("content-type: application/json"), "{}", r.head);
+    assert!(
+        r.head.contains("content-type: application/json"),
+        "{}",
+        r.head
+    );
     let error = r.json()?["error"].as_str().unwrap_or_default().to_string();
     assert!(error.contains("at most 65536 bytes"), "{error}");
     farm.stop().await
@@ -354,7 +367,10 @@ async fn a_path_that_is_not_utf8_gets_a_json_400() -> Result<()> {
     for path in ["/api/v1/jobs/%FF", "/api/v1/jobs/%FF/image.png?exposure=x"] {
         let r = api.client().get(api.url(path)).send().await?;
         assert_eq!(r.status(), StatusCode::BAD_REQUEST, "{path}");
-        let v: Value = r.json().await.with_context(|| format!("{path}: not JSON"))?;
+        let v: Value = r
+            .json()
+            .await
+            .with_context(|| format!("{path}: not JSON"))?;
         assert!(v["error"].as_str().is_some_and(|e| !e.is_empty()), "{v}");
     }
     farm.stop().await
@@ -451,7 +467,10 @@ async fn a_noise_target_beyond_the_spp_limit_is_refused_with_the_estimate() -> R
     );
     // The job is untouched.
     let after = api.job(&id).await?;
-    assert_eq!((after["spp"].clone(), after["state"].clone()), (before["spp"].clone(), json!("done")));
+    assert_eq!(
+        (after["spp"].clone(), after["state"].clone()),
+        (before["spp"].clone(), json!("done"))
+    );
     // The suggested target is accepted.
     let suggested: f64 = error
         .split("at least ")

@@ -106,7 +106,11 @@ async fn requests_over_the_concurrency_limit_are_429() -> Result<()> {
     let mut obj = String::new();
     for i in 0..200_000 {
         let (x, y) = ((i % 1000) as f32, (i / 1000) as f32);
-        obj.push_str(&format!("v {x} {y} 0\nv {} {y} 0\nv {x} {} 0\n", x + 1.0, y + 1.0));
+        obj.push_str(&format!(
+            "v {x} {y} 0\nv {} {y} 0\nv {x} {} 0\n",
+            x + 1.0,
+            y + 1.0
+        ));
         obj.push_str(&format!("f {} {} {}\n", 3 * i + 1, 3 * i + 2, 3 * i + 3));
     }
     let upload = {

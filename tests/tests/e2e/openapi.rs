@@ -72,8 +72,7 @@ fn component(spec: &oas3::Spec, name: &str) -> Result<ObjectSchema> {
 }
 
 #[tokio::test]
-async fn every_operation_documents_every_status_it_can_answer_with_a_description() -> Result<()>
-{
+async fn every_operation_documents_every_status_it_can_answer_with_a_description() -> Result<()> {
     let (farm, spec) = served().await?;
     let ops = operations(&spec);
     let documented: BTreeSet<(String, String)> = ops
@@ -84,7 +83,10 @@ async fn every_operation_documents_every_status_it_can_answer_with_a_description
         .iter()
         .map(|r| (r.method.to_string(), r.path.to_string()))
         .collect();
-    assert_eq!(documented, listed, "the document and the route table differ");
+    assert_eq!(
+        documented, listed,
+        "the document and the route table differ"
+    );
     for (path, method, op) in &ops {
         let responses = op.responses.as_ref().context("no responses")?;
         let codes: BTreeSet<u16> = responses.keys().map(|k| k.parse().unwrap()).collect();
@@ -96,7 +98,10 @@ async fn every_operation_documents_every_status_it_can_answer_with_a_description
         );
         for (code, response) in op.responses(&spec) {
             ensure!(
-                response.description.as_deref().is_some_and(|d| !d.is_empty()),
+                response
+                    .description
+                    .as_deref()
+                    .is_some_and(|d| !d.is_empty()),
                 "{method} {path} {code} has no description"
             );
             if code.starts_with('4') || code.starts_with('5') {
@@ -113,7 +118,11 @@ async fn every_operation_documents_every_status_it_can_answer_with_a_description
 #[tokio::test]
 async fn the_bearer_scheme_covers_exactly_the_operations_that_ask_for_a_token() -> Result<()> {
     let (farm, spec) = served().await?;
-    let schemes = &spec.components.as_ref().context("components")?.security_schemes;
+    let schemes = &spec
+        .components
+        .as_ref()
+        .context("components")?
+        .security_schemes;
     let bearer = schemes
         .get("bearer")
         .context("no `bearer` security scheme")?

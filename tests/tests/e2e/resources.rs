@@ -267,14 +267,11 @@ async fn past_the_memory_budget_a_download_gets_503_and_retry_after_until_memory
     farm.stop().await
 }
 
-/// Sets the running process's file-size limit (soft and hard), as root.
+/// Sets the running process's soft file-size limit (the hard one stays, so
+/// that raising it back needs no privilege).
 fn set_file_size_limit(pid: u32, limit: &str) -> Result<()> {
     let out = std::process::Command::new("prlimit")
-        .args([
-            "--pid",
-            &pid.to_string(),
-            &format!("--fsize={limit}:{limit}"),
-        ])
+        .args(["--pid", &pid.to_string(), &format!("--fsize={limit}:")])
         .output()
         .context("running prlimit")?;
     if !out.status.success() {
