@@ -1,8 +1,9 @@
-//! What the coverage-guided fuzzer (`fuzz/`, docs/fuzzing.md) found: each
-//! file in `fuzz/regressions/` is an upload that once crashed, hung or
-//! exhausted memory in `import::load` or `Scene::build`. Loaded under the
-//! coordinator's default limits, on a thread with the 2 MiB stack the
-//! coordinator and the worker import on, each must come back as a scene
+//! What the coverage-guided fuzzer (`fuzz/`, docs/fuzzing.md) found, and
+//! the attacks of issue 31 at the library's level: each file in
+//! `fuzz/regressions/` is an upload that once crashed, hung or exhausted
+//! memory in `import::load` or `Scene::build`. Loaded under the
+//! coordinator's default limits, on a thread with the stack the coordinator
+//! and the worker import on, each must come back as a scene
 //! that builds or as an error, within a time bound, without panicking
 //! anywhere (not even a panic that `load`'s safety net would catch: that
 //! is a bug the net hides, and the user gets a vague error).
@@ -16,9 +17,8 @@ use std::time::{Duration, Instant};
 use farm_core::Scene;
 use farm_core::import::{ImportLimits, load};
 
-/// The coordinator's and the worker's import threads (tokio's blocking
-/// pool) have 2 MiB stacks.
-const IMPORT_STACK_BYTES: usize = 2 << 20;
+/// The stack of the coordinator's and the worker's import threads.
+const IMPORT_STACK_BYTES: usize = farm_core::import::IMPORT_STACK_BYTES;
 
 /// Far above what a valid upload of this size needs, far below a hang.
 const TIME_BOUND: Duration = Duration::from_secs(10);
@@ -106,4 +106,27 @@ fn every_regression_file_is_tested() {
         untested.is_empty(),
         "untested regression files: {untested:?}"
     );
+}
+
+/// Issue 31, item 1: 20,000 nested `def Xform` blocks overflowed the
+/// import thread's stack and aborted the coordinator.
+#[test]
+fn deeply_nested_usda_prims_are_an_error_not_a_stack_overflow() {
+    assert_eq!(load_regression("usda-nested-xform-20000"), Ok(false));
+    assert_clean("usda-nested-xform-20000");
+}
+
+/// Issue 31, item 1, inside a zip bundle (as a .usdz would carry it).
+#[test]
+fn deeply_nested_usda_inside_a_bundle_is_an_error_not_a_stack_overflow() {
+    assert_eq!(load_regression("usdz-nested-xform-20000"), Ok(false));
+    assert_clean("usdz-nested-xform-20000");
+}
+
+/// Issue 31, item 3: a glTF whose nodes each list their child twice has
+/// 2^63 paths; the walk is charged per path and stops at the node budget.
+#[test]
+fn a_gltf_dag_of_doubled_children_is_an_error_within_the_time_bound() {
+    assert_eq!(load_regression("gltf-doubled-children-63"), Ok(false));
+    assert_clean("gltf-doubled-children-63");
 }
