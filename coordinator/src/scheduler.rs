@@ -717,11 +717,13 @@ impl Scheduler {
         let snapshot =
             store.load_with(
                 |job, tile, records| {
-                    if !grids.contains_key(&job) {
-                        let record = records.iter().find(|r| r.id == job)?;
-                        grids.insert(job, record.grid());
-                    }
-                    Some(grids[&job].tile(tile as usize).ok_or_else(|| {
+                    let grid = match grids.entry(job) {
+                        std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                        std::collections::hash_map::Entry::Vacant(e) => {
+                            e.insert(records.iter().find(|r| r.id == job)?.grid())
+                        }
+                    };
+                    Some(grid.tile(tile as usize).ok_or_else(|| {
                         StoreError::Corrupt(format!("job {job} has no tile {tile}"))
                     }))
                 },

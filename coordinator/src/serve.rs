@@ -100,7 +100,10 @@ fn descriptor_limit() -> u64 {
     if !ok || rl.rlim_cur == libc::RLIM_INFINITY {
         return 1 << 20;
     }
-    rl.rlim_cur as u64
+    #[allow(clippy::unnecessary_cast)] // rlim_t is not u64 on every target
+    {
+        rl.rlim_cur as u64
+    }
 }
 
 /// Which server a connection belongs to: their idle rules differ.

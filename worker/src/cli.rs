@@ -55,20 +55,24 @@ pub enum LogFormat {
     Json,
 }
 
-/// Completes on SIGTERM or Ctrl-C.
-async fn termination() {
+/// Completes on SIGTERM or Ctrl-C. The SIGTERM handler is installed here,
+/// before the future is first polled: a SIGTERM that arrives while the
+/// worker is still connecting is a graceful stop too, not the default
+/// action's death by signal. Call inside the runtime.
+fn termination() -> impl std::future::Future<Output = ()> {
     #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        if let Ok(mut term) = signal(SignalKind::terminate()) {
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+    async move {
+        #[cfg(unix)]
+        if let Some(mut term) = term {
             tokio::select! {
                 _ = term.recv() => {}
                 _ = tokio::signal::ctrl_c() => {}
             }
             return;
         }
+        let _ = tokio::signal::ctrl_c().await;
     }
-    let _ = tokio::signal::ctrl_c().await;
 }
 
 /// The whole `worker` binary.
@@ -108,7 +112,11 @@ pub fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    match runtime.block_on(crate::run(config, termination())) {
+    let shutdown = {
+        let _inside = runtime.enter();
+        termination()
+    };
+    match runtime.block_on(crate::run(config, shutdown)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("worker: {e}");
