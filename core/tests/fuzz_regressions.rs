@@ -130,3 +130,10 @@ fn a_gltf_dag_of_doubled_children_is_an_error_within_the_time_bound() {
     assert_eq!(load_regression("gltf-doubled-children-63"), Ok(false));
     assert_clean("gltf-doubled-children-63");
 }
+
+/// AFL++ (usda, 2026-12-22): one byte of the Cornell box's USDA turned into
+/// `}` overflowed the import thread's stack.
+#[test]
+fn a_stray_closing_brace_in_usda_is_an_error_not_a_stack_overflow() {
+    assert_clean("usda-stray-brace-overflow");
+}

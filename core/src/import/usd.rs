@@ -102,6 +102,9 @@ struct BundleResolver {
     files: Rc<dyn SceneFiles>,
     /// References refused (outside the upload), with why.
     refused: Rc<RefCell<Vec<(String, String)>>>,
+    /// A layer refused as malformed before `openusd` parsed it (a name or
+    /// path its composition would loop on), with why.
+    malformed: Rc<RefCell<Option<ImportError>>>,
     /// Charged for every layer opened, and the keeper of the depth limit
     /// that every layer is checked against before `openusd` parses it.
     budget: Rc<ImportBudget>,
@@ -162,6 +165,13 @@ impl BundleResolver {
                 let _ = self
                     .budget
                     .depth(id, max + 1, &format!("line {}: {place} are", deep.line));
+                return None;
+            }
+            if let Err(bad) = super::usda_scan::check_names(text) {
+                self.malformed.borrow_mut().get_or_insert(malformed(
+                    id,
+                    format!("line {}: `{}`: {}", bad.line, bad.text, bad.why),
+                ));
                 return None;
             }
         }
@@ -1340,11 +1350,13 @@ fn import_stage(
     budget: &Rc<ImportBudget>,
 ) -> Result<SceneDesc, ImportError> {
     let refused = Rc::new(RefCell::new(Vec::new()));
+    let bad_layer = Rc::new(RefCell::new(None));
     let resolver = BundleResolver {
         root: name.to_string(),
         root_bytes: bytes.to_vec(),
         files: files.clone(),
         refused: refused.clone(),
+        malformed: bad_layer.clone(),
         budget: budget.clone(),
     };
     let stage = Stage::builder().resolver(resolver).open(name);
@@ -1361,10 +1373,15 @@ fn import_stage(
     let stage = stage.map_err(|e| {
         budget
             .tripped()
+            .or_else(|| bad_layer.borrow_mut().take())
             .or_else(|| check_refused().err())
             .unwrap_or_else(|| malformed(name, format!("{e:#}")))
     })?;
     check_refused()?;
+    // A referenced layer refused as malformed may not fail the open.
+    if let Some(e) = bad_layer.borrow_mut().take() {
+        return Err(e);
+    }
 
     let meta = |field: &str| {
         stage

@@ -7,6 +7,12 @@
 //! string (`"`${A}`"`) is parsed recursively too. Every recursion there
 //! opens a bracket, so bounding bracket nesting bounds its stack; this
 //! scan is a loop with O(1) state, one pass over the bytes.
+//!
+//! A second scan ([`check_names`]) refuses what sends `openusd`'s path
+//! arithmetic into an endless recursion: a prim name that is not an
+//! identifier, or a path literal whose braces are not variant selections
+//! (`/A}B`: its `Path::parent` of `/}` is `/}` itself, and composition walks
+//! up parents forever). Found by the fuzzer; see `fuzz/regressions/`.
 
 /// Where a layer's nesting first passes the limit.
 #[derive(Debug, PartialEq, Eq)]
@@ -114,9 +120,157 @@ pub(crate) fn check_nesting(text: &[u8], max: usize) -> Result<(), TooDeep> {
     Ok(())
 }
 
+/// A prim name or a path that `openusd` cannot be trusted with.
+#[derive(Debug, PartialEq, Eq)]
+pub(crate) struct BadName {
+    /// 1-based line where it is.
+    pub line: usize,
+    /// The name or path, as written.
+    pub text: String,
+    /// What is wrong with it.
+    pub why: &'static str,
+}
+
+/// Checks that every prim name (the string after `def`, `over` or `class`
+/// and an optional type name) is an identifier, and that the braces of every
+/// path literal (`<…>`) are variant selections `{set=variant}`, closed and
+/// not nested. Comments, strings and asset paths are skipped as
+/// [`check_nesting`] skips them.
+pub(crate) fn check_names(text: &[u8]) -> Result<(), BadName> {
+    let n = text.len();
+    let (mut i, mut line) = (0usize, 1usize);
+    // After `def`/`over`/`class`: the next string names a prim (a type name
+    // may come between).
+    let mut naming = false;
+    while i < n {
+        let c = text[i];
+        match c {
+            b'\n' => {
+                line += 1;
+                i += 1;
+            }
+            b'#' => {
+                while i < n && text[i] != b'\n' {
+                    i += 1;
+                }
+            }
+            b'"' | b'\'' => {
+                let triple = text[i..].starts_with(&[c, c, c]);
+                let open = if triple { 3 } else { 1 };
+                let (start, mut j) = (i + open, i + open);
+                let (start_line, mut lines) = (line, 0);
+                let end = loop {
+                    if j >= n {
+                        return Ok(()); // unterminated: the parser reports it
+                    }
+                    let d = text[j];
+                    if d == b'\\' {
+                        j += 2;
+                        continue;
+                    }
+                    lines += (d == b'\n') as usize;
+                    if (triple && text[j..].starts_with(&[c, c, c])) || (!triple && d == c) {
+                        break j;
+                    }
+                    j += 1;
+                };
+                if std::mem::take(&mut naming) {
+                    let name = String::from_utf8_lossy(&text[start..end]);
+                    if !openusd::sdf::Path::is_valid_identifier(&name) {
+                        return Err(BadName {
+                            line: start_line,
+                            text: name.into_owned(),
+                            why: "a prim name must be an identifier (a letter or `_`, then letters, digits or `_`)",
+                        });
+                    }
+                }
+                line += lines;
+                i = end + open;
+            }
+            b'@' => {
+                let triple = text[i..].starts_with(b"@@@");
+                let (open, close): (usize, &[u8]) = if triple { (3, b"@@@") } else { (1, b"@") };
+                let mut j = i + open;
+                while j < n && !text[j..].starts_with(close) {
+                    line += (text[j] == b'\n') as usize;
+                    j += 1;
+                }
+                i = j + open;
+                naming = false;
+            }
+            b'<' => {
+                let start = i + 1;
+                let mut j = start;
+                while j < n && text[j] != b'>' && text[j] != b'\n' {
+                    j += 1;
+                }
+                let path = &text[start..j.min(n)];
+                if !variant_braces_close(path) {
+                    return Err(BadName {
+                        line,
+                        text: String::from_utf8_lossy(path).into_owned(),
+                        why: "a path's braces must be variant selections `{set=variant}`, closed and not nested",
+                    });
+                }
+                i = j + 1;
+                naming = false;
+            }
+            c if c.is_ascii_alphabetic() || c == b'_' => {
+                let start = i;
+                while i < n
+                    && (text[i].is_ascii_alphanumeric() || matches!(text[i], b'_' | b':' | b'.'))
+                {
+                    i += 1;
+                }
+                let word = &text[start..i];
+                if matches!(word, b"def" | b"over" | b"class") {
+                    naming = true;
+                }
+                // Otherwise a type name keeps `naming` for the string after it.
+            }
+            c if c.is_ascii_whitespace() => i += 1,
+            _ => {
+                naming = false;
+                i += 1;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Whether every brace of a path is in a `{…=…}` pair, closed and not nested.
+fn variant_braces_close(path: &[u8]) -> bool {
+    let mut open = false;
+    for &b in path {
+        match b {
+            b'{' if open => return false,
+            b'{' => open = true,
+            b'}' if !open => return false,
+            b'}' => open = false,
+            _ => {}
+        }
+    }
+    !open
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn prim_names_must_be_identifiers_and_path_braces_variant_selections() {
+        let good = "#usda 1.0\ndef Xform \"a_1\" (doc = \"}{\") {\n rel r = </a_1{v=s}b.x>\n over \"b\" {}\n class \"_c\" {}\n}\n";
+        assert_eq!(check_names(good.as_bytes()), Ok(()));
+        let name = "#usda 1.0\n\ndef Xform \"}ornell\" {}\n";
+        assert_eq!(check_names(name.as_bytes()).unwrap_err().line, 3);
+        let bare = "#usda 1.0\ndef \"}aterials\" {}\n";
+        assert_eq!(check_names(bare.as_bytes()).unwrap_err().text, "}aterials");
+        for path in ["</}a>", "</a/m}b>", "</a{v=s>", "</a{v={w}}>"] {
+            let text = format!("#usda 1.0\ndef \"a\" {{ rel r = {path} }}\n");
+            let e = check_names(text.as_bytes()).unwrap_err();
+            assert!(e.why.contains("variant selections"), "{path}: {e:?}");
+        }
+    }
 
     fn nested_prims(n: usize) -> String {
         let mut s = String::from("#usda 1.0\n");
