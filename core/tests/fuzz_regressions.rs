@@ -137,3 +137,20 @@ fn a_gltf_dag_of_doubled_children_is_an_error_within_the_time_bound() {
 fn a_stray_closing_brace_in_usda_is_an_error_not_a_stack_overflow() {
     assert_clean("usda-stray-brace-overflow");
 }
+
+/// AFL++ (usdc, 2026-12-22): arrays whose counts claim 33 GB to 158 TB in
+/// a 2 KB crate file; openusd allocated the claim up front and the failed
+/// allocation aborted the process (third_party/openusd/PATCHED.md).
+#[test]
+fn usdc_arrays_whose_counts_lie_are_errors_not_aborts() {
+    for name in [
+        "usdc-lying-count-1",
+        "usdc-lying-count-2",
+        "usdc-lying-count-3",
+    ] {
+        assert_eq!(load_regression(name), Ok(false), "{name}");
+    }
+    assert_clean("usdc-lying-count-1");
+    assert_clean("usdc-lying-count-2");
+    assert_clean("usdc-lying-count-3");
+}
