@@ -154,3 +154,13 @@ fn usdc_arrays_whose_counts_lie_are_errors_not_aborts() {
     assert_clean("usdc-lying-count-2");
     assert_clean("usdc-lying-count-3");
 }
+
+/// AFL++ (usda, 2026-12-22): a path literal whose `>` became `<`, and a
+/// `}` inside an `xformOpOrder` token, made openusd's `Path::parent` return
+/// the path itself and composition walk up its ancestors forever (hangs).
+#[test]
+fn usda_paths_that_are_their_own_parent_are_errors_not_hangs() {
+    assert_eq!(load_regression("usda-unclosed-path-hang"), Ok(false));
+    assert_clean("usda-unclosed-path-hang");
+    assert_clean("usda-brace-in-token-hang");
+}

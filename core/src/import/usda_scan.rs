@@ -205,6 +205,13 @@ pub(crate) fn check_names(text: &[u8]) -> Result<(), BadName> {
                     j += 1;
                 }
                 let path = &text[start..j.min(n)];
+                if j >= n || text[j] != b'>' {
+                    return Err(BadName {
+                        line,
+                        text: String::from_utf8_lossy(path).into_owned(),
+                        why: "a path `<…>` must close with `>` on its line",
+                    });
+                }
                 if !variant_braces_close(path) {
                     return Err(BadName {
                         line,
@@ -265,6 +272,8 @@ mod tests {
         assert_eq!(check_names(name.as_bytes()).unwrap_err().line, 3);
         let bare = "#usda 1.0\ndef \"}aterials\" {}\n";
         assert_eq!(check_names(bare.as_bytes()).unwrap_err().text, "}aterials");
+        let open = "#usda 1.0\ndef \"a\" {\n rel r = </a/b.c<\n def \"x\" {}\n}\n";
+        assert_eq!(check_names(open.as_bytes()).unwrap_err().line, 3);
         for path in ["</}a>", "</a/m}b>", "</a{v=s>", "</a{v={w}}>"] {
             let text = format!("#usda 1.0\ndef \"a\" {{ rel r = {path} }}\n");
             let e = check_names(text.as_bytes()).unwrap_err();

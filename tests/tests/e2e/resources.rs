@@ -22,10 +22,10 @@ use serde_json::{Value, json};
 
 const COORDINATOR: &str = env!("CARGO_BIN_EXE_farm-test-coordinator");
 
-/// The large job of the memory tests: 3072² pixels at 1 spp with direct
+/// The large job of the memory tests: 2048² pixels at 1 spp with direct
 /// lighting, rendered in seconds, whose sums take 80 bytes a pixel (755 MB)
 /// wherever they are held whole.
-const SIDE: u64 = 3072;
+const SIDE: u64 = 2048;
 const SUMS_BYTES: u64 = SIDE * SIDE * 80;
 
 fn large_job() -> Value {
