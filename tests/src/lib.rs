@@ -18,6 +18,7 @@ use tokio::sync::oneshot;
 use tokio::task::JoinHandle;
 
 pub mod chaos;
+pub mod fleet;
 
 /// The registration a hand-driven test worker sends: one thread, version
 /// "test", this build's renderer (the tests that drive the protocol

@@ -11,6 +11,7 @@ mod capacity;
 mod chaos_smoke;
 mod farm;
 mod faults;
+mod fleet_smoke;
 mod hostile_imports;
 mod hygiene;
 mod limits;
