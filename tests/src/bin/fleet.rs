@@ -70,6 +70,10 @@ struct Args {
     /// (repeat).
     #[arg(long, allow_hyphen_values = true)]
     coordinator_arg: Vec<String>,
+    /// Put the started coordinator's temporary store in this directory
+    /// (e.g. `/dev/shm`: no disk in the measurement).
+    #[arg(long)]
+    store_in: Option<PathBuf>,
     /// The simulator's runtime threads (default: the CPUs it may use).
     #[arg(long)]
     threads: Option<usize>,
@@ -134,6 +138,7 @@ async fn simulate(args: Args) -> ExitCode {
                 role,
                 args: args.coordinator_arg.clone(),
                 cpus: args.coordinator_cpus.clone(),
+                store_in: args.store_in.clone(),
             })
         }
     };

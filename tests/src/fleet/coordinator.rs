@@ -44,6 +44,9 @@ pub struct Launch {
     /// Run it under `taskset -c CPUS` (e.g. `0`), so that it and the
     /// simulator do not compete for the same core.
     pub cpus: Option<String>,
+    /// Where its temporary store goes (default: the system's temporary
+    /// directory); e.g. `/dev/shm`, to take the disk out of the measurement.
+    pub store_in: Option<PathBuf>,
 }
 
 /// A coordinator the simulator talks to; a spawned one is killed on drop.
@@ -81,7 +84,10 @@ impl Coordinator {
     }
 
     async fn spawn(launch: &Launch) -> Result<Self> {
-        let dir = tempfile::tempdir()?;
+        let dir = match &launch.store_in {
+            Some(parent) => tempfile::tempdir_in(parent)?,
+            None => tempfile::tempdir()?,
+        };
         let data = dir.path().join("store");
         let data = data.to_str().context("temporary directory is not UTF-8")?;
         let mut command = match &launch.cpus {
@@ -160,6 +166,9 @@ pub struct Usage {
     pub rss: u64,
     /// Peak resident set since the process started (`VmHWM`), bytes.
     pub peak_rss: u64,
+    /// Bytes it has caused to be written to storage (`write_bytes` of
+    /// `/proc/<pid>/io`; 0 where unreadable).
+    pub written: u64,
 }
 
 impl Usage {
@@ -193,10 +202,19 @@ impl Usage {
                 .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
                 .map_or(0, |k| k * 1024)
         };
+        let written = std::fs::read_to_string(proc.join("io"))
+            .ok()
+            .and_then(|io| {
+                io.lines()
+                    .find_map(|l| l.strip_prefix("write_bytes:"))
+                    .and_then(|v| v.trim().parse().ok())
+            })
+            .unwrap_or(0);
         Ok(Self {
             cpu: Duration::from_secs_f64(cpu_ticks as f64 / clock_ticks() as f64),
             rss: kib("VmRSS:"),
             peak_rss: kib("VmHWM:"),
+            written,
         })
     }
 }

@@ -73,6 +73,7 @@ pub struct Report {
     pub coordinator_cpu_percent: Option<f64>,
     pub coordinator_rss_mb: Option<f64>,
     pub coordinator_end_rss_mb: Option<f64>,
+    pub coordinator_disk_mb_per_s: Option<f64>,
     pub simulator_cpu_percent: f64,
     pub simulator_lag_p99_ms: f64,
     pub submit_retries: u64,
@@ -111,7 +112,8 @@ impl Report {
             .map(|r| overlap(r.start, r.busy, m.submitted, end))
             .sum();
         let mut lease = all()
-            .flat_map(|t| t.leases.iter().map(|l| l.latency))
+            .flat_map(|t| &t.leases)
+            .map(|l| l.at.saturating_duration_since(l.asked.max(m.submitted)))
             .collect::<Vec<_>>();
         let mut submit = acks().map(|a| a.latency).collect::<Vec<_>>();
         let mut lag = all()
@@ -153,6 +155,9 @@ impl Report {
             coordinator_cpu_percent: m.coordinator.map(cpu),
             coordinator_rss_mb: m.coordinator.map(|(_, b)| b.peak_rss as f64 / MB),
             coordinator_end_rss_mb: m.coordinator.map(|(_, b)| b.rss as f64 / MB),
+            coordinator_disk_mb_per_s: m
+                .coordinator
+                .map(|(a, b)| b.written.saturating_sub(a.written) as f64 / MB / wall),
             simulator_cpu_percent: cpu(m.simulator),
             simulator_lag_p99_ms: quantile_ms(&mut lag, 0.99),
             submit_retries: sum(|t| t.submit_retries),
@@ -199,6 +204,7 @@ impl Report {
             "coordinator_cpu_percent": self.coordinator_cpu_percent.map(r3),
             "coordinator_rss_mb": self.coordinator_rss_mb.map(r3),
             "coordinator_end_rss_mb": self.coordinator_end_rss_mb.map(r3),
+            "coordinator_disk_mb_per_s": self.coordinator_disk_mb_per_s.map(r3),
             "simulator_cpu_percent": r3(self.simulator_cpu_percent),
             "simulator_lag_p99_ms": r3(self.simulator_lag_p99_ms),
             "submit_retries": self.submit_retries,
@@ -253,9 +259,10 @@ impl Report {
         );
         let _ = writeln!(
             s,
-            "  coordinator CPU {}, peak RSS {}; simulator CPU {:.1} %, its timer lag p99 {:.2} ms",
+            "  coordinator CPU {}, peak RSS {}, disk writes {}; simulator CPU {:.1} %, its timer lag p99 {:.2} ms",
             opt(self.coordinator_cpu_percent, " %"),
             opt(self.coordinator_rss_mb, " MB"),
+            opt(self.coordinator_disk_mb_per_s, " MB/s"),
             self.simulator_cpu_percent,
             self.simulator_lag_p99_ms
         );

@@ -42,11 +42,13 @@ pub struct WorkerSpec {
     pub lease_wait: Duration,
 }
 
-/// A granted lease: when the call returned, and how long it took.
+/// A granted lease: when it was asked for and when it came. A long-poll
+/// made before the job existed waited for the job, not for the
+/// coordinator; the report counts its latency from the job's submission.
 #[derive(Clone, Copy, Debug)]
 pub struct LeaseCall {
+    pub asked: Instant,
     pub at: Instant,
-    pub latency: Duration,
 }
 
 /// One "render": when it started, how long it rendered (samples ÷ rate),
@@ -118,7 +120,7 @@ pub async fn run(
     registered: Arc<AtomicUsize>,
     mut stop: watch::Receiver<bool>,
 ) -> Tally {
-    let mut w = match Sim::new(spec) {
+    let mut w = match Sim::new(spec, registered) {
         Ok(w) => w,
         Err(e) => {
             let mut t = Tally::default();
@@ -126,7 +128,6 @@ pub async fn run(
             return t;
         }
     };
-    let mut counted = false;
     loop {
         if *stop.borrow() {
             break;
@@ -146,10 +147,6 @@ pub async fn run(
                     _ = tokio::time::sleep(delay) => {}
                 }
             }
-        }
-        if !counted && w.id.is_some() {
-            registered.fetch_add(1, Ordering::SeqCst);
-            counted = true;
         }
     }
     w.drain_uploads().await;
@@ -187,11 +184,16 @@ struct Sim {
     scenes: HashSet<String>,
     uploads: JoinSet<Upload>,
     backoff: Backoff,
+    /// Counts this worker's first registration.
+    registered: Arc<AtomicUsize>,
     tally: Tally,
 }
 
 impl Sim {
-    fn new(spec: WorkerSpec) -> Result<Self, tonic::transport::Error> {
+    fn new(
+        spec: WorkerSpec,
+        registered: Arc<AtomicUsize>,
+    ) -> Result<Self, tonic::transport::Error> {
         // The real worker's channel (worker/src/connection.rs): one
         // connection per worker, lazily connected.
         let endpoint = Endpoint::from_shared(spec.grpc.clone())?
@@ -210,6 +212,7 @@ impl Sim {
             scenes: HashSet::new(),
             uploads: JoinSet::new(),
             backoff: Backoff::new(Duration::from_millis(100), Duration::from_secs(3)),
+            registered,
             tally: Tally::default(),
         })
     }
@@ -226,6 +229,9 @@ impl Sim {
             .await?
             .into_inner();
         self.tally.registrations += 1;
+        if self.tally.registrations == 1 {
+            self.registered.fetch_add(1, Ordering::SeqCst);
+        }
         self.heartbeat = Duration::from_millis(u64::from(r.heartbeat_interval_ms.max(20)));
         self.id = Some(r.worker_id.clone());
         Ok(r.worker_id)
@@ -257,8 +263,8 @@ impl Sim {
             return Ok(());
         };
         self.tally.leases.push(LeaseCall {
+            asked,
             at: Instant::now(),
-            latency: asked.elapsed(),
         });
         self.work(&id, task, stop).await
     }

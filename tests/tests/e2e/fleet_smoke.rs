@@ -27,6 +27,7 @@ fn coordinator() -> Target {
         role: None,
         args: Vec::new(),
         cpus: None,
+        store_in: None,
     })
 }
 
