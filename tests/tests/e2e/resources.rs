@@ -217,11 +217,16 @@ async fn past_the_memory_budget_a_download_gets_503_and_retry_after_until_memory
         .to_string();
     api.wait_done(&id).await?;
     let url = api.url(&format!("/api/v1/jobs/{id}/image.exr"));
+    // Downloads are bounded by how long a read waits, not by a total time:
+    // the held one stays unread on purpose while the others are made.
+    let downloads = reqwest::Client::builder()
+        .read_timeout(Duration::from_secs(120))
+        .build()?;
 
     // A client that does not read: its encode waits, holding its memory.
-    let mut held = api.client().get(&url).send().await?;
+    let mut held = downloads.get(&url).send().await?;
     assert_eq!(held.status(), 200);
-    let refused = api.client().get(&url).send().await?;
+    let refused = downloads.get(&url).send().await?;
     assert_eq!(
         refused.status(),
         503,
@@ -254,7 +259,7 @@ async fn past_the_memory_budget_a_download_gets_503_and_retry_after_until_memory
     farm_core::output::exr::decode(&bytes)?;
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        let r = api.client().get(&url).send().await?;
+        let r = downloads.get(&url).send().await?;
         if r.status() == 200 {
             assert_eq!(r.bytes().await?, bytes, "the same image, the same bytes");
             break;
