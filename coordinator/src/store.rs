@@ -425,15 +425,25 @@ impl ImageSnapshot {
         tile: u32,
         rect: TileRect,
     ) -> Result<Option<TileSums>, StoreError> {
-        let table = self.txn.open_table(TILES)?;
-        let Some(v) = table.get((job.0, tile))? else {
-            return Ok(None);
-        };
-        let (_, packed) = split_tile_value(v.value())?;
-        unpack_sums(rect, packed)
-            .map(Some)
-            .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
+        read_tile(&self.txn.open_table(TILES)?, job, tile, rect)
     }
+}
+
+/// Tile `tile` of `job` (rectangle `rect`) from the tiles table as a read
+/// or a write transaction sees it; `None` if nothing was merged into it yet.
+fn read_tile(
+    table: &impl ReadableTable<(u64, u32), &'static [u8]>,
+    job: JobId,
+    tile: u32,
+    rect: TileRect,
+) -> Result<Option<TileSums>, StoreError> {
+    let Some(v) = table.get((job.0, tile))? else {
+        return Ok(None);
+    };
+    let (_, packed) = split_tile_value(v.value())?;
+    unpack_sums(rect, packed)
+        .map(Some)
+        .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
 }
 
 /// Records the size of every stored scene that has none yet (stores written
@@ -525,16 +535,7 @@ impl StoreTxn<'_> {
         tile: u32,
         rect: TileRect,
     ) -> Result<Option<TileSums>, StoreError> {
-        let r = (|| -> Result<Option<TileSums>, StoreError> {
-            let table = self.txn().open_table(TILES)?;
-            let Some(v) = table.get((job.0, tile))? else {
-                return Ok(None);
-            };
-            let (_, packed) = split_tile_value(v.value())?;
-            unpack_sums(rect, packed)
-                .map(Some)
-                .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
-        })();
+        let r = (|| read_tile(&self.txn().open_table(TILES)?, job, tile, rect))();
         self.note(r)
     }
 
