@@ -83,6 +83,15 @@ fn load_regression(name: &str) -> Result<bool, String> {
     outcome.map_err(|e| format!("{name}: {e} after {:?}", start.elapsed()))
 }
 
+/// The error `load` gives for `fuzz/regressions/NAME` (panics if it loads).
+fn load_error(name: &str) -> String {
+    let bytes = std::fs::read(regression(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+    match load(Some(name), &bytes, &ImportLimits::default()) {
+        Ok(_) => panic!("{name} loaded; an error was expected"),
+        Err(e) => e.to_string(),
+    }
+}
+
 /// Asserts that `name` loads cleanly: a scene that builds, or an error.
 fn assert_clean(name: &str) {
     if let Err(e) = load_regression(name) {
@@ -163,4 +172,71 @@ fn usda_paths_that_are_their_own_parent_are_errors_not_hangs() {
     assert_eq!(load_regression("usda-unclosed-path-hang"), Ok(false));
     assert_clean("usda-unclosed-path-hang");
     assert_clean("usda-brace-in-token-hang");
+}
+
+/// AFL++ (gltf, glb, 2026-12-22) and the glTF 2.0 specification's rules
+/// the `gltf` crate's reader assumes without checking
+/// (core/src/import/gltf_spec.rs): each made it panic, or with debug
+/// assertions off read the wrong bytes. Each is now an error that says
+/// which rule the file breaks, where.
+#[test]
+fn gltf_files_breaking_the_rules_the_reader_assumes_are_errors_that_name_the_rule() {
+    let cases = [
+        (
+            "gltf-float-indices",
+            "indices (accessor 1) is Scalar of F32",
+        ),
+        (
+            "gltf-position-accessor-out-of-range",
+            "attribute POSITION refers to accessor 7, but the file has 1",
+        ),
+        (
+            "gltf-image-without-source",
+            "image 0 has neither `uri` nor `bufferView`",
+        ),
+        (
+            "gltf-texcoord-signed-bytes",
+            "attribute TEXCOORD_0 (accessor 1) is Vec2 of I8",
+        ),
+        (
+            "gltf-position-vec2",
+            "attribute POSITION (accessor 0) is Vec2",
+        ),
+        (
+            "gltf-sparse-count-overflow",
+            "has 4611686018427387904 elements",
+        ),
+        ("gltf-count-zero", "has count 0"),
+    ];
+    for (name, expected) in cases {
+        let message = load_error(name);
+        assert!(message.contains(expected), "{name}: {message}");
+    }
+    assert_clean("gltf-float-indices");
+    assert_clean("gltf-position-accessor-out-of-range");
+    assert_clean("gltf-image-without-source");
+    assert_clean("gltf-texcoord-signed-bytes");
+    assert_clean("gltf-position-vec2");
+    assert_clean("gltf-sparse-count-overflow");
+    assert_clean("gltf-count-zero");
+}
+
+/// AFL++ (obj, 2026-12-22): tobj's relative-index arithmetic overflowed on
+/// an index of -2^63 (core/src/import/obj_scan.rs).
+#[test]
+fn obj_indices_that_name_no_element_are_errors_with_their_line() {
+    let message = load_error("obj-index-isize-min");
+    assert!(
+        message.contains("line 5: texture coordinate index -9223372036854775808"),
+        "{message}"
+    );
+    assert_clean("obj-index-isize-min");
+}
+
+/// AFL++ (obj, 2026-12-22): tobj unwrapped a three-number colour from
+/// `Kd 0.5`, which the MTL specification defines as grey; it now loads.
+#[test]
+fn a_one_number_mtl_colour_loads_as_grey() {
+    assert_eq!(load_regression("obj-mtl-one-number-colour"), Ok(true));
+    assert_clean("obj-mtl-one-number-colour");
 }

@@ -300,8 +300,7 @@ pub(crate) fn import_with_budget(
     resolve: &dyn Fn(&str) -> Option<Vec<u8>>,
     budget: &ImportBudget,
 ) -> Result<SceneDesc, ImportError> {
-    let document =
-        gltf::Gltf::from_slice(bytes).map_err(|e| malformed(file_name, e.to_string()))?;
+    let document = super::gltf_spec::parse(file_name, bytes, budget.limits())?;
     let scene = document
         .default_scene()
         .or_else(|| document.scenes().next())

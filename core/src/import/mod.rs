@@ -7,9 +7,11 @@
 mod budget;
 mod bundle;
 pub mod gltf;
+mod gltf_spec;
 mod limits;
 mod load;
 pub mod obj;
+mod obj_scan;
 mod texture;
 mod usd;
 mod usda_scan;

@@ -129,6 +129,7 @@ pub(crate) fn import_with_budget(
         single_index: true,
         ..Default::default()
     };
+    super::obj_scan::obj(file_name, obj)?;
     let reference_error = std::cell::RefCell::new(None);
     let (models, materials) = tobj::load_obj_buf(
         &mut BufReader::new(Cursor::new(obj)),
@@ -144,7 +145,13 @@ pub(crate) fn import_with_budget(
                 return Err(tobj::LoadError::OpenFileFailed);
             }
             match resolve(&reference) {
-                Some(bytes) => tobj::load_mtl_buf(&mut BufReader::new(Cursor::new(bytes))),
+                Some(bytes) => match super::obj_scan::mtl(&reference, &bytes) {
+                    Ok(bytes) => tobj::load_mtl_buf(&mut BufReader::new(Cursor::new(bytes))),
+                    Err(e) => {
+                        *reference_error.borrow_mut() = Some(e);
+                        Err(tobj::LoadError::MaterialParseError)
+                    }
+                },
                 None => {
                     *reference_error.borrow_mut() = Some(ImportError::Reference {
                         file: file_name.to_string(),
