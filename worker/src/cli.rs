@@ -41,6 +41,10 @@ pub struct Args {
     /// Name to verify the coordinator's certificate against (default: the URL's host).
     #[arg(long, env = "FARM_TLS_DOMAIN", requires = "tls_ca")]
     pub tls_domain: Option<String>,
+    /// Lease one task at a time, instead of leasing the next while one
+    /// renders (prefetch keeps the cores busy between tasks).
+    #[arg(long, env = "FARM_NO_PREFETCH")]
+    pub no_prefetch: bool,
     /// Log format on stderr (levels via RUST_LOG, default info).
     #[arg(long, env = "FARM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -101,6 +105,7 @@ pub fn main() -> ExitCode {
     if let Some(n) = args.name {
         config.name = n;
     }
+    config.prefetch = !args.no_prefetch;
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -52,6 +52,9 @@ pub struct WorkerConfig {
     pub max_message_bytes: usize,
     /// TLS towards an `https://` coordinator; `None`: plaintext.
     pub tls: Option<connection::WorkerTls>,
+    /// Lease the next task while one renders, so the cores do not idle
+    /// for a lease round trip between tasks. Off: one task at a time.
+    pub prefetch: bool,
 }
 
 impl WorkerConfig {
@@ -68,6 +71,7 @@ impl WorkerConfig {
             token: None,
             max_message_bytes: farm_proto::MAX_MESSAGE_BYTES,
             tls: None,
+            prefetch: true,
         }
     }
 }
@@ -139,6 +143,7 @@ pub async fn run(
         id: None,
         heartbeat: Duration::from_secs(5),
         uploads: tokio::task::JoinSet::new(),
+        next: Next::Nothing,
         config,
     };
     let mut shutdown: Pin<Box<dyn Future<Output = ()> + Send + '_>> = Box::pin(shutdown);
@@ -182,7 +187,22 @@ struct Worker {
     heartbeat: Duration,
     /// Results being delivered in the background.
     uploads: tokio::task::JoinSet<Result<(), Status>>,
+    /// The next task, leased while the last one rendered (prefetch).
+    next: Next,
     config: WorkerConfig,
+}
+
+/// A lease call whose answer has not arrived.
+type LeaseCall =
+    Pin<Box<dyn Future<Output = Result<tonic::Response<v1::LeaseResponse>, Status>> + Send>>;
+
+/// What the worker holds of its next task.
+enum Next {
+    Nothing,
+    /// A lease call (a long poll) made during a render, still open.
+    Asked(LeaseCall),
+    /// A task leased during a render, heartbeated until it starts.
+    Leased(v1::Task),
 }
 
 /// Results delivered in the background at once; one more renders meanwhile.
@@ -262,12 +282,14 @@ impl Worker {
                 r.worker_id
             }
         };
+        let call = match std::mem::replace(&mut self.next, Next::Nothing) {
+            Next::Leased(task) => return self.work(&id, task, shutdown).await,
+            Next::Asked(call) => call,
+            Next::Nothing => self.lease_call(&id),
+        };
         let leased = tokio::select! {
             _ = &mut shutdown => return Ok(Step::Shutdown),
-            r = self.client.lease(v1::LeaseRequest {
-                worker_id: id.clone(),
-                wait_ms: self.config.lease_wait.as_millis() as u32,
-            }) => r,
+            r = call => r,
         };
         let task = match leased {
             Ok(r) => r.into_inner().task,
@@ -282,6 +304,17 @@ impl Worker {
             return Ok(Step::Continue);
         };
         self.work(&id, task, shutdown).await
+    }
+
+    /// A lease call of its own (the client is cheap to clone), so it can
+    /// stay open while a render runs.
+    fn lease_call(&self, worker_id: &str) -> LeaseCall {
+        let mut client = self.client.clone();
+        let request = v1::LeaseRequest {
+            worker_id: worker_id.to_string(),
+            wait_ms: self.config.lease_wait.as_millis() as u32,
+        };
+        Box::pin(async move { client.lease(request).await })
     }
 
     async fn work(
@@ -328,6 +361,17 @@ impl Worker {
             })
         };
         tokio::pin!(render);
+        // Prefetch: the next lease is asked for while this task renders.
+        // A long poll that ends empty is asked again; one that fails is
+        // left for the next step, which backs off.
+        let mut asked: Option<LeaseCall> = None;
+        let mut leased: Option<v1::Task> = None;
+        match std::mem::replace(&mut self.next, Next::Nothing) {
+            Next::Asked(call) => asked = Some(call),
+            Next::Leased(task) => leased = Some(task),
+            Next::Nothing if self.config.prefetch => asked = Some(self.lease_call(worker_id)),
+            Next::Nothing => {}
+        }
         let mut ticks =
             tokio::time::interval_at(tokio::time::Instant::now() + self.heartbeat, self.heartbeat);
         let mut shutting_down = false;
@@ -335,27 +379,46 @@ impl Worker {
         let rendered = loop {
             tokio::select! {
                 r = &mut render => break r,
+                r = async { asked.as_mut().expect("guarded").await }, if asked.is_some() => {
+                    asked = None;
+                    match r.map(|r| r.into_inner().task) {
+                        Ok(Some(task)) => leased = Some(task),
+                        Ok(None) if !shutting_down && !abandoned => {
+                            asked = Some(self.lease_call(worker_id));
+                        }
+                        Ok(None) => {}
+                        Err(s) => tracing::debug!(error = %s, "prefetch lease failed"),
+                    }
+                }
                 _ = &mut shutdown, if !shutting_down => {
                     tracing::info!(lease = %job.lease, "shutting down: abandoning task");
                     shutting_down = true;
                     cancel.store(true, Ordering::Relaxed);
                 }
                 _ = ticks.tick(), if !shutting_down && !abandoned => {
+                    let mut lease_ids = vec![job.lease.clone()];
+                    lease_ids.extend(leased.as_ref().map(|t| t.lease_id.clone()));
                     let hb = self.client.heartbeat(v1::HeartbeatRequest {
                         worker_id: worker_id.to_string(),
-                        lease_ids: vec![job.lease.clone()],
+                        lease_ids,
                     });
                     match tokio::time::timeout(self.heartbeat * 2, hb).await {
-                        Ok(Ok(r)) if r.get_ref().abandon_lease_ids.contains(&job.lease) => {
-                            tracing::info!(lease = %job.lease, "coordinator says abandon");
-                            abandoned = true;
-                            cancel.store(true, Ordering::Relaxed);
+                        Ok(Ok(r)) => {
+                            let abandon = &r.get_ref().abandon_lease_ids;
+                            if leased.as_ref().is_some_and(|t| abandon.contains(&t.lease_id)) {
+                                leased = None;
+                            }
+                            if abandon.contains(&job.lease) {
+                                tracing::info!(lease = %job.lease, "coordinator says abandon");
+                                abandoned = true;
+                                cancel.store(true, Ordering::Relaxed);
+                            }
                         }
-                        Ok(Ok(_)) => {}
                         Ok(Err(s)) if s.code() == Code::NotFound => {
-                            // The coordinator restarted: the lease is gone.
+                            // The coordinator restarted: the leases are gone.
                             self.id = None;
                             abandoned = true;
+                            (asked, leased) = (None, None);
                             cancel.store(true, Ordering::Relaxed);
                         }
                         // Unreachable: keep rendering; the result may still be accepted.
@@ -366,14 +429,25 @@ impl Worker {
             }
         };
         if shutting_down {
-            self.report(
-                worker_id,
-                &job.lease,
-                FailureKind::Abandoned,
-                "worker shutting down".into(),
-            )
-            .await;
+            for lease in std::iter::once(job.lease.clone()).chain(leased.map(|t| t.lease_id)) {
+                self.report(
+                    worker_id,
+                    &lease,
+                    FailureKind::Abandoned,
+                    "worker shutting down".into(),
+                )
+                .await;
+            }
             return Ok(Step::Shutdown);
+        }
+        // What was prefetched is for the next step (under this worker id
+        // only: after a re-registration the leases are gone).
+        if self.id.is_some() {
+            self.next = match (leased, asked) {
+                (Some(task), _) => Next::Leased(task),
+                (None, Some(call)) => Next::Asked(call),
+                (None, None) => Next::Nothing,
+            };
         }
         let (sums, stats) = match rendered {
             Ok(Ok(Some(r))) => r,
@@ -711,6 +785,220 @@ mod tests {
             registrations.load(Ordering::SeqCst),
             1,
             "one attempt, no retries"
+        );
+    }
+
+    /// A coordinator that leases 64² × 64-spp tasks of the Cornell box
+    /// forever and notes when each lease call and each result arrive.
+    struct Ledger {
+        scene: Vec<u8>,
+        /// When the ledger started.
+        epoch: Instant,
+        granted: AtomicUsize,
+        /// Results and failure reports received.
+        finished: AtomicUsize,
+        /// Arrival of each lease call, in order.
+        leases_at: std::sync::Mutex<Vec<Duration>>,
+        /// Per lease number: (arrival of its result, its render time).
+        results: std::sync::Mutex<std::collections::BTreeMap<usize, (Duration, Duration)>>,
+    }
+
+    impl Ledger {
+        fn new() -> Ledger {
+            Ledger {
+                scene: farm_core::SceneDesc::builtin("cornell-box")
+                    .unwrap()
+                    .to_json(),
+                epoch: Instant::now(),
+                granted: AtomicUsize::new(0),
+                finished: AtomicUsize::new(0),
+                leases_at: std::sync::Mutex::new(Vec::new()),
+                results: std::sync::Mutex::new(Default::default()),
+            }
+        }
+    }
+
+    /// The served side of a shared [`Ledger`].
+    struct LedgerService(Arc<Ledger>);
+
+    impl std::ops::Deref for LedgerService {
+        type Target = Ledger;
+        fn deref(&self) -> &Ledger {
+            &self.0
+        }
+    }
+
+    #[tonic::async_trait]
+    impl Farm for LedgerService {
+        async fn register(
+            &self,
+            _: Request<v1::RegisterRequest>,
+        ) -> Result<Response<v1::RegisterResponse>, Status> {
+            Ok(Response::new(v1::RegisterResponse {
+                worker_id: "w".into(),
+                heartbeat_interval_ms: 50,
+                lease_timeout_ms: 10_000,
+            }))
+        }
+
+        async fn lease(
+            &self,
+            _: Request<v1::LeaseRequest>,
+        ) -> Result<Response<v1::LeaseResponse>, Status> {
+            self.leases_at.lock().unwrap().push(self.epoch.elapsed());
+            let n = self.granted.fetch_add(1, Ordering::SeqCst);
+            let settings = RenderSettings {
+                width: 64,
+                height: 64,
+                ..serde_json::from_str(r#"{"width":64,"height":64}"#).unwrap()
+            };
+            Ok(Response::new(v1::LeaseResponse {
+                task: Some(v1::Task {
+                    lease_id: format!("lease-{n}"),
+                    job_id: "1".into(),
+                    scene_hash: content_hash(&self.scene),
+                    settings_json: serde_json::to_vec(&settings).unwrap(),
+                    tile: Some(v1::Rect {
+                        x: 0,
+                        y: 0,
+                        width: 64,
+                        height: 64,
+                    }),
+                    samples: Some(v1::SampleRange {
+                        first: 64 * n as u32,
+                        count: 64,
+                    }),
+                    lease_timeout_ms: 10_000,
+                }),
+            }))
+        }
+
+        async fn heartbeat(
+            &self,
+            _: Request<v1::HeartbeatRequest>,
+        ) -> Result<Response<v1::HeartbeatResponse>, Status> {
+            Ok(Response::new(v1::HeartbeatResponse {
+                abandon_lease_ids: Vec::new(),
+                lease_timeout_ms: 10_000,
+            }))
+        }
+
+        async fn submit_result(
+            &self,
+            request: Request<v1::ResultRequest>,
+        ) -> Result<Response<v1::ResultResponse>, Status> {
+            let r = request.into_inner();
+            let n: usize = r.lease_id.trim_start_matches("lease-").parse().unwrap();
+            let render = Duration::from_millis(r.render_ms);
+            self.results
+                .lock()
+                .unwrap()
+                .insert(n, (self.epoch.elapsed(), render));
+            self.finished.fetch_add(1, Ordering::SeqCst);
+            Ok(Response::new(v1::ResultResponse { merged: true }))
+        }
+
+        async fn report_failure(
+            &self,
+            _: Request<v1::FailureRequest>,
+        ) -> Result<Response<v1::FailureResponse>, Status> {
+            self.finished.fetch_add(1, Ordering::SeqCst);
+            Ok(Response::new(v1::FailureResponse {}))
+        }
+
+        type FetchSceneStream = std::pin::Pin<
+            Box<dyn futures_util::Stream<Item = Result<v1::SceneChunk, Status>> + Send>,
+        >;
+
+        async fn fetch_scene(
+            &self,
+            _: Request<v1::FetchSceneRequest>,
+        ) -> Result<Response<Self::FetchSceneStream>, Status> {
+            let chunk = v1::SceneChunk {
+                total_size: self.scene.len() as u64,
+                data: self.scene.clone(),
+            };
+            Ok(Response::new(Box::pin(futures_util::stream::iter([Ok(
+                chunk,
+            )]))))
+        }
+    }
+
+    /// Runs a worker against a [`Ledger`] until it has finished `tasks`
+    /// tasks, stops it, and returns the ledger.
+    async fn work_for_a_ledger(prefetch: bool, tasks: usize) -> Arc<Ledger> {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let address = listener.local_addr().unwrap();
+        let ledger = Arc::new(Ledger::new());
+        tokio::spawn(
+            tonic::transport::Server::builder()
+                .add_service(FarmServer::new(LedgerService(ledger.clone())))
+                .serve_with_incoming(tonic::transport::server::TcpIncoming::from(listener)),
+        );
+        let config = WorkerConfig {
+            threads: 1,
+            prefetch,
+            ..WorkerConfig::new(format!("http://{address}"))
+        };
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let worker = tokio::spawn(run(config, async {
+            let _ = stopped.await;
+        }));
+        while ledger.finished.load(Ordering::SeqCst) < tasks {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        let _ = stop.send(());
+        tokio::time::timeout(Duration::from_secs(30), worker)
+            .await
+            .expect("the worker stops")
+            .unwrap()
+            .unwrap();
+        ledger
+    }
+
+    /// For each task k that was rendered and submitted, whether lease
+    /// call k + 1 arrived in the first half of k's render (`true`) or
+    /// after it (`false`). A render takes far longer than a loopback round
+    /// trip, so the two cases are far apart.
+    fn next_lease_during_render(ledger: &Ledger) -> Vec<bool> {
+        let leases = ledger.leases_at.lock().unwrap().clone();
+        let results = ledger.results.lock().unwrap().clone();
+        results
+            .iter()
+            .filter_map(|(&k, &(arrived, render))| {
+                let next = *leases.get(k + 1)?;
+                Some(next < arrived - render / 2)
+            })
+            .collect()
+    }
+
+    /// Prefetch: the next lease is asked for while a task renders, and a
+    /// shutdown gives up what the worker holds (all but, at most, a lease
+    /// whose answer was still on its way, which then expires).
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_worker_leases_its_next_task_while_one_renders() {
+        let ledger = work_for_a_ledger(true, 4).await;
+        let during = next_lease_during_render(&ledger);
+        assert!(during.len() >= 3 && during.iter().all(|&d| d), "{during:?}");
+        let (granted, finished) = (
+            ledger.granted.load(Ordering::SeqCst),
+            ledger.finished.load(Ordering::SeqCst),
+        );
+        assert!(
+            finished + 1 >= granted,
+            "{granted} granted, {finished} finished"
+        );
+    }
+
+    /// Without prefetch a worker asks for its next task only once the
+    /// last has rendered.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn without_prefetch_a_worker_leases_one_task_at_a_time() {
+        let ledger = work_for_a_ledger(false, 3).await;
+        let during = next_lease_during_render(&ledger);
+        assert!(
+            during.len() >= 2 && during.iter().all(|&d| !d),
+            "{during:?}"
         );
     }
 }
