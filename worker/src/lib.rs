@@ -1,6 +1,8 @@
 //! The render farm worker: registers with a coordinator, leases tasks (one
 //! tile × one sample range), renders them with `farm-core` on its own rayon
-//! pool, heartbeats while rendering and returns the sums.
+//! pool, heartbeats while rendering and returns the sums. It leases the
+//! next task while one renders (prefetch), so no core waits for a lease
+//! round trip between tasks, and uploads results in the background.
 //!
 //! [`run`] works until its shutdown future completes; the `worker` binary is
 //! a thin command line over it (see [`cli`]).
