@@ -50,6 +50,14 @@ pub struct Args {
     /// Lease lifetime without a heartbeat, in milliseconds.
     #[arg(long, env = "FARM_LEASE_TIMEOUT_MS", default_value_t = 30_000)]
     pub lease_timeout_ms: u64,
+    /// About how long one lease keeps a worker rendering, in milliseconds:
+    /// a lease covers as many passes of a tile as the worker renders in
+    /// that time at its measured rate (fewer near a job's end).
+    #[arg(long, env = "FARM_LEASE_TARGET_MS", default_value_t = 2_000)]
+    pub lease_target_ms: u64,
+    /// Most passes of a tile one lease covers (1: one pass a lease).
+    #[arg(long, env = "FARM_MAX_LEASE_PASSES", default_value_t = 1024)]
+    pub max_lease_passes: u32,
     /// Seconds of silence (and no lease) after which a worker is forgotten:
     /// dropped from the workers list and its metric series.
     #[arg(long, env = "FARM_FORGET_WORKERS_AFTER_S", default_value_t = 600)]
@@ -273,6 +281,8 @@ impl Args {
                 .unwrap_or(Duration::MAX),
         };
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
+        c.scheduler.lease_target = Duration::from_millis(self.lease_target_ms);
+        c.scheduler.max_lease_passes = self.max_lease_passes.max(1);
         c.scheduler.forget_workers_after = Duration::from_secs(self.forget_workers_after_s.max(1));
         c.scheduler.max_concurrent_imports = self.max_concurrent_imports.max(1);
         c.scheduler.strike_limit = self.strike_limit.max(1);

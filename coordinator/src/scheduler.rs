@@ -66,6 +66,15 @@ const MAX_BATCH: usize = 256;
 pub struct SchedulerConfig {
     /// How long a lease lives without a heartbeat.
     pub lease_timeout: Duration,
+    /// About how long a worker renders one lease: a lease covers as many
+    /// consecutive passes of one tile as the worker renders in this time
+    /// at its measured rate (one, until it has a rate), fewer near a job's
+    /// end. Each result costs the coordinator the same (a tile's sums,
+    /// one merge) however many samples it holds, so longer leases are
+    /// what lets one coordinator keep many workers busy.
+    pub lease_target: Duration,
+    /// Most passes one lease covers.
+    pub max_lease_passes: u32,
     /// Longest a lease long-poll is held open.
     pub max_lease_wait: Duration,
     /// Malformed results after which a worker is quarantined.
@@ -101,6 +110,8 @@ impl Default for SchedulerConfig {
     fn default() -> Self {
         Self {
             lease_timeout: Duration::from_secs(30),
+            lease_target: Duration::from_secs(2),
+            max_lease_passes: 1024,
             max_lease_wait: Duration::from_secs(10),
             strike_limit: 3,
             retry_budget: 3,
@@ -205,7 +216,9 @@ enum Command {
 struct MergeRequest {
     job: JobId,
     tile: u32,
+    /// The result covers passes `[pass, pass + passes)` of the tile.
     pass: u32,
+    passes: u32,
     /// Decoded and validated sums.
     sums: TileSums,
     worker: String,
@@ -224,6 +237,8 @@ struct Audit {
     first_worker: String,
     /// Digest of its encoded sums.
     digest: u64,
+    /// Consecutive passes the result covers (the audit renders the same).
+    passes: u32,
     /// The audit lease in flight, if any.
     leased: Option<String>,
 }
@@ -284,7 +299,7 @@ struct JobRun {
     started: bool,
     /// Leases granted, so equal-priority jobs take turns even on one worker.
     served: u64,
-    /// Merged tasks picked for an audit, `(pass, tile)`.
+    /// Merged results picked for an audit, by `(first pass, tile)`.
     audits: BTreeMap<(u32, u32), Audit>,
     /// Pixel samples merged recently, for samples/s and ETA.
     rate: RateWindow,
@@ -294,15 +309,35 @@ struct JobRun {
 struct TileRun {
     /// Passes merged, in order: passes `[0, merged)`.
     merged: u32,
-    /// Passes received early, stored, waiting for their predecessors.
-    pending: BTreeSet<u32>,
+    /// Results received early, stored, waiting for their predecessors:
+    /// first pass → passes covered. They never overlap.
+    pending: BTreeMap<u32, u32>,
+}
+
+impl TileRun {
+    /// Whether a stored early result covers pass `p`.
+    fn pending_covers(&self, p: u32) -> bool {
+        pending_overlaps(&self.pending, p, 1)
+    }
+}
+
+/// Whether a result in `pending` covers any pass of `[first, first + n)`.
+/// Entries do not overlap, so the last one starting before the end is
+/// the only one that can.
+fn pending_overlaps(pending: &BTreeMap<u32, u32>, first: u32, n: u32) -> bool {
+    pending
+        .range(..first.saturating_add(n))
+        .next_back()
+        .is_some_and(|(&f, &c)| f.saturating_add(c) > first)
 }
 
 struct Lease {
-    /// The task it covers: job, tile index, pass index.
+    /// What it covers: job, tile index, and passes `[pass, pass + passes)`
+    /// of that tile (each pass of a tile is one task, the determinism unit).
     job: JobId,
     tile: u32,
     pass: u32,
+    passes: u32,
     /// Only this worker may submit or heartbeat it.
     worker: String,
     /// Requeued when passed without a heartbeat.
@@ -311,6 +346,14 @@ struct Lease {
     status: LeaseStatus,
     /// An audit of a merged task, not a task of the job's queue.
     audit: bool,
+}
+
+impl Lease {
+    /// The tasks it covers, `(pass, tile)`.
+    fn tasks(&self) -> impl Iterator<Item = (u32, u32)> + use<> {
+        let tile = self.tile;
+        (self.pass..self.pass + self.passes).map(move |p| (p, tile))
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -438,11 +481,12 @@ impl JobRun {
             if tile.merged >= n {
                 self.tiles_complete += 1;
             }
-            self.tasks_done += tile.merged.min(n) as u64 + tile.pending.len() as u64;
+            self.tasks_done +=
+                tile.merged.min(n) as u64 + tile.pending.values().map(|&c| c as u64).sum::<u64>();
             if self.record.lifecycle == Lifecycle::Active {
                 for p in tile.merged..n {
                     let key = (p, t as u32);
-                    if !tile.pending.contains(&p) && !self.in_flight.contains_key(&key) {
+                    if !tile.pending_covers(p) && !self.in_flight.contains_key(&key) {
                         self.queue.insert(key);
                     }
                 }
@@ -461,7 +505,15 @@ impl JobRun {
 
     fn is_task_done(&self, pass: u32, tile: u32) -> bool {
         let t = &self.tiles[tile as usize];
-        pass < t.merged || t.pending.contains(&pass)
+        pass < t.merged || t.pending_covers(pass)
+    }
+
+    /// The samples of passes `[pass, pass + passes)`: one range, since
+    /// passes are consecutive sample ranges.
+    fn span(&self, pass: u32, passes: u32) -> SampleRange {
+        let first = self.passes[pass as usize];
+        let last = self.passes[(pass + passes - 1) as usize];
+        SampleRange::new(first.first(), last.end() - first.first()).expect("passes are ranges")
     }
 
     fn tasks_total(&self) -> u64 {
@@ -603,21 +655,24 @@ impl State {
         if lease.audit {
             return false;
         }
-        let (job, key) = (lease.job, (lease.pass, lease.tile));
+        let (job, tasks) = (lease.job, lease.tasks());
         let Some(j) = self.jobs.get_mut(&job) else {
             return false;
         };
-        if j.in_flight.get(&key).map(String::as_str) == Some(id) {
-            j.in_flight.remove(&key);
+        let mut queued = false;
+        for key in tasks {
+            if j.in_flight.get(&key).map(String::as_str) == Some(id) {
+                j.in_flight.remove(&key);
+            }
+            if j.record.lifecycle == Lifecycle::Active
+                && !j.is_task_done(key.0, key.1)
+                && !j.in_flight.contains_key(&key)
+            {
+                j.queue.insert(key);
+                queued = true;
+            }
         }
-        if j.record.lifecycle == Lifecycle::Active
-            && !j.is_task_done(key.0, key.1)
-            && !j.in_flight.contains_key(&key)
-        {
-            j.queue.insert(key);
-            return true;
-        }
-        false
+        queued
     }
 
     fn queue_depth(&self) -> usize {
@@ -754,12 +809,12 @@ impl Scheduler {
             j.stats[tile as usize] = stats;
             j.tiles[tile as usize].merged = merged;
         }
-        for (job, tile, pass) in snapshot.pending {
+        for (job, tile, pass, passes) in snapshot.pending {
             if let Some(t) = jobs
                 .get_mut(&job)
                 .and_then(|j| j.tiles.get_mut(tile as usize))
             {
-                t.pending.insert(pass);
+                t.pending.insert(pass, passes);
             }
         }
         for j in jobs.values_mut() {
@@ -904,21 +959,59 @@ impl Scheduler {
         };
         let lease_id = format!("{}-{}", inner.epoch, st.next_lease);
         st.next_lease += 1;
+        let rate = st
+            .workers
+            .get(worker)
+            .map_or(0.0, |w| w.rate.per_second(Instant::now()));
+        let fleet = st
+            .workers
+            .values()
+            .filter(|w| !w.quarantined)
+            .count()
+            .max(1);
         let j = st.jobs.get_mut(&job_id).expect("picked job exists");
         let (pass, tile) = j.queue.pop_first().expect("picked job has queued tasks");
-        j.in_flight.insert((pass, tile), lease_id.clone());
+        let most = self.lease_passes(j, pass, tile, rate, fleet);
+        // The tile's next passes, as long as they are queued.
+        let mut passes = 1;
+        while passes < most && j.queue.remove(&(pass + passes, tile)) {
+            passes += 1;
+        }
+        for p in pass..pass + passes {
+            j.in_flight.insert((p, tile), lease_id.clone());
+        }
         j.started = true;
         j.served += 1;
         metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
-        Ok(Some(
-            self.grant(st, worker, job_id, pass, tile, lease_id, false),
-        ))
+        metrics::histogram!("farm_lease_passes").record(passes as f64);
+        Ok(Some(self.grant(
+            st, worker, job_id, pass, passes, tile, lease_id, false,
+        )))
+    }
+
+    /// How many passes of `tile` from `pass` a lease should cover for a
+    /// worker rendering `rate` pixel samples a second, with `fleet`
+    /// workers sharing the job: enough for about
+    /// [`SchedulerConfig::lease_target`], but no more than a share of what
+    /// is left, so that near the end every worker still gets work and the
+    /// tail stays short. A worker without a rate yet gets one pass.
+    fn lease_passes(&self, j: &JobRun, pass: u32, tile: u32, rate: f64, fleet: usize) -> u32 {
+        let config = &self.inner.config;
+        let pixels = j.grid.tile(tile as usize).map_or(1, |r| r.pixel_count()) as f64;
+        let per_pass = pixels * j.passes[pass as usize].count() as f64;
+        let by_rate = (rate * config.lease_target.as_secs_f64() / per_pass).floor();
+        // Half of the queue's fair share per worker.
+        let by_share = (j.queue.len() as f64 + 1.0) / (2.0 * fleet as f64);
+        by_rate
+            .min(by_share)
+            .min(config.max_lease_passes as f64)
+            .max(1.0) as u32
     }
 
     /// With no queued work, an idle worker audits a merged task that another
     /// worker computed: by determinism it must reproduce the same bits.
     fn try_audit(&self, st: &mut State, worker: &str) -> Option<v1::Task> {
-        let (job_id, (pass, tile)) = st
+        let (job_id, (pass, tile), passes) = st
             .jobs
             .values()
             .filter(|j| matches!(j.record.lifecycle, Lifecycle::Active | Lifecycle::Done))
@@ -926,7 +1019,7 @@ impl Scheduler {
                 j.audits
                     .iter()
                     .filter(|(_, a)| a.leased.is_none() && a.first_worker != worker)
-                    .map(move |(k, _)| (j.record.id, *k))
+                    .map(move |(k, a)| (j.record.id, *k, a.passes))
                     .take(1)
             })
             .next()?;
@@ -934,7 +1027,7 @@ impl Scheduler {
         st.next_lease += 1;
         let j = st.jobs.get_mut(&job_id).expect("job of the audit");
         j.audits.get_mut(&(pass, tile)).expect("audit").leased = Some(lease_id.clone());
-        Some(self.grant(st, worker, job_id, pass, tile, lease_id, true))
+        Some(self.grant(st, worker, job_id, pass, passes, tile, lease_id, true))
     }
 
     /// Records a lease and builds its task.
@@ -945,6 +1038,7 @@ impl Scheduler {
         worker: &str,
         job_id: JobId,
         pass: u32,
+        passes: u32,
         tile: u32,
         lease_id: String,
         audit: bool,
@@ -952,7 +1046,7 @@ impl Scheduler {
         let timeout = self.inner.config.lease_timeout;
         let j = &st.jobs[&job_id];
         let rect = j.grid.tile(tile as usize).expect("queued tile in grid");
-        let range = j.passes[pass as usize];
+        let range = j.span(pass, passes);
         let task = v1::Task {
             lease_id: lease_id.clone(),
             job_id: job_id.to_string(),
@@ -976,6 +1070,7 @@ impl Scheduler {
                 job: job_id,
                 tile,
                 pass,
+                passes,
                 worker: worker.to_string(),
                 deadline: Instant::now() + timeout,
                 status: LeaseStatus::Active,
@@ -987,6 +1082,9 @@ impl Scheduler {
             w.leases.insert(lease_id);
         }
         metrics::counter!("farm_leases_granted_total").increment(1);
+        if !audit {
+            metrics::counter!("farm_tasks_granted_total").increment(passes as u64);
+        }
         task
     }
 
@@ -1017,25 +1115,32 @@ impl Scheduler {
                         abandon.push(id.clone());
                     }
                 }
-                // Expired but nobody took the task over: the worker may carry on.
+                // Expired but nobody took its tasks over: the worker may carry on.
                 (LeaseStatus::Expired, Some(j))
-                    if j.record.lifecycle == Lifecycle::Active && j.queue.contains(&key) =>
+                    if j.record.lifecycle == Lifecycle::Active
+                        && lease.tasks().all(|k| j.queue.contains(&k)) =>
                 {
-                    j.queue.remove(&key);
+                    for k in lease.tasks() {
+                        j.queue.remove(&k);
+                        j.in_flight.insert(k, id.clone());
+                    }
                     lease.deadline = deadline;
                     lease.status = LeaseStatus::Active;
-                    j.in_flight.insert(key, id.clone());
                     st.active.insert(id.clone());
                     if let Some(w) = st.workers.get_mut(worker) {
                         w.leases.insert(id.clone());
                     }
                 }
-                (LeaseStatus::Active, Some(j)) if !j.is_task_done(key.0, key.1) => {
+                // Its result can merge only while none of its tasks is done.
+                (LeaseStatus::Active, Some(j))
+                    if lease.tasks().all(|(p, t)| !j.is_task_done(p, t)) =>
+                {
                     lease.deadline = deadline;
                 }
                 _ => abandon.push(id.clone()),
             }
         }
+        let mut requeued = false;
         for id in &abandon {
             if st.leases.get(id).is_none_or(|l| l.worker != worker) {
                 continue;
@@ -1044,6 +1149,12 @@ impl Scheduler {
                 id,
                 LeaseStatus::Revoked("task done elsewhere or cancelled".into()),
             );
+            // Tasks of the lease that are not done go back to the queue.
+            requeued |= st.requeue(id);
+        }
+        drop(guard);
+        if requeued {
+            inner.work_available.notify_waiters();
         }
         Ok(abandon)
     }
@@ -1120,19 +1231,26 @@ impl Scheduler {
                     "lease {lease_id} belongs to another worker"
                 )));
             }
-            let (job, key) = (lease.job, (lease.pass, lease.tile));
+            let (job, tasks) = (lease.job, lease.tasks().collect::<Vec<_>>());
+            let (pass, passes, tile) = (lease.pass, lease.passes, lease.tile);
             st.end_lease(lease_id, LeaseStatus::Released);
             let mut fail_job = None;
             if failed {
                 metrics::counter!("farm_task_failures_total").increment(1);
                 if let Some(j) = st.jobs.get_mut(&job) {
-                    let n = j.failures.entry(key).or_insert(0);
-                    *n += 1;
-                    if *n >= self.inner.config.retry_budget
+                    // Every task of the lease failed once: the budget is per
+                    // task, however tasks are grouped into leases.
+                    let mut n = 0;
+                    for key in tasks {
+                        let count = j.failures.entry(key).or_insert(0);
+                        *count += 1;
+                        n = n.max(*count);
+                    }
+                    if n >= self.inner.config.retry_budget
                         && j.record.lifecycle == Lifecycle::Active
                     {
-                        let range = j.passes[key.0 as usize];
-                        let rect = j.grid.tile(key.1 as usize).expect("tile in grid");
+                        let range = j.span(pass, passes);
+                        let rect = j.grid.tile(tile as usize).expect("tile in grid");
                         fail_job = Some((
                             job,
                             format!(
@@ -1158,7 +1276,7 @@ impl Scheduler {
     /// it was merged (false: a duplicate of a task already done).
     pub async fn submit_result(&self, r: ResultSubmission) -> Result<bool, FarmError> {
         let limit = self.inner.config.strike_limit;
-        let (job, tile, pass, rect, range, is_audit) = {
+        let (job, tile, pass, passes, rect, range, is_audit) = {
             let mut guard = lock(&self.inner.state);
             let st = &mut *guard;
             Self::touch_worker(st, &r.worker_id)?;
@@ -1205,6 +1323,7 @@ impl Scheduler {
             job,
             tile,
             pass,
+            passes,
             sums,
             worker: r.worker_id,
             lease_id: r.lease_id,
@@ -1253,8 +1372,10 @@ impl Scheduler {
         &self,
         st: &State,
         r: &ResultSubmission,
-    ) -> Result<(JobId, u32, u32, TileRect, SampleRange, bool), (FarmError, Option<&'static str>)>
-    {
+    ) -> Result<
+        (JobId, u32, u32, u32, TileRect, SampleRange, bool),
+        (FarmError, Option<&'static str>),
+    > {
         let Some(lease) = st.leases.get(&r.lease_id) else {
             return Err((FarmError::UnknownLease(r.lease_id.clone()), None));
         };
@@ -1289,7 +1410,7 @@ impl Scheduler {
             .grid
             .tile(lease.tile as usize)
             .expect("leased tile in grid");
-        let range = j.passes[lease.pass as usize];
+        let range = j.span(lease.pass, lease.passes);
         let got_rect = r.tile.as_ref().and_then(rect_of);
         if got_rect != Some(rect) {
             return Err((
@@ -1315,7 +1436,15 @@ impl Scheduler {
                 Some("wrong_samples"),
             ));
         }
-        Ok((lease.job, lease.tile, lease.pass, rect, range, lease.audit))
+        Ok((
+            lease.job,
+            lease.tile,
+            lease.pass,
+            lease.passes,
+            rect,
+            range,
+            lease.audit,
+        ))
     }
 
     // ----- jobs ----------------------------------------------------------
@@ -1912,7 +2041,7 @@ impl Scheduler {
                     .filter_map(|l| st.leases.get(l))
                     .filter_map(|l| {
                         let j = st.jobs.get(&l.job)?;
-                        let range = j.passes.get(l.pass as usize)?;
+                        let range = j.span(l.pass, l.passes);
                         if viewer.is_some_and(|t| *t != j.record.tenant) {
                             other_tenants_tasks += 1;
                             return None;
@@ -1975,8 +2104,8 @@ struct TileWork {
     rect: TileRect,
     /// Passes merged in order after the batch.
     merged: u32,
-    /// Early passes stored after the batch.
-    pending: BTreeSet<u32>,
+    /// Early results stored after the batch (first pass → passes).
+    pending: BTreeMap<u32, u32>,
     /// The tile's accumulated sums after the batch's merges, read from the
     /// store when the batch first merges into the tile.
     acc: Option<TileSums>,
@@ -1984,8 +2113,9 @@ struct TileWork {
     dirty: bool,
     /// Pixel samples the batch merged into this tile.
     samples: u64,
-    /// Passes done by the batch (merged or stored), to clear from the queue.
-    done: Vec<u32>,
+    /// Results done by the batch (merged or stored), as (first pass,
+    /// passes), to clear from the queue.
+    done: Vec<(u32, u32)>,
     /// Whether the tile had all its passes before the batch.
     was_complete: bool,
 }
@@ -2067,7 +2197,11 @@ impl Inner {
                     continue;
                 }
                 let w = works.get_mut(&(m.job, m.tile)).expect("work prepared");
-                if m.pass < w.merged || w.pending.contains(&m.pass) {
+                // A result covering a pass that is done already is dropped
+                // whole: it was computed again (a lease expired, its tasks
+                // were leased anew), and by determinism the passes it shares
+                // are the same bits. Its other passes are leased again.
+                if m.pass < w.merged || pending_overlaps(&w.pending, m.pass, m.passes) {
                     *outcome = Outcome::Duplicate;
                 } else if m.pass == w.merged {
                     if w.acc.is_none() {
@@ -2081,10 +2215,10 @@ impl Inner {
                         continue;
                     }
                     w.samples += m.sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
-                    w.done.push(m.pass);
-                    w.merged += 1;
+                    w.done.push((m.pass, m.passes));
+                    w.merged += m.passes;
                     w.dirty = true;
-                    while w.pending.remove(&w.merged) {
+                    while let Some(passes) = w.pending.remove(&w.merged) {
                         let bytes =
                             txn.take_pending(m.job, m.tile, w.merged)?.ok_or_else(|| {
                                 StoreError::Corrupt(format!(
@@ -2097,13 +2231,13 @@ impl Inner {
                         acc.add(&sums)
                             .map_err(|e| StoreError::Corrupt(e.to_string()))?;
                         w.samples += sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
-                        w.merged += 1;
+                        w.merged += passes;
                     }
                     *outcome = Outcome::Merged;
                 } else {
-                    txn.put_pending(m.job, m.tile, m.pass, &m.sums)?;
-                    w.pending.insert(m.pass);
-                    w.done.push(m.pass);
+                    txn.put_pending(m.job, m.tile, m.pass, m.passes, &m.sums)?;
+                    w.pending.insert(m.pass, m.passes);
+                    w.done.push((m.pass, m.passes));
                     *outcome = Outcome::Stored;
                 }
             }
@@ -2174,8 +2308,10 @@ impl Inner {
         let now = Instant::now();
         let mut changed: BTreeSet<JobId> = BTreeSet::new();
         let mut merged_count = 0u64;
+        let mut tasks_count = 0u64;
         let mut samples_count = 0u64;
         let mut audits_added = false;
+        let mut requeued = false;
         {
             let mut guard = lock(&self.state);
             let st = &mut *guard;
@@ -2199,11 +2335,13 @@ impl Inner {
                 if now_complete && !w.was_complete {
                     j.tiles_complete += 1;
                 }
-                j.tasks_done += w.done.len() as u64;
+                j.tasks_done += w.done.iter().map(|&(_, n)| n as u64).sum::<u64>();
                 j.started = true;
-                for pass in w.done {
-                    j.queue.remove(&(pass, tile));
-                    j.in_flight.remove(&(pass, tile));
+                for (first, passes) in w.done {
+                    for pass in first..first + passes {
+                        j.queue.remove(&(pass, tile));
+                        j.in_flight.remove(&(pass, tile));
+                    }
                 }
             }
             for record in finished {
@@ -2224,6 +2362,7 @@ impl Inner {
             for (m, outcome) in batch.iter().zip(&outcomes) {
                 if matches!(outcome, Outcome::Merged | Outcome::Stored) {
                     merged_count += 1;
+                    tasks_count += m.passes as u64;
                     if let Some(w) = st.workers.get_mut(&m.worker) {
                         let samples = m.sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();
                         w.tasks_done += 1;
@@ -2231,8 +2370,10 @@ impl Inner {
                         w.rate.add(now, samples);
                     }
                 }
-                // The submitter's lease is over whatever the outcome.
+                // The submitter's lease is over whatever the outcome; what
+                // of it a dropped result leaves undone is leased again.
                 st.end_lease(&m.lease_id, LeaseStatus::Completed);
+                requeued |= st.requeue(&m.lease_id);
                 if let (Some(digest), Outcome::Merged | Outcome::Stored) = (m.audit, outcome)
                     && let Some(j) = st.jobs.get_mut(&m.job)
                 {
@@ -2242,6 +2383,7 @@ impl Inner {
                         Audit {
                             first_worker: m.worker.clone(),
                             digest,
+                            passes: m.passes,
                             leased: None,
                         },
                     );
@@ -2253,13 +2395,14 @@ impl Inner {
             metrics::gauge!("farm_queue_depth").set(st.queue_depth() as f64);
         }
         metrics::counter!("farm_results_merged_total").increment(merged_count);
+        metrics::counter!("farm_tasks_merged_total").increment(tasks_count);
         metrics::counter!("farm_samples_merged_total").increment(samples_count);
         metrics::histogram!("farm_commit_batch_size").record(batch.len() as f64);
         metrics::histogram!("farm_commit_seconds").record(started.elapsed().as_secs_f64());
         for job in changed {
             let _ = self.events.send(job);
         }
-        if audits_added {
+        if audits_added || requeued {
             self.work_available.notify_waiters();
         }
         for (m, outcome) in batch.into_iter().zip(outcomes) {
@@ -2309,3 +2452,6 @@ impl Inner {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests;

@@ -6,8 +6,12 @@
 //! - `tiles`: (job, tile) → merged pass count (u32 LE) + the tile's
 //!   accumulated sums, packed (see [`pack`]) — the tile's state and its sums
 //!   in one value, so a merge is one write;
-//! - `pending`: (job, tile, pass) → packed sums of a pass that arrived before
-//!   its predecessors and waits for its in-order merge;
+//! - `pending`: (job, tile, first pass) → packed sums of a result that
+//!   arrived before its predecessors and waits for its in-order merge;
+//! - `pending_passes`: (job, tile, first pass) → how many consecutive
+//!   passes that result covers (u32), when more than one (a lease may
+//!   cover several passes of a tile; no row: one pass, as every result
+//!   was before leases grew);
 //! - `scene_owners`: (scene hash, tenant) → (): who may use a scene (a
 //!   tenant sees only the scenes it uploaded; the bytes are stored once);
 //! - `scene_sizes`: content hash → the scene's length in bytes, so the
@@ -44,6 +48,8 @@ const SCENES: TableDefinition<&str, &[u8]> = TableDefinition::new("scenes");
 const JOBS: TableDefinition<u64, &[u8]> = TableDefinition::new("jobs");
 const TILES: TableDefinition<(u64, u32), &[u8]> = TableDefinition::new("tiles");
 const PENDING: TableDefinition<(u64, u32, u32), &[u8]> = TableDefinition::new("pending");
+const PENDING_PASSES: TableDefinition<(u64, u32, u32), u32> =
+    TableDefinition::new("pending_passes");
 const META: TableDefinition<&str, u64> = TableDefinition::new("meta");
 const SCENE_OWNERS: TableDefinition<(&str, &str), ()> = TableDefinition::new("scene_owners");
 const SCENE_SIZES: TableDefinition<&str, u64> = TableDefinition::new("scene_sizes");
@@ -120,8 +126,8 @@ from_redb!(
 pub struct Snapshot {
     /// Every job, in id order.
     pub jobs: Vec<JobRecord>,
-    /// (job, tile, pass) of every stored early pass.
-    pub pending: Vec<(JobId, u32, u32)>,
+    /// (job, tile, first pass, passes) of every stored early result.
+    pub pending: Vec<(JobId, u32, u32, u32)>,
 }
 
 pub struct Store {
@@ -159,6 +165,7 @@ impl Store {
             txn.open_table(JOBS)?;
             txn.open_table(TILES)?;
             txn.open_table(PENDING)?;
+            txn.open_table(PENDING_PASSES)?;
             txn.open_table(META)?;
             txn.open_table(SCENE_OWNERS)?;
             fill_scene_sizes(&txn)?;
@@ -333,10 +340,12 @@ impl Store {
             tile(JobId(job), index, merged, sums);
         }
         let mut pending = Vec::new();
+        let spans = txn.open_table(PENDING_PASSES)?;
         for row in txn.open_table(PENDING)?.iter()? {
             let (k, _) = row?;
             let (job, tile, pass) = k.value();
-            pending.push((JobId(job), tile, pass));
+            let passes = spans.get((job, tile, pass))?.map_or(1, |v| v.value());
+            pending.push((JobId(job), tile, pass, passes));
         }
         Ok(Snapshot { jobs, pending })
     }
@@ -665,6 +674,9 @@ impl StoreTxn<'_> {
             self.txn()
                 .open_table(PENDING)?
                 .retain_in((id.0, 0, 0)..=(id.0, u32::MAX, u32::MAX), |_, _| false)?;
+            self.txn()
+                .open_table(PENDING_PASSES)?
+                .retain_in((id.0, 0, 0)..=(id.0, u32::MAX, u32::MAX), |_, _| false)?;
             Ok(())
         })();
         self.note(r)
@@ -690,11 +702,14 @@ impl StoreTxn<'_> {
         self.note(r)
     }
 
+    /// Stores a result of `passes` consecutive passes from `pass` that
+    /// arrived before its predecessors.
     pub fn put_pending(
         &mut self,
         job: JobId,
         tile: u32,
         pass: u32,
+        passes: u32,
         sums: &TileSums,
     ) -> Result<(), StoreError> {
         let r = (|| -> Result<(), StoreError> {
@@ -703,6 +718,11 @@ impl StoreTxn<'_> {
             self.txn()
                 .open_table(PENDING)?
                 .insert((job.0, tile, pass), value.as_slice())?;
+            if passes > 1 {
+                self.txn()
+                    .open_table(PENDING_PASSES)?
+                    .insert((job.0, tile, pass), passes)?;
+            }
             Ok(())
         })();
         self.note(r)
@@ -716,6 +736,9 @@ impl StoreTxn<'_> {
         pass: u32,
     ) -> Result<Option<Vec<u8>>, StoreError> {
         let r = (|| -> Result<Option<Vec<u8>>, StoreError> {
+            self.txn()
+                .open_table(PENDING_PASSES)?
+                .remove((job.0, tile, pass))?;
             let mut t = self.txn().open_table(PENDING)?;
             let v = t.remove((job.0, tile, pass))?;
             v.map(|v| unpack(v.value())).transpose()
@@ -927,7 +950,8 @@ mod tests {
             let store = Store::open(dir.path()).unwrap();
             let mut txn = store.write().unwrap();
             txn.put_tile(JobId(7), 3, 2, &sums).unwrap();
-            txn.put_pending(JobId(7), 3, 5, &sums).unwrap();
+            txn.put_pending(JobId(7), 3, 5, 1, &sums).unwrap();
+            txn.put_pending(JobId(7), 3, 9, 4, &sums).unwrap();
             txn.commit().unwrap();
             let mut dropped = store.write().unwrap();
             dropped.put_tile(JobId(7), 4, 1, &sums).unwrap();
@@ -943,7 +967,7 @@ mod tests {
             )
             .unwrap();
         assert_eq!(tiles, vec![(JobId(7), 3, 2, sums.clone())]);
-        assert_eq!(snap.pending, vec![(JobId(7), 3, 5)]);
+        assert_eq!(snap.pending, vec![(JobId(7), 3, 5, 1), (JobId(7), 3, 9, 4)]);
         let image = store.image_snapshot().unwrap();
         assert_eq!(image.tile(JobId(7), 3, rect).unwrap(), Some(sums.clone()));
         assert_eq!(image.tile(JobId(7), 4, rect).unwrap(), None);

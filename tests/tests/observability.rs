@@ -48,8 +48,12 @@ async fn metrics_follow_a_job_from_queued_to_done() -> Result<()> {
     assert_eq!(value(&done, r#"farm_jobs{state="done"}"#), 1.0);
     assert_eq!(value(&done, r#"farm_jobs{state="queued"}"#), 0.0);
     let moved = |series: &str| value(&done, series) - value(&before, series);
-    assert!(moved("farm_leases_granted_total") >= tasks);
-    assert_eq!(moved("farm_results_merged_total"), tasks);
+    // A lease, and its result, may cover several tasks (passes of a tile).
+    assert!(moved("farm_tasks_granted_total") >= tasks);
+    assert!(moved("farm_leases_granted_total") >= moved("farm_results_merged_total"));
+    assert_eq!(moved("farm_tasks_merged_total"), tasks);
+    let results = moved("farm_results_merged_total");
+    assert!(results >= 1.0 && results <= tasks, "{results} results");
     assert_eq!(moved("farm_samples_merged_total"), samples);
     assert_eq!(value(&done, "farm_workers"), 1.0);
     // Rates over the last seconds: the job just finished.

@@ -32,20 +32,27 @@ const KINDS: [(&str, &str); 3] = [
     ("vn", "normal"),
 ];
 
+/// `bytes` as tobj reads it: lines split at `\n`, each UTF-8 or not (tobj
+/// stops at the first line that is not, after acting on those before it).
+fn lines(bytes: &[u8]) -> impl Iterator<Item = Option<&str>> {
+    bytes
+        .split_inclusive(|&b| b == b'\n')
+        .map(|line| std::str::from_utf8(line).ok())
+}
+
 /// Checks every face and line element's indices in `bytes` (an OBJ file).
 /// Text tobj cannot parse is left for tobj to refuse.
 pub(super) fn obj(file_name: &str, bytes: &[u8]) -> Result<(), ImportError> {
-    let Ok(text) = std::str::from_utf8(bytes) else {
-        return Ok(());
-    };
+    // tobj stops reading at the first line that is not UTF-8.
+    let text: Vec<&str> = lines(bytes).map_while(|l| l).collect();
     let mut total = [0u64; 3];
-    for line in text.lines() {
+    for line in text.iter().copied() {
         if let Some(kind) = element_kind(line) {
             total[kind] += 1;
         }
     }
     let mut so_far = [0u64; 3];
-    for (number, line) in text.lines().enumerate() {
+    for (number, line) in text.iter().copied().enumerate() {
         if let Some(kind) = element_kind(line) {
             so_far[kind] += 1;
             continue;
@@ -94,11 +101,15 @@ fn element_kind(line: &str) -> Option<usize> {
 /// as the MTL specification defines it; a colour tobj cannot read is
 /// refused by name.
 pub(super) fn mtl<'a>(file_name: &str, bytes: &'a [u8]) -> Result<Cow<'a, [u8]>, ImportError> {
-    let Ok(text) = std::str::from_utf8(bytes) else {
-        return Ok(Cow::Borrowed(bytes));
-    };
-    let mut out: Option<String> = None;
-    for (number, line) in text.split_inclusive('\n').enumerate() {
+    let mut out: Option<Vec<u8>> = None;
+    let mut offset = 0;
+    for (number, line) in lines(bytes).enumerate() {
+        // What tobj reads of the file ends at its first non-UTF-8 line.
+        let Some(line) = line else {
+            break;
+        };
+        let start = offset;
+        offset += line.len();
         let mut words = line.split_whitespace();
         let rewritten = match words.next() {
             Some(key @ ("Ka" | "Kd" | "Ks" | "Ke")) => {
@@ -133,21 +144,19 @@ pub(super) fn mtl<'a>(file_name: &str, bytes: &'a [u8]) -> Result<Cow<'a, [u8]>,
         };
         match (rewritten, &mut out) {
             (Some(new), out) => out
-                .get_or_insert_with(|| text[..offset_of(text, line)].to_string())
-                .push_str(&new),
-            (None, Some(out)) => out.push_str(line),
+                .get_or_insert_with(|| bytes[..start].to_vec())
+                .extend_from_slice(new.as_bytes()),
+            (None, Some(out)) => out.extend_from_slice(line.as_bytes()),
             (None, None) => {}
         }
     }
     Ok(match out {
-        Some(s) => Cow::Owned(s.into_bytes()),
+        Some(mut s) => {
+            s.extend_from_slice(&bytes[offset..]);
+            Cow::Owned(s)
+        }
         None => Cow::Borrowed(bytes),
     })
-}
-
-/// Where `line`, a slice of `text`, starts in it.
-fn offset_of(text: &str, line: &str) -> usize {
-    line.as_ptr() as usize - text.as_ptr() as usize
 }
 
 #[cfg(test)]
@@ -190,6 +199,16 @@ mod tests {
     fn one_number_colour_means_grey() {
         let out = mtl("a.mtl", b"newmtl m\nKd 0.5\nKs 1 0 0\n").unwrap();
         assert_eq!(&*out, b"newmtl m\nKd 0.5 0.5 0.5\nKs 1 0 0\n");
+    }
+
+    #[test]
+    fn lines_before_bytes_that_are_not_text_are_checked_too() {
+        let e = message(mtl("a.mtl", b"newmtl m\nKd 1 0\n\x89PNG\xff\n").unwrap_err());
+        assert!(e.contains("line 2"), "{e}");
+        let out = mtl("a.mtl", b"Kd 1\n\x89PNG\xff\nKd 2\n").unwrap();
+        assert_eq!(&*out, b"Kd 1 1 1\n\x89PNG\xff\nKd 2\n");
+        let e = message(obj("a.obj", b"v 0 0 0\nf 1 2 3\n\xff\n").unwrap_err());
+        assert!(e.contains("line 2"), "{e}");
     }
 
     #[test]

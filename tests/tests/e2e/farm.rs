@@ -55,6 +55,55 @@ async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Resul
     farm.stop().await
 }
 
+/// A lease covers several passes of a tile once its worker has a rate
+/// (`SchedulerConfig::lease_target`): one result for all of them. The
+/// sums are exact integers, so the image is still the local render's, bit
+/// for bit, and every such result audited by the other worker matches.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn leases_of_several_passes_give_the_local_render_bit_for_bit() -> Result<()> {
+    let farm = InProcessCoordinator::start(|c| c.scheduler.audit_fraction = 1.0).await?;
+    let w1 = InProcessWorker::start(&farm.grpc, 1, "w1");
+    let w2 = InProcessWorker::start(&farm.grpc, 1, "w2");
+    let api = farm.api();
+    api.wait_workers(2).await?;
+    // Four tiles of 64 one-sample passes each.
+    let render = Render {
+        width: 32,
+        height: 32,
+        spp: 64,
+        pass_spp: 1,
+        tile_size: 16,
+        ..Render::small()
+    };
+    let job = api.submit(&render.job_body()).await?;
+    let id = job["id"].as_str().unwrap().to_string();
+    let local = render.local_exr().await?;
+    let done = api.wait_done(&id).await?;
+    assert_eq!(done["tasks_done"], 256);
+    let (leases, passes) = (
+        api.metric("farm_lease_passes_count").await?,
+        api.metric("farm_lease_passes_sum").await?,
+    );
+    assert!(
+        passes >= 256.0 && leases < passes / 2.0,
+        "{passes} passes in {leases} leases"
+    );
+    assert_same_image(&api.exr(&id).await?, &local)?;
+    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    while api.metric("farm_audits_total{outcome=\"match\"}").await? < 1.0 {
+        assert!(std::time::Instant::now() < deadline, "no audit completed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        api.metric("farm_audits_total{outcome=\"mismatch\"}")
+            .await?,
+        0.0
+    );
+    w1.stop().await?;
+    w2.stop().await?;
+    farm.stop().await
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn extending_64_by_64_equals_128_bit_for_bit() -> Result<()> {
     let farm = InProcessCoordinator::start(|_| {}).await?;
