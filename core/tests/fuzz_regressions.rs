@@ -240,3 +240,22 @@ fn a_one_number_mtl_colour_loads_as_grey() {
     assert_eq!(load_regression("obj-mtl-one-number-colour"), Ok(true));
     assert_clean("obj-mtl-one-number-colour");
 }
+
+/// AFL++ (glb, 2026-12-25): a GLB header whose length is under its own 12
+/// bytes made the gltf crate's length arithmetic underflow.
+#[test]
+fn a_glb_header_shorter_than_itself_is_an_error() {
+    let message = load_error("glb-header-length-under-12");
+    assert!(message.contains("less than the header's own 12 bytes"), "{message}");
+    assert_clean("glb-header-length-under-12");
+}
+
+/// AFL++ (obj, 2026-12-25): `Kd 1 0` in an MTL whose later lines are not
+/// text; tobj acts on the lines before the first non-UTF-8 one, so those
+/// are checked too.
+#[test]
+fn an_mtl_colour_of_two_numbers_before_binary_bytes_is_an_error() {
+    let message = load_error("obj-two-number-colour-before-binary");
+    assert!(message.contains("needs one number (grey) or three"), "{message}");
+    assert_clean("obj-two-number-colour-before-binary");
+}

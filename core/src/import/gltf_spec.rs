@@ -42,6 +42,16 @@ pub(super) fn parse(
     bytes: &[u8],
     limits: &ImportLimits,
 ) -> Result<gltf::Gltf, ImportError> {
+    // GLB §4.4.2: the header's `length` counts the whole file, its own 12
+    // bytes included; the crate subtracts them from it unchecked.
+    if let Some(length) = bytes.strip_prefix(b"glTF").and_then(|b| b.get(4..8))
+        && u32::from_le_bytes(length.try_into().expect("4 bytes")) < 12
+    {
+        return Err(malformed(
+            file_name,
+            "the GLB header's length is less than the header's own 12 bytes",
+        ));
+    }
     let gltf::Gltf { document, blob } = gltf::Gltf::from_slice_without_validation(bytes)
         .map_err(|e| malformed(file_name, e.to_string()))?;
     let json = document.into_json();
