@@ -246,7 +246,10 @@ fn a_one_number_mtl_colour_loads_as_grey() {
 #[test]
 fn a_glb_header_shorter_than_itself_is_an_error() {
     let message = load_error("glb-header-length-under-12");
-    assert!(message.contains("less than the header's own 12 bytes"), "{message}");
+    assert!(
+        message.contains("less than the header's own 12 bytes"),
+        "{message}"
+    );
     assert_clean("glb-header-length-under-12");
 }
 
@@ -256,6 +259,9 @@ fn a_glb_header_shorter_than_itself_is_an_error() {
 #[test]
 fn an_mtl_colour_of_two_numbers_before_binary_bytes_is_an_error() {
     let message = load_error("obj-two-number-colour-before-binary");
-    assert!(message.contains("needs one number (grey) or three"), "{message}");
+    assert!(
+        message.contains("needs one number (grey) or three"),
+        "{message}"
+    );
     assert_clean("obj-two-number-colour-before-binary");
 }
