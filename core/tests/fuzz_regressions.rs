@@ -265,3 +265,16 @@ fn an_mtl_colour_of_two_numbers_before_binary_bytes_is_an_error() {
     );
     assert_clean("obj-two-number-colour-before-binary");
 }
+
+/// AFL++ (json, 2026-12-25): a quad corner at -1e38 gave bounds that
+/// overflow to infinity and NaN, which reached the BVH builder (its NaN
+/// assertion). Such geometry is refused with the bound it passes.
+#[test]
+fn geometry_beyond_single_precision_range_is_an_error() {
+    let message = load_error("json-quad-corner-1e38");
+    assert!(
+        message.contains("`shapes[5]`: reaches 1e38 scene units"),
+        "{message}"
+    );
+    assert_clean("json-quad-corner-1e38");
+}

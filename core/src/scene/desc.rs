@@ -330,6 +330,18 @@ impl SceneDesc {
         for (i, s) in self.shapes.iter().enumerate() {
             s.validate(&self.materials)
                 .map_err(|(field, msg)| SceneError::invalid(format!("shapes[{i}]{field}"), msg))?;
+            let extent = s.world_extent();
+            if extent.is_nan() || extent > super::MAX_COORDINATE {
+                return Err(SceneError::invalid(
+                    format!("shapes[{i}]"),
+                    format!(
+                        "reaches {extent:e} scene units from the origin, beyond ±{:e}, \
+                         where single-precision arithmetic overflows: scale the scene \
+                         down or remove the stray vertex",
+                        super::MAX_COORDINATE
+                    ),
+                ));
+            }
         }
         let environments = self
             .lights
@@ -665,6 +677,55 @@ impl ShapeDesc {
             }
         }
         Ok(())
+    }
+}
+
+impl ShapeDesc {
+    /// The largest coordinate magnitude the shape reaches in world space
+    /// (a bound for spheres; infinite when any is not finite).
+    fn world_extent(&self) -> f32 {
+        let transformed = |transform: &Option<TransformDesc>,
+                           points: &mut dyn Iterator<Item = glam::Vec3>| {
+            let m = transform
+                .as_ref()
+                .map_or(glam::Mat4::IDENTITY, TransformDesc::to_mat4);
+            points.fold(0.0f32, |e, p| {
+                let w = m.transform_point3(p);
+                if w.is_finite() {
+                    e.max(w.abs().max_element())
+                } else {
+                    f32::INFINITY
+                }
+            })
+        };
+        match self {
+            ShapeDesc::Quad { corners, .. } => {
+                transformed(&None, &mut corners.iter().map(|c| glam::Vec3::from(*c)))
+            }
+            ShapeDesc::Sphere { center, radius, .. } => {
+                let c = glam::Vec3::from(*center);
+                let e = c.abs().max_element() + radius;
+                if e.is_finite() { e } else { f32::INFINITY }
+            }
+            ShapeDesc::Mesh {
+                positions,
+                transform,
+                ..
+            } => transformed(
+                transform,
+                &mut positions.iter().map(|p| glam::Vec3::from(*p)),
+            ),
+            ShapeDesc::Cube { transform, .. } => transformed(
+                transform,
+                &mut (0..8).map(|i| {
+                    glam::Vec3::new(
+                        if i & 1 == 0 { -1.0 } else { 1.0 },
+                        if i & 2 == 0 { -1.0 } else { 1.0 },
+                        if i & 4 == 0 { -1.0 } else { 1.0 },
+                    )
+                }),
+            ),
+        }
     }
 }
 

@@ -46,6 +46,11 @@ pub fn content_hash(bytes: &[u8]) -> String {
     hex::encode(Sha256::digest(bytes))
 }
 
+/// Largest coordinate magnitude a primitive's bounds may reach, in scene
+/// units. Products of two coordinates (edge cross products, squared
+/// distances) stay finite in f32 up to about 1.8e19; this leaves room.
+pub const MAX_COORDINATE: f32 = 1e12;
+
 /// A scene compiled for rendering. Immutable and `Send + Sync`: build once,
 /// share (e.g. in an `Arc`) across threads and tasks.
 pub struct Scene {
@@ -528,6 +533,28 @@ impl Scene {
                 Shape::Sphere(_) => 0,
             })
             .sum();
+        // Bounds past what f32 arithmetic carries (an overflow to ±inf,
+        // then inf − inf = NaN) would reach the BVH builder as NaN boxes.
+        let within = |b: obvhs::aabb::Aabb| {
+            // `max_element` skips NaN; `is_finite` does not.
+            b.min.is_finite()
+                && b.max.is_finite()
+                && b.min.abs().max_element() <= MAX_COORDINATE
+                && b.max.abs().max_element() <= MAX_COORDINATE
+        };
+        if let Some(i) = prims.iter().position(|p| !within(p.aabb())) {
+            let b = prims[i].aabb();
+            return Err(SceneError::invalid(
+                "shapes",
+                format!(
+                    "a primitive spans {:?} to {:?}, beyond ±{MAX_COORDINATE:e} scene units, \
+                     where single-precision arithmetic overflows: scale the scene down \
+                     or remove the stray vertex",
+                    b.min.to_array(),
+                    b.max.to_array()
+                ),
+            ));
+        }
         let radius = scene_radius(&prims);
         let primitive_count = prims.len();
         let geometry = Geometry::build(prims);
