@@ -115,10 +115,7 @@ async fn a_worker_with_a_rate_is_leased_several_passes_of_a_tile() {
     // The share bound: at most half of what is left, with one worker.
     let mut left = 64;
     for &c in &counts {
-        assert!(
-            c <= left / 2 || c == 1,
-            "{c} of {left} left: {counts:?}"
-        );
+        assert!(c <= left / 2 || c == 1, "{c} of {left} left: {counts:?}");
         left -= c;
     }
     assert_eq!(counts.iter().sum::<u32>(), 64);
