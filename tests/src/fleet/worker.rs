@@ -175,6 +175,24 @@ impl From<Status> for Stop {
     }
 }
 
+/// A lease call whose answer has not arrived, and when it was made.
+type PendingLease = (
+    Instant,
+    std::pin::Pin<
+        Box<
+            dyn std::future::Future<Output = Result<tonic::Response<v1::LeaseResponse>, Status>>
+                + Send,
+        >,
+    >,
+);
+
+/// What a simulated worker holds of its next task (as `worker/src/lib.rs`).
+enum Next {
+    Nothing,
+    Asked(PendingLease),
+    Leased(v1::Task),
+}
+
 struct Sim {
     spec: WorkerSpec,
     client: FarmClient<Channel>,
@@ -183,6 +201,9 @@ struct Sim {
     /// Scene hashes fetched (and checked) already.
     scenes: HashSet<String>,
     uploads: JoinSet<Upload>,
+    /// The next task, leased while the last one "rendered" (the real
+    /// worker's prefetch).
+    next: Next,
     backoff: Backoff,
     /// Counts this worker's first registration.
     registered: Arc<AtomicUsize>,
@@ -211,6 +232,7 @@ impl Sim {
             heartbeat: Duration::from_secs(5),
             scenes: HashSet::new(),
             uploads: JoinSet::new(),
+            next: Next::Nothing,
             backoff: Backoff::new(Duration::from_millis(100), Duration::from_secs(3)),
             registered,
             tally: Tally::default(),
@@ -242,13 +264,14 @@ impl Sim {
             Some(id) => id,
             None => self.register().await?,
         };
-        let asked = Instant::now();
+        let (asked, call) = match std::mem::replace(&mut self.next, Next::Nothing) {
+            Next::Leased(task) => return self.work(&id, task, stop).await,
+            Next::Asked(call) => call,
+            Next::Nothing => self.lease_call(&id),
+        };
         let leased = tokio::select! {
             _ = stopping(stop) => return Ok(()),
-            r = self.client.lease(v1::LeaseRequest {
-                worker_id: id.clone(),
-                wait_ms: self.spec.lease_wait.as_millis() as u32,
-            }) => r,
+            r = call => r,
         };
         let task = match leased {
             Ok(r) => r.into_inner().task,
@@ -267,6 +290,19 @@ impl Sim {
             at: Instant::now(),
         });
         self.work(&id, task, stop).await
+    }
+
+    /// A lease call of its own, so it can stay open while a task renders.
+    fn lease_call(&self, id: &str) -> PendingLease {
+        let mut client = self.client.clone();
+        let request = v1::LeaseRequest {
+            worker_id: id.to_string(),
+            wait_ms: self.spec.lease_wait.as_millis() as u32,
+        };
+        (
+            Instant::now(),
+            Box::pin(async move { client.lease(request).await }),
+        )
     }
 
     async fn work(
@@ -301,24 +337,67 @@ impl Sim {
         let end = tokio::time::Instant::from_std(start + busy);
         let mut ticks =
             tokio::time::interval_at(tokio::time::Instant::now() + self.heartbeat, self.heartbeat);
+        // Prefetch, as the real worker does.
+        let mut asked: Option<PendingLease> = None;
+        let mut leased: Option<v1::Task> = None;
+        match std::mem::replace(&mut self.next, Next::Nothing) {
+            Next::Asked(call) => asked = Some(call),
+            Next::Leased(task) => leased = Some(task),
+            Next::Nothing => asked = Some(self.lease_call(id)),
+        }
+        let keep = |this: &mut Self, asked: Option<PendingLease>, leased: Option<v1::Task>| {
+            if this.id.is_some() {
+                this.next = match (leased, asked) {
+                    (Some(task), _) => Next::Leased(task),
+                    (None, Some(call)) => Next::Asked(call),
+                    (None, None) => Next::Nothing,
+                };
+            }
+        };
         loop {
             tokio::select! {
                 _ = tokio::time::sleep_until(end) => break,
+                r = async { (&mut asked.as_mut().expect("guarded").1).await }, if asked.is_some() => {
+                    let when = asked.take().expect("guarded").0;
+                    match r.map(|r| r.into_inner().task) {
+                        Ok(Some(task)) => {
+                            self.tally.leases.push(LeaseCall { asked: when, at: Instant::now() });
+                            leased = Some(task);
+                        }
+                        Ok(None) => {
+                            self.tally.empty_polls += 1;
+                            asked = Some(self.lease_call(id));
+                        }
+                        Err(_) => {}
+                    }
+                }
                 _ = stopping(stop) => {
                     self.tally.abandoned += 1;
                     self.report(id, &lease, FailureKind::Abandoned, "fleet simulator stopping").await;
+                    if let Some(next) = leased {
+                        self.report(id, &next.lease_id, FailureKind::Abandoned, "fleet simulator stopping").await;
+                    }
                     return Ok(());
                 }
                 _ = ticks.tick() => {
                     self.tally.heartbeats += 1;
+                    let mut lease_ids = vec![lease.clone()];
+                    lease_ids.extend(leased.as_ref().map(|t| t.lease_id.clone()));
                     let hb = self.client.heartbeat(v1::HeartbeatRequest {
                         worker_id: id.to_string(),
-                        lease_ids: vec![lease.clone()],
+                        lease_ids,
                     });
                     match tokio::time::timeout(self.heartbeat * 2, hb).await {
-                        Ok(Ok(r)) if r.get_ref().abandon_lease_ids.contains(&lease) => {
-                            self.tally.abandoned += 1;
-                            return Ok(());
+                        Ok(Ok(r)) => {
+                            let abandon = &r.get_ref().abandon_lease_ids;
+                            if leased.as_ref().is_some_and(|t| abandon.contains(&t.lease_id)) {
+                                leased = None;
+                            }
+                            if abandon.contains(&lease) {
+                                self.tally.abandoned += 1;
+                                keep(self, asked, leased);
+                                return Ok(());
+                            }
                         }
                         Ok(Err(s)) if s.code() == Code::NotFound => {
                             self.id = None;
@@ -330,6 +409,7 @@ impl Sim {
                 }
             }
         }
+        keep(self, asked, leased);
         self.tally.renders.push(RenderSpan {
             start,
             busy,
