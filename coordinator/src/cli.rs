@@ -58,6 +58,10 @@ pub struct Args {
     /// Most passes of a tile one lease covers (1: one pass a lease).
     #[arg(long, env = "FARM_MAX_LEASE_PASSES", default_value_t = 1024)]
     pub max_lease_passes: u32,
+    /// Results a second the fleet should send at most: with N workers a
+    /// lease lasts at least N / this many seconds.
+    #[arg(long, env = "FARM_MAX_RESULTS_PER_SECOND", default_value_t = 100.0)]
+    pub max_results_per_second: f64,
     /// Seconds of silence (and no lease) after which a worker is forgotten:
     /// dropped from the workers list and its metric series.
     #[arg(long, env = "FARM_FORGET_WORKERS_AFTER_S", default_value_t = 600)]
@@ -283,6 +287,11 @@ impl Args {
         c.scheduler.lease_timeout = Duration::from_millis(self.lease_timeout_ms.max(100));
         c.scheduler.lease_target = Duration::from_millis(self.lease_target_ms);
         c.scheduler.max_lease_passes = self.max_lease_passes.max(1);
+        c.scheduler.max_results_per_second = if self.max_results_per_second.is_finite() {
+            self.max_results_per_second.max(1.0)
+        } else {
+            f64::MAX
+        };
         c.scheduler.forget_workers_after = Duration::from_secs(self.forget_workers_after_s.max(1));
         c.scheduler.max_concurrent_imports = self.max_concurrent_imports.max(1);
         c.scheduler.strike_limit = self.strike_limit.max(1);

@@ -129,7 +129,14 @@ impl Scheduler {
         let config = &self.inner.config;
         let pixels = j.grid.tile(tile as usize).map_or(1, |r| r.pixel_count()) as f64;
         let per_pass = pixels * j.passes[pass as usize].count() as f64;
-        let by_rate = (rate * config.lease_target.as_secs_f64() / per_pass).floor();
+        // Long enough that the fleet's results stay within what the
+        // committer absorbs: N workers at one result per T seconds send
+        // N / T results a second.
+        let target = config
+            .lease_target
+            .as_secs_f64()
+            .max(fleet as f64 / config.max_results_per_second.max(1.0));
+        let by_rate = (rate * target / per_pass).floor();
         // Half of the queue's fair share per worker.
         let by_share = (j.queue.len() as f64 + 1.0) / (2.0 * fleet as f64);
         by_rate

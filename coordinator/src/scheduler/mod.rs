@@ -51,6 +51,11 @@ pub struct SchedulerConfig {
     pub lease_target: Duration,
     /// Most passes one lease covers.
     pub max_lease_passes: u32,
+    /// Results a second the fleet should send at most: with N workers a
+    /// lease lasts at least N / this many seconds (the committer merges
+    /// and commits each result, whatever its samples; a few hundred a
+    /// second on two cores, `docs/scaling.md`).
+    pub max_results_per_second: f64,
     /// Longest a lease long-poll is held open.
     pub max_lease_wait: Duration,
     /// Malformed results after which a worker is quarantined.
@@ -88,6 +93,7 @@ impl Default for SchedulerConfig {
             lease_timeout: Duration::from_secs(30),
             lease_target: Duration::from_secs(2),
             max_lease_passes: 1024,
+            max_results_per_second: 100.0,
             max_lease_wait: Duration::from_secs(10),
             strike_limit: 3,
             retry_budget: 3,

@@ -224,3 +224,48 @@ async fn passes_of_a_result_dropped_for_overlap_are_leased_again() {
     }
     assert_eq!(scheduler.job(id).unwrap().tasks_done, 64);
 }
+
+/// A fleet larger than the committer's results rate allows for gets
+/// longer leases: N workers ÷ `max_results_per_second` seconds, even when
+/// `lease_target` alone would give one pass.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn leases_grow_with_the_fleet_past_the_results_rate() {
+    let scene = cornell();
+    let mut first_multi = Vec::new();
+    for max_results_per_second in [1e9, 1.0] {
+        let dir = tempfile::tempdir().unwrap();
+        let scheduler = Scheduler::open(
+            dir.path(),
+            SchedulerConfig {
+                lease_target: Duration::from_millis(1),
+                max_results_per_second,
+                audit_fraction: 0.0,
+                ..SchedulerConfig::default()
+            },
+        )
+        .unwrap();
+        // 4,096 passes for a fleet of ten: the share allows 200 a lease.
+        scheduler
+            .create_job(JobSpec {
+                spp: 4096,
+                ..spec()
+            })
+            .await
+            .unwrap();
+        let worker = scheduler.register("w".into(), 1);
+        for i in 0..9 {
+            scheduler.register(format!("idle-{i}"), 1);
+        }
+        let first = lease(&scheduler, &worker).await;
+        assert!(submit(&scheduler, &scene, &worker, &first).await.unwrap());
+        first_multi.push(range(&lease(&scheduler, &worker).await).count());
+    }
+    assert_eq!(
+        first_multi[0], 1,
+        "a 1 ms target is one pass: {first_multi:?}"
+    );
+    assert!(
+        first_multi[1] > 1,
+        "a 1000 s lease for the fleet: {first_multi:?}"
+    );
+}
