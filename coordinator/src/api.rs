@@ -47,7 +47,7 @@ impl Default for JobLimits {
             max_spp: 1 << 20,
             min_tile_size: 8,
             max_tile_size: 512,
-            max_tasks: 1 << 20,
+            max_tasks: 1 << 22,
             max_name_bytes: 256,
             min_priority: -100,
             max_priority: 100,
