@@ -2,9 +2,8 @@
 //! Ylitie et al. 2017) over all primitives, with the primitives stored in
 //! BVH leaf order so traversal reads them without an index indirection.
 
-use std::time::Duration;
-
 use glam::{UVec2, Vec3};
+use obvhs::aabb::Aabb;
 use obvhs::faststack::{FastStack, StackStack};
 use obvhs::{BvhBuildParams, cwbvh::CwBvh, cwbvh::node::CwBvhNode, ray::Ray, ray::RayHit};
 
@@ -160,6 +159,201 @@ fn tie_broken(aabb: obvhs::aabb::Aabb, index: usize) -> obvhs::aabb::Aabb {
     let u = ((index as u32).wrapping_mul(0x9e37_79b9) >> 8) as f32 / (1u32 << 24) as f32;
     let grow = 1e-6 * scale * (0.5 + 0.5 * u);
     obvhs::aabb::Aabb::new(aabb.min, aabb.max + glam::Vec3A::splat(grow))
+}
+
+/// obvhs' `build_cwbvh` (`obvhs::cwbvh::builder`: PLOC, reinsertion, the
+/// BVH2 collapsed into CWBVH nodes), with every node's child boxes
+/// quantised again ([`requantise`]): the tree, its leaves and the order of
+/// each node's children are obvhs'. Its debug builds' validation is left
+/// out: it would check the boxes before they are quantised again, with an
+/// absolute tolerance of 10⁻⁵ (less than the rounding of coordinates of a
+/// few hundred), and a depth under its 32-entry stack, which ours is not;
+/// debug builds check that each box holds its content instead
+/// ([`boxes_hold_their_content`]).
+///
+/// The boxes must be finite and within ±[`crate::scene::MAX_COORDINATE`]
+/// (`Scene::build` refuses the rest): obvhs' surface-area costs are
+/// products of two extents, summed over the tree, and must stay finite; an
+/// infinite one left a collapse decision unmade (an index out of bounds).
+fn build_cwbvh(aabbs: &[Aabb], params: BvhBuildParams) -> CwBvh {
+    // (Twice the bound: `break_ties` may grow a box a little past it.)
+    debug_assert!(aabbs.iter().all(|b| {
+        let reach = b.min.abs().max(b.max.abs()).max_element();
+        b.min.is_finite() && b.max.is_finite() && reach <= 2.0 * crate::scene::MAX_COORDINATE
+    }));
+    let mut bvh2 = obvhs::ploc::PlocBuilder::with_capacity(aabbs.len()).build(
+        params.ploc_search_distance,
+        aabbs,
+        (0..aabbs.len() as u32).collect(),
+        params.sort_precision,
+        params.search_depth_threshold,
+    );
+    obvhs::bvh2::reinsertion::ReinsertionOptimizer::default().run(
+        &mut bvh2,
+        params.reinsertion_batch_ratio,
+        None,
+    );
+    let leaf_size = params.max_prims_per_leaf.clamp(1, 3);
+    let mut bvh = obvhs::cwbvh::bvh2_to_cwbvh::bvh2_to_cwbvh(&bvh2, leaf_size, true, false);
+    requantise(&mut bvh, aabbs);
+    #[cfg(debug_assertions)]
+    if let Err(e) = boxes_hold_their_content(&bvh, aabbs) {
+        panic!("BVH of {} boxes: {e}", aabbs.len());
+    }
+    bvh
+}
+
+/// How far each child box a node stores reaches past the child's content
+/// on every side, relative to the node's largest extent ([`requantise`]).
+const QUANTISATION_MARGIN: f64 = 1.0 / (1u32 << 18) as f64;
+
+/// Quantises every node's child boxes again, in f64, so that each holds
+/// its child's content (the union of the primitive boxes beneath it) with
+/// a margin of [`QUANTISATION_MARGIN`] times the node's largest extent.
+///
+/// obvhs quantises a child's bounds in f32 relative to the node's min
+/// corner p, `((bound − p) / e).floor()` (`.ceil()` for the max), and the
+/// subtraction rounds to nearest: a box could come out smaller than its
+/// child by half an ulp of the node's extent, which is the whole child
+/// where the node's extent dwarfs it. In a Cornell box (z in [−5.6, 0])
+/// with one vertex moved to z = −2³⁹ (the fuzzer's `bvh-usdc-spike-3`),
+/// −5.6 − p rounded to a multiple of e, and the root quantised the box of
+/// the room to the plane z = 0: most rays missed its walls.
+/// The node test then rebuilds each plane as `q·(e/d) + (p − o)/d` in f32,
+/// off by up to about 2⁻²⁴·(8·extent + 3·|plane − o|) along the axis, and
+/// obvhs inverts a direction component under 2⁻²³ as ±2²³
+/// (`ray::safe_inverse`), which moves the ray it tests by up to 2⁻²³·t.
+/// The margin, 2⁻¹⁸ of the node's extent, covers all three for rays from
+/// within about ten times the node's extent; in f64 the quantisation is
+/// exact to 2⁻⁵² of the extent. Elsewhere boxes grow by a few millionths
+/// of their node's extent, which changes no hit.
+fn requantise(bvh: &mut CwBvh, aabbs: &[Aabb]) {
+    use rayon::prelude::*;
+    let leaves = in_leaf_order(bvh, aabbs);
+    let contents = node_contents(bvh, &leaves);
+    let requantise = |(node, content): (&mut CwBvhNode, &Aabb)| {
+        let slots: [Option<Aabb>; 8] =
+            std::array::from_fn(|slot| slot_content(node, slot, &contents, &leaves));
+        quantise(node, content, &slots);
+    };
+    // In parallel where it pays: small scenes build in microseconds.
+    if bvh.nodes.len() < PARALLEL_MIN {
+        bvh.nodes.iter_mut().zip(&contents).for_each(requantise);
+    } else {
+        bvh.nodes.par_iter_mut().zip(&contents).for_each(requantise);
+    }
+}
+
+/// Fewer items than this are worked through on the calling thread.
+const PARALLEL_MIN: usize = 1 << 12;
+
+/// The primitives' boxes in the order the leaves hold them (gathered once:
+/// the passes over the nodes then read them in order).
+fn in_leaf_order(bvh: &CwBvh, aabbs: &[Aabb]) -> Vec<Aabb> {
+    use rayon::prelude::*;
+    let at = |&i: &u32| aabbs[i as usize];
+    if bvh.primitive_indices.len() < PARALLEL_MIN {
+        bvh.primitive_indices.iter().map(at).collect()
+    } else {
+        bvh.primitive_indices.par_iter().map(at).collect()
+    }
+}
+
+/// What child `slot` of `node` holds: the union of its primitives' boxes
+/// (`leaves` in leaf order; `contents` has those of the nodes below
+/// `node`), `None` if empty.
+fn slot_content(node: &CwBvhNode, slot: usize, contents: &[Aabb], leaves: &[Aabb]) -> Option<Aabb> {
+    if node.is_child_empty(slot) {
+        None
+    } else if node.is_leaf(slot) {
+        let (first, count) = node.child_primitives(slot);
+        let boxes = &leaves[first as usize..(first + count) as usize];
+        Some(boxes.iter().fold(Aabb::empty(), |b, c| b.union(c)))
+    } else {
+        Some(contents[node.child_node_index(slot) as usize])
+    }
+}
+
+/// The union of the primitive boxes below each node. obvhs places a
+/// node's children after it, so one pass from the back finds them all.
+fn node_contents(bvh: &CwBvh, leaves: &[Aabb]) -> Vec<Aabb> {
+    let mut contents = vec![Aabb::empty(); bvh.nodes.len()];
+    for (i, node) in bvh.nodes.iter().enumerate().rev() {
+        debug_assert!(node.imask == 0 || node.child_base_idx as usize > i);
+        contents[i] = (0..8)
+            .filter_map(|slot| slot_content(node, slot, &contents, leaves))
+            .fold(Aabb::empty(), |b, c| b.union(&c));
+    }
+    contents
+}
+
+/// `node`'s frame (min corner p and grid step e per axis) and child boxes
+/// from its content and its children's ([`requantise`]), in obvhs' format:
+/// p an f32, e a power of two (its exponent byte), each child plane
+/// p + q·e for a byte q.
+fn quantise(node: &mut CwBvhNode, content: &Aabb, slots: &[Option<Aabb>; 8]) {
+    let (lo, hi) = (content.min.as_dvec3(), content.max.as_dvec3());
+    let margin = QUANTISATION_MARGIN * (hi - lo).max_element();
+    for axis in 0..3 {
+        // The largest f32 at or below the margin's reach.
+        let reach = lo[axis] - margin;
+        let mut p = reach as f32;
+        if f64::from(p) > reach {
+            p = p.next_down();
+        }
+        let origin = f64::from(p);
+        // The least power of two e = 2^k with 255·e ≥ the span (obvhs'
+        // floor on the span: 10⁻²⁰), from the exponent of span / 255.
+        let span = (hi[axis] + margin - origin).max(1e-20);
+        let pow2 = |k: i32| f64::from_bits(((k + 1023) as u64) << 52);
+        let mut k = ((span / 255.0).to_bits() >> 52) as i32 - 1023;
+        while 255.0 * pow2(k) < span {
+            k += 1;
+        }
+        let e = pow2(k);
+        node.p[axis] = p;
+        node.e[axis] = (k + 127) as u8;
+        let (mins, maxs) = match axis {
+            0 => (&mut node.child_min_x, &mut node.child_max_x),
+            1 => (&mut node.child_min_y, &mut node.child_max_y),
+            _ => (&mut node.child_min_z, &mut node.child_max_z),
+        };
+        for (slot, child) in slots.iter().enumerate() {
+            if let Some(child) = child {
+                let min = (f64::from(child.min[axis]) - margin - origin) / e;
+                let max = (f64::from(child.max[axis]) + margin - origin) / e;
+                mins[slot] = min.floor().clamp(0.0, 255.0) as u8;
+                maxs[slot] = max.ceil().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+}
+
+/// Whether every child box of `bvh`'s nodes, as the node test rebuilds it
+/// (p + q·e, here in f64), holds its child's content.
+fn boxes_hold_their_content(bvh: &CwBvh, aabbs: &[Aabb]) -> Result<(), String> {
+    let leaves = in_leaf_order(bvh, aabbs);
+    let contents = node_contents(bvh, &leaves);
+    for (i, node) in bvh.nodes.iter().enumerate() {
+        let (p, e) = (node.p.as_dvec3(), node.compute_extent().as_dvec3());
+        for slot in 0..8 {
+            let Some(content) = slot_content(node, slot, &contents, &leaves) else {
+                continue;
+            };
+            let quantised = node.local_child_aabb(slot);
+            let min = p + quantised.min.as_dvec3() * e;
+            let max = p + quantised.max.as_dvec3() * e;
+            if !(min.cmple(content.min.as_dvec3()).all() && max.cmpge(content.max.as_dvec3()).all())
+            {
+                return Err(format!(
+                    "node {i}'s child {slot} is quantised to {min}..{max}, \
+                     but holds {}..{}",
+                    content.min, content.max
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Asks the memory system for what a node test found hit — the child
@@ -686,7 +880,13 @@ impl Geometry {
         } else {
             BvhBuildParams::medium_build()
         };
-        let mut bvh = obvhs::cwbvh::builder::build_cwbvh(&aabbs, params, &mut Duration::default());
+        let bvh = build_cwbvh(&aabbs, params);
+        Geometry::with_tree(primitives, bvh)
+    }
+
+    /// The geometry of `primitives` over `bvh`, a tree of their boxes in
+    /// their order.
+    fn with_tree(primitives: Vec<Primitive>, mut bvh: CwBvh) -> Geometry {
         let large = std::mem::size_of_val(bvh.nodes.as_slice())
             + std::mem::size_of_val(primitives.as_slice())
             > LARGE_GEOMETRY_BYTES;
@@ -1230,5 +1430,288 @@ mod tests {
         // 64-byte primitives: 80k of them alone are over 4 MiB.
         let (large, _) = soup(80_000);
         assert!(Geometry::build(large).large);
+    }
+
+    /// The nearest hit along `org + t·dir`, t in (0, tmax), over every
+    /// primitive: what any traversal must find.
+    fn brute_force(prims: &[Primitive], org: Vec3, dir: Vec3, tmax: f32) -> Option<f32> {
+        let mut shear = None;
+        prims.iter().fold(None, |nearest, p| {
+            intersect_primitive(p, org, dir, &mut shear, 0.0, nearest.unwrap_or(tmax))
+                .map(|h| h.0)
+                .or(nearest)
+        })
+    }
+
+    /// Rays from random origins within `reach` of the origin through
+    /// points of each primitive: its centroid, random points of it, and
+    /// points near each of its corners (a sliver reaching 10¹¹ away has
+    /// its centroid and most of its points far off; near its other corners
+    /// it is among the rest of the scene). Unit directions.
+    fn rays_at(prims: &[Primitive], reach: f32, per_primitive: usize) -> Vec<(Vec3, Vec3)> {
+        let mut state = 0x9e37_79b9u32;
+        let mut uniform = move || {
+            state = state.wrapping_mul(747_796_405).wrapping_add(2_891_336_453);
+            (state >> 8) as f32 / (1u32 << 24) as f32
+        };
+        let mut rays = Vec::new();
+        for prim in prims {
+            for k in 0..per_primitive {
+                let org = (Vec3::new(uniform(), uniform(), uniform()) * 2.0 - 1.0) * reach;
+                let target = match prim.shape {
+                    Shape::Triangle(t) => {
+                        let (corner, weights) = match k % 3 {
+                            0 => (0, Vec3::splat(1.0 / 3.0)),
+                            1 => {
+                                let (a, b) = (uniform(), uniform());
+                                let (a, b) = if a + b > 1.0 {
+                                    (1.0 - a, 1.0 - b)
+                                } else {
+                                    (a, b)
+                                };
+                                (0, Vec3::new(1.0 - a - b, a, b))
+                            }
+                            _ => {
+                                // Within 10⁻¹² to 1 of the way to the other corners.
+                                let mut near =
+                                    || uniform() * 10f32.powi(-((13.0 * uniform()) as i32));
+                                let (a, b) = (near(), near());
+                                (k / 3 % 3, Vec3::new(1.0 - a - b, a, b))
+                            }
+                        };
+                        let [p0, p1, p2] = [0, 1, 2].map(|i| t.p[(corner + i) % 3]);
+                        p0 + weights.y * (p1 - p0) + weights.z * (p2 - p0)
+                    }
+                    _ => {
+                        let b = prim.aabb();
+                        let u = Vec3::new(uniform(), uniform(), uniform());
+                        Vec3::from(b.min) + u * Vec3::from(b.max - b.min)
+                    }
+                };
+                let dir = (target - org).normalize();
+                if dir.is_finite() && (target - org).length() > 1e-2 {
+                    rays.push((org, dir));
+                }
+            }
+        }
+        rays
+    }
+
+    /// The rays of `rays` on which a traversal of `prims`' BVH disagrees
+    /// with brute force: the closest hit's distance (obvhs' node test, our
+    /// walks with the SSE and, where the CPU has it, the AVX2 node test),
+    /// and the shadow test just beyond and just short of that hit.
+    fn disagreements(prims: Vec<Primitive>, rays: &[(Vec3, Vec3)]) -> Vec<String> {
+        let plain = Geometry::build(prims);
+        let mut walked = Geometry::build(plain.primitives().to_vec());
+        walked.large = true;
+        let prims = plain.primitives();
+        let mut scratch = plain.scratch();
+        let mut wrong = Vec::new();
+        for &(org, dir) in rays {
+            let want = brute_force(prims, org, dir, f32::INFINITY);
+            let mut got = vec![
+                (
+                    "obvhs",
+                    plain.intersect(org, dir, f32::INFINITY, &mut scratch),
+                ),
+                (
+                    "walk",
+                    walked.intersect(org, dir, f32::INFINITY, &mut scratch),
+                ),
+            ];
+            #[cfg(target_arch = "x86_64")]
+            if let Some(avx2) = Avx2Nodes::detect() {
+                let hit = walked.intersect_with(avx2, org, dir, f32::INFINITY, &mut scratch);
+                got.push(("walk avx2", hit));
+            }
+            for (how, hit) in got {
+                if hit.map(|h| h.t.to_bits()) != want.map(f32::to_bits) {
+                    let got = hit.map(|h| h.t);
+                    wrong.push(format!(
+                        "{how}: ray {org} + t {dir}: {got:?}, brute force {want:?}"
+                    ));
+                }
+            }
+            let tmaxes = match want {
+                Some(t) => vec![(t * 1.001, true), (t * 0.999, false)],
+                None => vec![(f32::INFINITY, false)],
+            };
+            for (tmax, blocked) in tmaxes {
+                for (how, geometry) in [("obvhs", &plain), ("walk", &walked)] {
+                    if geometry.occluded(org, dir, tmax, &mut scratch) != blocked {
+                        wrong.push(format!(
+                            "{how}: shadow ray {org} + t {dir}, tmax {tmax}: blocked {}",
+                            !blocked
+                        ));
+                    }
+                }
+            }
+        }
+        wrong
+    }
+
+    /// What of [`disagreements`] there is to report, if any.
+    fn report(what: &str, prims: Vec<Primitive>, rays: &[(Vec3, Vec3)]) -> Option<String> {
+        let wrong = disagreements(prims, rays);
+        (!wrong.is_empty()).then(|| {
+            format!(
+                "{what}: {} answers to {} rays differ from brute force, e.g.\n{}",
+                wrong.len(),
+                rays.len(),
+                wrong[..wrong.len().min(6)].join("\n")
+            )
+        })
+    }
+
+    fn triangle(p: [Vec3; 3]) -> Primitive {
+        let n = (p[1] - p[0]).cross(p[2] - p[0]);
+        Primitive {
+            shape: Shape::Triangle(Triangle {
+                p,
+                n: n.normalize(),
+            }),
+            material: 0,
+            light: NO_LIGHT,
+            attributes: NO_ATTRIBUTES,
+        }
+    }
+
+    /// A floor and a pyramid on it, and a sliver from the floor's edge to
+    /// `far`: the fuzzer's scene (core/tests/fuzz_regressions.rs,
+    /// `bvh-gltf-spike`), whose stray vertex was at y = −(2⁵³ + 2⁴⁷).
+    fn pyramid_and_sliver(far: Vec3) -> Vec<Primitive> {
+        let v = |x, y, z| Vec3::new(x, y, z);
+        let apex = v(0.0, 1.2, 0.0);
+        let base = [
+            v(-0.5, 0.0, -0.5),
+            v(0.5, 0.0, -0.5),
+            v(0.5, 0.0, 0.5),
+            v(-0.5, 0.0, 0.5),
+        ];
+        let mut prims: Vec<Primitive> = (0..4)
+            .map(|i| triangle([base[i], base[(i + 1) % 4], apex]))
+            .collect();
+        prims.push(triangle([
+            v(-1.0, 0.0, -1.0),
+            v(1.0, 0.0, 1.0),
+            v(1.0, 0.0, -1.0),
+        ]));
+        prims.push(triangle([
+            v(-1.0, 0.0, -1.0),
+            v(-1.0, 0.0, 1.0),
+            v(1.0, 0.0, 1.0),
+        ]));
+        prims.push(triangle([v(-1.0, 0.0, -1.0), v(1.0, 0.0, -1.0), far]));
+        prims
+    }
+
+    /// A sliver reaching far from a scene of unit size, as the fuzzer made
+    /// them (one vertex coordinate's bits changed), at distances up to the
+    /// largest the scene format accepts: where the root's extent dwarfs the
+    /// rest, obvhs' quantisation rounded the rest's box onto a plane or
+    /// beside it, and rays missed the pyramid and the floor.
+    #[test]
+    fn geometry_beside_a_far_reaching_sliver_is_found() {
+        let far = [
+            // The fuzzer's −(2⁵³ + 2⁴⁷), scaled into range: the box of
+            // everything else was quantised to the plane y = 0.
+            Vec3::new(1.0, -(2f32.powi(39) + 2f32.powi(33)), -1.0037),
+            // usdc-13's −2⁴⁷ along x, in range: that box was put at x ≥ 0.
+            Vec3::new(-2f32.powi(39), 0.5, 0.3),
+            Vec3::new(0.7, 2f32.powi(30), 0.2),
+            Vec3::new(3.1e11, -2.7e11, 9.9e11),
+            Vec3::new(-1.0, 0.0, 1e12),
+            Vec3::new(1.0, 2f32.powi(20), -1.0),
+        ];
+        let wrong: Vec<String> = far
+            .into_iter()
+            .filter_map(|far| {
+                let prims = pyramid_and_sliver(far);
+                let rays = [rays_at(&prims, 5.0, 300), rays_at(&prims, 100.0, 300)].concat();
+                report(&format!("sliver to {far}"), prims, &rays)
+            })
+            .collect();
+        assert!(wrong.is_empty(), "{}", wrong.join("\n\n"));
+    }
+
+    #[test]
+    fn a_soup_of_triangles_is_traversed_as_brute_force_finds_it() {
+        let (prims, _) = soup(3_000);
+        let rays = rays_at(&prims, 1.2, 3);
+        if let Some(wrong) = report("soup", prims, &rays) {
+            panic!("{wrong}");
+        }
+    }
+
+    /// The margins [`requantise`] adds change no hit obvhs' own boxes got
+    /// right: every answer is the same, bit for bit, on a soup whose
+    /// traversal agrees with brute force (above).
+    #[test]
+    fn quantising_again_changes_no_hit_obvhs_found() {
+        let (prims, mut uniform) = soup(3_000);
+        let ours = Geometry::build(prims.clone());
+        let mut aabbs: Vec<_> = prims.iter().map(Primitive::aabb).collect();
+        break_ties(&mut aabbs);
+        let params = BvhBuildParams::slow_build();
+        let obvhs = obvhs::cwbvh::builder::build_cwbvh(&aabbs, params, &mut Default::default());
+        let theirs = Geometry::with_tree(prims, obvhs);
+        let (mut a, mut b) = (ours.scratch(), theirs.scratch());
+        let key =
+            |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.prim, h.b1.to_bits(), h.b2.to_bits()));
+        let mut hits = 0;
+        for _ in 0..20_000 {
+            let org = Vec3::new(uniform(), uniform(), uniform()) * 1.4 - 0.2;
+            let dir = (Vec3::new(uniform(), uniform(), uniform()) - 0.5).normalize();
+            let tmax = if uniform() < 0.5 {
+                f32::INFINITY
+            } else {
+                uniform()
+            };
+            let hit = ours.intersect(org, dir, tmax, &mut a);
+            assert_eq!(
+                key(hit),
+                key(theirs.intersect(org, dir, tmax, &mut b)),
+                "{org} + t {dir}"
+            );
+            let blocked = ours.occluded(org, dir, tmax, &mut a);
+            assert_eq!(
+                blocked,
+                theirs.occluded(org, dir, tmax, &mut b),
+                "{org} + t {dir}"
+            );
+            hits += hit.is_some() as u32;
+        }
+        assert!(hits > 2_000, "{hits} hits: too few to test anything");
+    }
+
+    /// The fuzzer's scenes that made obvhs' debug validation fail
+    /// (core/tests/fuzz_regressions.rs): those the scene format accepts
+    /// are traversed as brute force finds them.
+    #[test]
+    fn fuzzed_bvh_scenes_are_traversed_as_brute_force_finds_them() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz/regressions");
+        let (mut built, mut wrong) = (0, Vec::new());
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().to_string();
+            if !name.starts_with("bvh-") {
+                continue;
+            }
+            let bytes = std::fs::read(&path).unwrap();
+            let limits = crate::import::ImportLimits::default();
+            let Ok(scene) = crate::import::load(Some(&name), &bytes, &limits)
+                .map_err(|e| e.to_string())
+                .and_then(|desc| crate::Scene::build(&desc).map_err(|e| e.to_string()))
+            else {
+                continue;
+            };
+            let prims = scene.geometry.primitives().to_vec();
+            let rays = [rays_at(&prims, 5.0, 300), rays_at(&prims, 100.0, 300)].concat();
+            wrong.extend(report(&name, prims, &rays));
+            built += 1;
+        }
+        assert!(built >= 1, "no fuzzed BVH scene builds: nothing was tested");
+        assert!(wrong.is_empty(), "{}", wrong.join("\n\n"));
     }
 }

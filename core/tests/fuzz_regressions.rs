@@ -278,3 +278,47 @@ fn geometry_beyond_single_precision_range_is_an_error() {
     );
     assert_clean("json-quad-corner-1e38");
 }
+
+/// AFL++ (gltf, usdc, 2026-12-25): one vertex of a small scene moved
+/// 5·10¹¹ to 10³⁸ away failed obvhs' debug-build BVH validation. Past
+/// ±1e12 (all but `bvh-usdc-spike-3`) the scene is now refused: there
+/// obvhs' surface-area costs overflowed, a collapse decision stayed unmade
+/// and the build indexed out of bounds in release builds too
+/// (`bvh-gltf-cost-overflow-*`). Within it (`bvh-usdc-spike-3` reaches
+/// z = −2³⁹; `bvh-gltf-spike-in-range` is `bvh-gltf-spike` with its vertex
+/// at y = −(2³⁹ + 2³³)) obvhs' f32 quantisation flattened the root's box
+/// of the rest of the scene onto one of its faces, and rays missed it; the
+/// BVH is now quantised again with margins (core/src/bvh.rs, `requantise`;
+/// its tests trace these scenes against brute force).
+#[test]
+fn far_reaching_geometry_is_refused_or_builds_a_bvh_that_holds_it() {
+    for name in ["bvh-usdc-spike-3", "bvh-gltf-spike-in-range"] {
+        assert_eq!(load_regression(name), Ok(true), "{name}");
+    }
+    let refused = (1..=11)
+        .map(|i| format!("bvh-gltf-cost-overflow-{i}"))
+        .chain([1, 2, 4, 5, 6].map(|i| format!("bvh-usdc-spike-{i}")))
+        .chain(["bvh-gltf-spike".to_string()]);
+    for name in refused {
+        assert_eq!(load_regression(&name), Ok(false), "{name}");
+    }
+    assert_clean("bvh-gltf-spike");
+    assert_clean("bvh-gltf-spike-in-range");
+    assert_clean("bvh-gltf-cost-overflow-1");
+    assert_clean("bvh-gltf-cost-overflow-2");
+    assert_clean("bvh-gltf-cost-overflow-3");
+    assert_clean("bvh-gltf-cost-overflow-4");
+    assert_clean("bvh-gltf-cost-overflow-5");
+    assert_clean("bvh-gltf-cost-overflow-6");
+    assert_clean("bvh-gltf-cost-overflow-7");
+    assert_clean("bvh-gltf-cost-overflow-8");
+    assert_clean("bvh-gltf-cost-overflow-9");
+    assert_clean("bvh-gltf-cost-overflow-10");
+    assert_clean("bvh-gltf-cost-overflow-11");
+    assert_clean("bvh-usdc-spike-1");
+    assert_clean("bvh-usdc-spike-2");
+    assert_clean("bvh-usdc-spike-3");
+    assert_clean("bvh-usdc-spike-4");
+    assert_clean("bvh-usdc-spike-5");
+    assert_clean("bvh-usdc-spike-6");
+}
