@@ -330,7 +330,9 @@ fn quantise(node: &mut CwBvhNode, content: &Aabb, slots: &[Option<Aabb>; 8]) {
 }
 
 /// Whether every child box of `bvh`'s nodes, as the node test rebuilds it
-/// (p + q·e, here in f64), holds its child's content.
+/// (p + q·e, here in f64), holds its child's content. Checked in builds
+/// with debug assertions (tests, the fuzzer) and by the tests.
+#[cfg_attr(not(debug_assertions), allow(dead_code))]
 fn boxes_hold_their_content(bvh: &CwBvh, aabbs: &[Aabb]) -> Result<(), String> {
     let leaves = in_leaf_order(bvh, aabbs);
     let contents = node_contents(bvh, &leaves);
