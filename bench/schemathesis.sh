@@ -39,7 +39,7 @@ print('openapi-spec-validator: the served document is valid')
 "
 
 schemathesis run "$spec" \
-    --url "http://127.0.0.1:$HTTP_PORT/api/v1" \
+    --url "http://127.0.0.1:$HTTP_PORT" \
     --header "Authorization: Bearer $TOKEN" \
     --checks all \
     --max-examples "$MAX_EXAMPLES" \

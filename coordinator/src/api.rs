@@ -94,17 +94,18 @@ pub struct CreateJobRequest {
     /// A built-in scene name (`cornell-box`, `cornell-seed`, `furnace`) or
     /// the hash returned by `POST /api/v1/scenes`.
     pub scene: String,
-    /// Image width in pixels.
-    #[schema(value_type = u32, minimum = 1)]
+    /// Image width in pixels (the maximum is the default `--max-size`; a
+    /// coordinator may allow less, and width × height is bounded too).
+    #[schema(value_type = u32, minimum = 1, maximum = 16384)]
     pub width: Integer,
-    /// Image height in pixels.
-    #[schema(value_type = u32, minimum = 1)]
+    /// Image height in pixels (as `width`).
+    #[schema(value_type = u32, minimum = 1, maximum = 16384)]
     pub height: Integer,
-    /// Target samples per pixel.
-    #[schema(value_type = u32, minimum = 1)]
+    /// Target samples per pixel (the maximum is the default `--max-spp`).
+    #[schema(value_type = u32, minimum = 1, maximum = 1048576)]
     pub spp: Integer,
     /// Maximum path segments (default 8).
-    #[schema(value_type = Option<u32>, minimum = 1)]
+    #[schema(value_type = Option<u32>, minimum = 1, maximum = 1024)]
     pub max_depth: Option<Integer>,
     /// Russian roulette start depth (default 5).
     #[schema(value_type = Option<u32>, minimum = 1)]

@@ -741,12 +741,12 @@ struct PngQuery {
     exposure: Option<f32>,
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path, description = "the job's id"), ("exposure" = Option<f32>, Query, description = "exposure in stops (default 0)")),
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path, description = "the job's id"), ("exposure" = Option<f32>, Query, description = "exposure in stops, -64 to 64 (default 0)")),
     responses(
         (status = 200, description = "tonemapped sRGB preview, streamed as encoded", content_type = "image/png", body = inline(SceneFile)),
         (status = 400, description = "the path is not valid UTF-8 or `exposure` is not a number", body = ErrorBody),
         (status = 404, description = "the tenant has no such job", body = ErrorBody),
-        (status = 422, description = "`exposure` is not finite", body = ErrorBody),
+        (status = 422, description = "`exposure` is outside -64 to 64 stops", body = ErrorBody),
         (status = 503, description = "the memory budget cannot hold the encode now; retry after `Retry-After`", body = ErrorBody)))]
 async fn image_png(
     State(app): State<AppState>,
@@ -758,8 +758,12 @@ async fn image_png(
         Ok(Query(q)) => q.exposure.unwrap_or(0.0),
         Err(e) => return Err(ApiError::request(StatusCode::BAD_REQUEST, e.body_text())),
     };
-    if !exposure.is_finite() {
-        return Err(FarmError::Invalid("exposure must be a finite number".into()).into());
+    // 2^±64 already maps every finite radiance to black or white.
+    if !(-64.0..=64.0).contains(&exposure) {
+        return Err(FarmError::Invalid(format!(
+            "exposure must be between -64 and 64 stops, got {exposure}"
+        ))
+        .into());
     }
     let job = app.job_of(&tenant, &id)?;
     Ok(images::download(&app.scheduler, job, images::Format::Png { exposure }).await?)
