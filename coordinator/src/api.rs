@@ -93,6 +93,7 @@ pub const DEFAULT_TILE_SIZE: u32 = 64;
 pub struct CreateJobRequest {
     /// A built-in scene name (`cornell-box`, `cornell-seed`, `furnace`) or
     /// the hash returned by `POST /api/v1/scenes`.
+    #[schema(min_length = 1)]
     pub scene: String,
     /// Image width in pixels (the maximum is the default `--max-size`; a
     /// coordinator may allow less, and width × height is bounded too).

@@ -737,11 +737,12 @@ async fn image_exr(
 
 #[derive(Deserialize)]
 struct PngQuery {
-    /// Exposure in stops (default 0).
-    exposure: Option<f32>,
+    /// Exposure in stops (default 0); f64, so a value past f32's range is
+    /// reported as given.
+    exposure: Option<f64>,
 }
 
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path, description = "the job's id"), ("exposure" = Option<f32>, Query, description = "exposure in stops, -64 to 64 (default 0)")),
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/image.png", params(("id" = String, Path, description = "the job's id"), ("exposure" = Option<f64>, Query, minimum = -64, maximum = 64, description = "exposure in stops, -64 to 64 (default 0)")),
     responses(
         (status = 200, description = "tonemapped sRGB preview, streamed as encoded", content_type = "image/png", body = inline(SceneFile)),
         (status = 400, description = "the path is not valid UTF-8 or `exposure` is not a number", body = ErrorBody),
@@ -766,6 +767,7 @@ async fn image_png(
         .into());
     }
     let job = app.job_of(&tenant, &id)?;
+    let exposure = exposure as f32;
     Ok(images::download(&app.scheduler, job, images::Format::Png { exposure }).await?)
 }
 
