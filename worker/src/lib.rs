@@ -207,6 +207,11 @@ enum Next {
     Leased(v1::Task),
 }
 
+/// How long a shutting-down worker waits for the answer to a prefetch
+/// lease call, so that a lease granted at that moment is given back rather
+/// than left to expire.
+const PREFETCH_ANSWER_WAIT: Duration = Duration::from_millis(500);
+
 /// Results delivered in the background at once; one more renders meanwhile.
 const MAX_UPLOADS: usize = 2;
 
@@ -284,14 +289,23 @@ impl Worker {
                 r.worker_id
             }
         };
-        let call = match std::mem::replace(&mut self.next, Next::Nothing) {
+        let mut call = match std::mem::replace(&mut self.next, Next::Nothing) {
             Next::Leased(task) => return self.work(&id, task, shutdown).await,
             Next::Asked(call) => call,
             Next::Nothing => self.lease_call(&id),
         };
         let leased = tokio::select! {
-            _ = &mut shutdown => return Ok(Step::Shutdown),
-            r = call => r,
+            _ = &mut shutdown => {
+                // As in `work`: a lease granted just now is given back.
+                if let Ok(Ok(r)) = tokio::time::timeout(PREFETCH_ANSWER_WAIT, call).await
+                    && let Some(task) = r.into_inner().task
+                {
+                    self.report(&id, &task.lease_id, FailureKind::Abandoned, "worker shutting down".into())
+                        .await;
+                }
+                return Ok(Step::Shutdown);
+            }
+            r = &mut call => r,
         };
         let task = match leased {
             Ok(r) => r.into_inner().task,
@@ -431,6 +445,16 @@ impl Worker {
             }
         };
         if shutting_down {
+            // A prefetch the coordinator may have granted already: its
+            // answer is on its way (a grant is answered at once), so wait
+            // for it briefly and give that lease back too. Unanswered by
+            // then, the call was a long poll with nothing to grant, and
+            // dropping it cancels it.
+            if let (None, Some(call)) = (&leased, asked)
+                && let Ok(Ok(r)) = tokio::time::timeout(PREFETCH_ANSWER_WAIT, call).await
+            {
+                leased = r.into_inner().task;
+            }
             for lease in std::iter::once(job.lease.clone()).chain(leased.map(|t| t.lease_id)) {
                 self.report(
                     worker_id,

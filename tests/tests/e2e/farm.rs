@@ -8,6 +8,22 @@ use anyhow::Result;
 use farm_tests::{InProcessCoordinator, InProcessWorker, Render, assert_same_image};
 use serde_json::json;
 
+/// Waits for an audit (a second worker re-rendering a merged result) to
+/// match, and asserts that none mismatched.
+async fn assert_an_audit_matched_and_none_mismatched(api: &farm_tests::Api) -> Result<()> {
+    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
+    while api.metric("farm_audits_total{outcome=\"match\"}").await? < 1.0 {
+        assert!(std::time::Instant::now() < deadline, "no audit completed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(
+        api.metric("farm_audits_total{outcome=\"mismatch\"}")
+            .await?,
+        0.0
+    );
+    Ok(())
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Result<()> {
     // Every result is also audited: re-rendered by the other worker when it
@@ -40,16 +56,7 @@ async fn farm_render_with_two_workers_equals_local_render_bit_for_bit() -> Resul
         .count();
     assert_eq!(busy, 2, "both workers rendered tasks: {workers}");
     assert_same_image(&api.exr(&id).await?, &local)?;
-    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
-    while api.metric("farm_audits_total{outcome=\"match\"}").await? < 1.0 {
-        assert!(std::time::Instant::now() < deadline, "no audit completed");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert_eq!(
-        api.metric("farm_audits_total{outcome=\"mismatch\"}")
-            .await?,
-        0.0
-    );
+    assert_an_audit_matched_and_none_mismatched(&api).await?;
     w1.stop().await?;
     w2.stop().await?;
     farm.stop().await
@@ -89,16 +96,7 @@ async fn leases_of_several_passes_give_the_local_render_bit_for_bit() -> Result<
         "{passes} passes in {leases} leases"
     );
     assert_same_image(&api.exr(&id).await?, &local)?;
-    let deadline = std::time::Instant::now() + farm_tests::JOB_TIMEOUT;
-    while api.metric("farm_audits_total{outcome=\"match\"}").await? < 1.0 {
-        assert!(std::time::Instant::now() < deadline, "no audit completed");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-    assert_eq!(
-        api.metric("farm_audits_total{outcome=\"mismatch\"}")
-            .await?,
-        0.0
-    );
+    assert_an_audit_matched_and_none_mismatched(&api).await?;
     w1.stop().await?;
     w2.stop().await?;
     farm.stop().await
