@@ -322,3 +322,20 @@ fn far_reaching_geometry_is_refused_or_builds_a_bvh_that_holds_it() {
     assert_clean("bvh-usdc-spike-5");
     assert_clean("bvh-usdc-spike-6");
 }
+
+/// AFL++ (usdc, 2026-12-25, found in two campaigns): one bit flipped at
+/// byte 10,396 of the Cornell box's USDC makes a 10 KB file take 3–7 s and
+/// 400–800 MB to load and build in the fuzz build (it loads, under the
+/// limits; the import budget does not see what openusd decodes). Not fixed
+/// yet: where the time and memory go has not been traced.
+#[test]
+#[ignore = "open finding: slow and memory-hungry USDC load (issue 31 note)"]
+fn a_usdc_bit_flip_that_costs_seconds_and_hundreds_of_megabytes() {
+    let started = Instant::now();
+    assert_clean("usdc-slow-bit-flip-10396");
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "{:?}",
+        started.elapsed()
+    );
+}
