@@ -112,8 +112,10 @@ pub struct CreateJobRequest {
     #[schema(value_type = Option<u32>, minimum = 1)]
     pub rr_depth: Option<Integer>,
     /// `direct`, `path-bsdf`, `path-nee` or `path` (default).
+    #[schema(pattern = "^(direct|path-bsdf|path-nee|path)$")]
     pub integrator: Option<String>,
     /// `solid-angle` (default) or `area`.
+    #[schema(pattern = "^(solid-angle|area)$")]
     pub rect_light_sampling: Option<String>,
     /// Sampler seed (default 0), at most 2^53 - 1 so every JSON client
     /// holds it exactly.
