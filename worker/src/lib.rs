@@ -212,6 +212,16 @@ enum Next {
 /// than left to expire.
 const PREFETCH_ANSWER_WAIT: Duration = Duration::from_millis(500);
 
+/// The task a lease call in flight at shutdown grants, if it answers
+/// within [`PREFETCH_ANSWER_WAIT`] (a grant is answered at once; a long
+/// poll with nothing to grant is cancelled by dropping it).
+async fn granted_at_shutdown(call: LeaseCall) -> Option<v1::Task> {
+    match tokio::time::timeout(PREFETCH_ANSWER_WAIT, call).await {
+        Ok(Ok(r)) => r.into_inner().task,
+        _ => None,
+    }
+}
+
 /// Results delivered in the background at once; one more renders meanwhile.
 const MAX_UPLOADS: usize = 2;
 
@@ -297,9 +307,7 @@ impl Worker {
         let leased = tokio::select! {
             _ = &mut shutdown => {
                 // As in `work`: a lease granted just now is given back.
-                if let Ok(Ok(r)) = tokio::time::timeout(PREFETCH_ANSWER_WAIT, call).await
-                    && let Some(task) = r.into_inner().task
-                {
+                if let Some(task) = granted_at_shutdown(call).await {
                     self.report(&id, &task.lease_id, FailureKind::Abandoned, "worker shutting down".into())
                         .await;
                 }
@@ -445,15 +453,10 @@ impl Worker {
             }
         };
         if shutting_down {
-            // A prefetch the coordinator may have granted already: its
-            // answer is on its way (a grant is answered at once), so wait
-            // for it briefly and give that lease back too. Unanswered by
-            // then, the call was a long poll with nothing to grant, and
-            // dropping it cancels it.
-            if let (None, Some(call)) = (&leased, asked)
-                && let Ok(Ok(r)) = tokio::time::timeout(PREFETCH_ANSWER_WAIT, call).await
-            {
-                leased = r.into_inner().task;
+            // A prefetch the coordinator may have granted already is
+            // given back too.
+            if let (None, Some(call)) = (&leased, asked) {
+                leased = granted_at_shutdown(call).await;
             }
             for lease in std::iter::once(job.lease.clone()).chain(leased.map(|t| t.lease_id)) {
                 self.report(
