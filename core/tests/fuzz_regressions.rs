@@ -324,15 +324,20 @@ fn far_reaching_geometry_is_refused_or_builds_a_bvh_that_holds_it() {
 }
 
 /// AFL++ (usdc, 2026-12-25, found in two campaigns): one bit flipped at
-/// byte 10,396 of the Cornell box's USDC makes a 10 KB file take 3–7 s and
-/// 400–800 MB to load and build in the fuzz build (it loads, under the
-/// limits; the import budget does not see what openusd decodes). Not fixed
-/// yet: where the time and memory go has not been traced.
+/// byte 10,396 of the Cornell box's USDC claimed 33,554,635 paths for 203
+/// encoded ones; each open of the layer built and dropped an 800 MB path
+/// table (2.4 s, 790 MB in a release build). The table is bounded by the
+/// entries that fill it (openusd farm patch), so the layer is refused at
+/// once, naming the section.
 #[test]
-#[ignore = "open finding: slow and memory-hungry USDC load (issue 31 note)"]
-fn a_usdc_bit_flip_that_costs_seconds_and_hundreds_of_megabytes() {
+fn a_usdc_bit_flip_that_claims_millions_of_paths_is_refused_at_once() {
     let started = Instant::now();
     assert_clean("usdc-slow-bit-flip-10396");
+    let error = load_error("usdc-slow-bit-flip-10396");
+    assert!(
+        error.contains("PATHS section: 33554635 paths claimed, but 203 are encoded"),
+        "{error}"
+    );
     assert!(
         started.elapsed() < Duration::from_secs(2),
         "{:?}",
