@@ -9,7 +9,7 @@ use futures_util::Stream;
 use tonic::{Request, Response, Status};
 
 use crate::error::FarmError;
-use crate::scheduler::{ResultSubmission, Scheduler};
+use crate::scheduler::{ResultSubmission, Scheduler, SumsEncoding};
 
 /// Bytes per scene chunk.
 const CHUNK: usize = 1 << 20;
@@ -82,6 +82,16 @@ impl farm_proto::Farm for FarmService {
     ) -> Result<Response<v1::ResultResponse>, Status> {
         let r = request.into_inner();
         let lease_id = r.lease_id.clone();
+        let encoding = match v1::SumsEncoding::try_from(r.sums_encoding) {
+            Ok(v1::SumsEncoding::Fixed) => SumsEncoding::Fixed,
+            Ok(v1::SumsEncoding::Packed) => SumsEncoding::Packed,
+            Err(_) => {
+                return Err(Status::invalid_argument(format!(
+                    "sums_encoding {} is not one this coordinator knows (0 fixed, 1 packed)",
+                    r.sums_encoding
+                )));
+            }
+        };
         let merged = self
             .scheduler
             .submit_result(ResultSubmission {
@@ -90,7 +100,9 @@ impl farm_proto::Farm for FarmService {
                 tile: r.tile,
                 samples: r.samples,
                 sums: r.sums,
+                encoding,
                 rays: r.rays,
+                render_ms: r.render_ms,
             })
             .await
             .inspect_err(|e| tracing::warn!(lease = %lease_id, error = %e, "result refused"))?;

@@ -38,7 +38,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::{Duration, Instant};
 
-use farm_core::{ENCODED_PIXEL_BYTES, PixelSums, TileRect, TileSums};
+use farm_core::{TileRect, TileSums};
 use redb::{Database, ReadableDatabase, ReadableTable, ReadableTableMetadata, TableDefinition};
 use thiserror::Error;
 
@@ -335,7 +335,7 @@ impl Store {
                 continue;
             };
             let (merged, packed) = split_tile_value(v.value())?;
-            let sums = unpack_sums(rect, packed)
+            let sums = TileSums::unpack(rect, packed)
                 .map_err(|e| StoreError::Corrupt(format!("job {job} tile {index}: {e}")))?;
             tile(JobId(job), index, merged, sums);
         }
@@ -450,7 +450,7 @@ fn read_tile(
         return Ok(None);
     };
     let (_, packed) = split_tile_value(v.value())?;
-    unpack_sums(rect, packed)
+    TileSums::unpack(rect, packed)
         .map(Some)
         .map_err(|e| StoreError::Corrupt(format!("job {job} tile {tile}: {e}")))
 }
@@ -693,7 +693,7 @@ impl StoreTxn<'_> {
         let r = (|| -> Result<(), StoreError> {
             let mut value = Vec::with_capacity(4 + sums.pixels().len() * 32);
             value.extend_from_slice(&merged.to_le_bytes());
-            pack(sums, &mut value);
+            sums.pack_into(&mut value);
             self.txn()
                 .open_table(TILES)?
                 .insert((job.0, tile), value.as_slice())?;
@@ -714,7 +714,7 @@ impl StoreTxn<'_> {
     ) -> Result<(), StoreError> {
         let r = (|| -> Result<(), StoreError> {
             let mut value = Vec::with_capacity(sums.pixels().len() * 32);
-            pack(sums, &mut value);
+            sums.pack_into(&mut value);
             self.txn()
                 .open_table(PENDING)?
                 .insert((job.0, tile, pass), value.as_slice())?;
@@ -728,20 +728,26 @@ impl StoreTxn<'_> {
         self.note(r)
     }
 
-    /// Removes and returns a stored early pass, in `TileSums::encode` form.
+    /// Removes and returns a stored early pass of the tile `rect`.
     pub fn take_pending(
         &mut self,
         job: JobId,
         tile: u32,
+        rect: TileRect,
         pass: u32,
-    ) -> Result<Option<Vec<u8>>, StoreError> {
-        let r = (|| -> Result<Option<Vec<u8>>, StoreError> {
+    ) -> Result<Option<TileSums>, StoreError> {
+        let r = (|| -> Result<Option<TileSums>, StoreError> {
             self.txn()
                 .open_table(PENDING_PASSES)?
                 .remove((job.0, tile, pass))?;
             let mut t = self.txn().open_table(PENDING)?;
             let v = t.remove((job.0, tile, pass))?;
-            v.map(|v| unpack(v.value())).transpose()
+            v.map(|v| {
+                TileSums::unpack(rect, v.value()).map_err(|e| {
+                    StoreError::Corrupt(format!("job {job} tile {tile} pass {pass}: {e}"))
+                })
+            })
+            .transpose()
         })();
         self.note(r)
     }
@@ -773,74 +779,6 @@ impl StoreTxn<'_> {
     }
 }
 
-/// Packs sums for the store: per pixel one byte `w`, the width in bytes of
-/// its largest sum, then its four sums (R, G, B, luminance²) as `w`
-/// little-endian bytes each, then the count as u32. The i128 sums are far
-/// from full, so a pixel takes about 33 bytes instead of the wire format's
-/// 68: the store writes half as many bytes per merge.
-pub fn pack(sums: &TileSums, out: &mut Vec<u8>) {
-    for p in sums.pixels() {
-        let words = [p.rgb[0], p.rgb[1], p.rgb[2], p.lum2];
-        let widest = words.iter().fold(0u128, |m, &v| m | v as u128);
-        let w = 16 - (widest.leading_zeros() / 8) as usize;
-        out.push(w as u8);
-        for v in words {
-            out.extend_from_slice(&v.to_le_bytes()[..w]);
-        }
-        out.extend_from_slice(&p.count.to_le_bytes());
-    }
-}
-
-/// Inverse of [`pack`], straight into the sums of `rect`.
-pub fn unpack_sums(rect: TileRect, mut bytes: &[u8]) -> Result<TileSums, StoreError> {
-    let truncated = || StoreError::Corrupt("truncated packed sums".into());
-    let mut pixels = Vec::with_capacity(rect.pixel_count());
-    while let Some((&w, rest)) = bytes.split_first() {
-        let w = w as usize;
-        if w > 16 {
-            return Err(StoreError::Corrupt(format!("packed width {w} > 16")));
-        }
-        if rest.len() < 4 * w + 4 {
-            return Err(truncated());
-        }
-        let word = |k: usize| {
-            let mut word = [0u8; 16];
-            word[..w].copy_from_slice(&rest[k * w..(k + 1) * w]);
-            i128::from_le_bytes(word)
-        };
-        pixels.push(PixelSums {
-            rgb: [word(0), word(1), word(2)],
-            lum2: word(3),
-            count: u32::from_le_bytes(rest[4 * w..4 * w + 4].try_into().expect("4 bytes")),
-        });
-        bytes = &rest[4 * w + 4..];
-    }
-    TileSums::from_pixels(rect, pixels).map_err(|e| StoreError::Corrupt(e.to_string()))
-}
-
-/// Inverse of [`pack`], into the `TileSums::encode` format.
-pub fn unpack(mut bytes: &[u8]) -> Result<Vec<u8>, StoreError> {
-    let truncated = || StoreError::Corrupt("truncated packed sums".into());
-    let mut out = Vec::with_capacity(bytes.len() * 2 + ENCODED_PIXEL_BYTES);
-    while let Some((&w, rest)) = bytes.split_first() {
-        let w = w as usize;
-        if w > 16 {
-            return Err(StoreError::Corrupt(format!("packed width {w} > 16")));
-        }
-        if rest.len() < 4 * w + 4 {
-            return Err(truncated());
-        }
-        for k in 0..4 {
-            let mut word = [0u8; 16];
-            word[..w].copy_from_slice(&rest[k * w..(k + 1) * w]);
-            out.extend_from_slice(&word);
-        }
-        out.extend_from_slice(&rest[4 * w..4 * w + 4]);
-        bytes = &rest[4 * w + 4..];
-    }
-    Ok(out)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -855,17 +793,6 @@ mod tests {
             bytes.extend_from_slice(&(i as u32 * 7).to_le_bytes());
         }
         TileSums::decode(rect, &bytes).unwrap()
-    }
-
-    #[test]
-    fn packing_round_trips_and_halves_the_size() {
-        let rect = TileRect::new(0, 0, 9, 5).unwrap();
-        let sums = sample_sums(rect);
-        let mut packed = Vec::new();
-        pack(&sums, &mut packed);
-        assert!(packed.len() < sums.encode().len() * 2 / 3);
-        assert_eq!(unpack(&packed).unwrap(), sums.encode());
-        assert!(unpack(&packed[..packed.len() - 1]).is_err());
     }
 
     #[test]
@@ -971,15 +898,5 @@ mod tests {
         let image = store.image_snapshot().unwrap();
         assert_eq!(image.tile(JobId(7), 3, rect).unwrap(), Some(sums.clone()));
         assert_eq!(image.tile(JobId(7), 4, rect).unwrap(), None);
-    }
-
-    #[test]
-    fn unpacking_into_sums_matches_decoding_the_unpacked_bytes() {
-        let rect = TileRect::new(3, 5, 9, 5).unwrap();
-        let sums = sample_sums(rect);
-        let mut packed = Vec::new();
-        pack(&sums, &mut packed);
-        assert_eq!(unpack_sums(rect, &packed).unwrap(), sums);
-        assert!(unpack_sums(TileRect::new(0, 0, 9, 4).unwrap(), &packed).is_err());
     }
 }

@@ -48,6 +48,9 @@ const _: () = {
 /// Rec. 709 luminance weights, used for the noise estimate.
 pub const LUMINANCE: [f32; 3] = [0.2126, 0.7152, 0.0722];
 
+mod packed;
+pub use packed::max_packed_bytes;
+
 #[derive(Debug, Error, PartialEq, Eq)]
 pub enum AccumError {
     #[error("tile {got} does not match tile {expected}")]
@@ -60,6 +63,14 @@ pub enum AccumError {
         got: usize,
         rect: TileRect,
     },
+    #[error("packed sums hold {got} pixels or a truncated one, a {rect} tile has {pixels}")]
+    PackedSize {
+        rect: TileRect,
+        pixels: usize,
+        got: usize,
+    },
+    #[error("pixel ({x}, {y}) of the packed sums is {width} bytes wide, at most 16")]
+    PackedWidth { x: u32, y: u32, width: usize },
     #[error("pixel ({x}, {y}) has a negative sum")]
     NegativeSum { x: u32, y: u32 },
     #[error("pixel ({x}, {y}) has {got} samples, expected {expected}")]

@@ -37,7 +37,8 @@ mod texture;
 pub const RENDERER: &str = env!("FARM_CORE_RENDERER");
 
 pub use accum::{
-    AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect, TileSums,
+    AccumError, ENCODED_PIXEL_BYTES, PassGrid, PixelSums, SampleRange, TileGrid, TileRect,
+    TileSums, max_packed_bytes,
 };
 pub use render::{ImageJob, RenderStats, render_image, render_tile, render_tile_cancellable};
 pub use scene::{Scene, SceneDesc, SceneError};

@@ -228,6 +228,7 @@ async fn expired_leases_and_refused_results_are_counted() -> Result<()> {
             sums: vec![0; 7],
             rays: 0,
             render_ms: 0,
+            sums_encoding: v1::SumsEncoding::Fixed.into(),
         })
         .await
         .unwrap_err();

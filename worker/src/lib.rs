@@ -523,7 +523,8 @@ impl Worker {
                 first: job.range.first(),
                 count: job.range.count(),
             }),
-            sums: sums.encode(),
+            sums: sums.pack(),
+            sums_encoding: v1::SumsEncoding::Packed.into(),
             rays: stats.rays,
             render_ms: started.elapsed().as_millis() as u64,
         };

@@ -134,15 +134,14 @@ impl Inner {
                     w.merged += m.passes;
                     w.dirty = true;
                     while let Some(passes) = w.pending.remove(&w.merged) {
-                        let bytes =
-                            txn.take_pending(m.job, m.tile, w.merged)?.ok_or_else(|| {
+                        let sums = txn
+                            .take_pending(m.job, m.tile, w.rect, w.merged)?
+                            .ok_or_else(|| {
                                 StoreError::Corrupt(format!(
                                     "job {} tile {} pass {} pending but not stored",
                                     m.job, m.tile, w.merged
                                 ))
                             })?;
-                        let sums = TileSums::decode(w.rect, &bytes)
-                            .map_err(|e| StoreError::Corrupt(e.to_string()))?;
                         acc.add(&sums)
                             .map_err(|e| StoreError::Corrupt(e.to_string()))?;
                         w.samples += sums.pixels().iter().map(|p| p.count as u64).sum::<u64>();

@@ -23,6 +23,7 @@ impl Scheduler {
                 tasks_done: 0,
                 samples: 0,
                 rate: RateWindow::default(),
+                render_rate: 0.0,
             },
         );
         metrics::gauge!("farm_workers").set(st.workers.len() as f64);
@@ -89,10 +90,13 @@ impl Scheduler {
         };
         let lease_id = format!("{}-{}", inner.epoch, st.next_lease);
         st.next_lease += 1;
-        let rate = st
-            .workers
-            .get(worker)
-            .map_or(0.0, |w| w.rate.per_second(Instant::now()));
+        let rate = st.workers.get(worker).map_or(0.0, |w| {
+            if w.render_rate > 0.0 {
+                w.render_rate
+            } else {
+                w.rate.per_second(Instant::now())
+            }
+        });
         let fleet = st
             .workers
             .values()

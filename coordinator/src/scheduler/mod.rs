@@ -149,10 +149,32 @@ pub struct ResultSubmission {
     pub tile: Option<v1::Rect>,
     /// The samples the worker says it rendered.
     pub samples: Option<v1::SampleRange>,
-    /// Encoded `TileSums`.
+    /// The tile's sums, laid out as `encoding` says.
     pub sums: Vec<u8>,
+    pub encoding: SumsEncoding,
     /// Rays traced, for the metrics.
     pub rays: u64,
+    /// How long the worker says the render took (0: not said), for the
+    /// size of its next leases.
+    pub render_ms: u64,
+}
+
+/// How a result's sums are laid out on the wire (`v1::SumsEncoding`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SumsEncoding {
+    /// `TileSums::encode`: 68 bytes a pixel.
+    Fixed,
+    /// `TileSums::pack`: a width byte a pixel, the sums in that width.
+    Packed,
+}
+
+impl SumsEncoding {
+    fn decode(self, rect: TileRect, bytes: &[u8]) -> Result<TileSums, farm_core::AccumError> {
+        match self {
+            Self::Fixed => TileSums::decode(rect, bytes),
+            Self::Packed => TileSums::unpack(rect, bytes),
+        }
+    }
 }
 
 /// Handle to the scheduler; cheap to clone.
@@ -225,10 +247,12 @@ struct Audit {
     leased: Option<String>,
 }
 
-fn digest(bytes: &[u8]) -> u64 {
+/// What audits compare: a hash of the sums' canonical (packed) bytes, so
+/// results sent in either encoding compare equal when their sums are.
+fn digest(sums: &TileSums) -> u64 {
     use std::hash::{Hash, Hasher};
     let mut h = std::collections::hash_map::DefaultHasher::new();
-    bytes.hash(&mut h);
+    sums.pack().hash(&mut h);
     h.finish()
 }
 
@@ -374,6 +398,12 @@ struct WorkerRun {
     samples: u64,
     /// Pixel samples merged recently, for samples/s.
     rate: RateWindow,
+    /// Pixel samples a second of rendering, from the render times its
+    /// results state (0: none yet). Leases are sized by it: the merged
+    /// samples over a wall-clock window lag behind while results wait in
+    /// line and count the time between leases, and a worker sized by them
+    /// grew its leases a pass or two at a time.
+    render_rate: f64,
 }
 
 /// Amounts over the last [`RateWindow::SPAN`].

@@ -7,7 +7,7 @@ use super::*;
 impl Scheduler {
     /// Validates a result and, once merged or stored durably, returns whether
     /// it was merged (false: a duplicate of a task already done).
-    pub async fn submit_result(&self, r: ResultSubmission) -> Result<bool, FarmError> {
+    pub async fn submit_result(&self, mut r: ResultSubmission) -> Result<bool, FarmError> {
         let limit = self.inner.config.strike_limit;
         let (job, tile, pass, passes, rect, range, is_audit) = {
             let mut guard = lock(&self.inner.state);
@@ -32,11 +32,18 @@ impl Scheduler {
             2 * (rect.pixel_count() * farm_core::ENCODED_PIXEL_BYTES) as u64,
             &format!("merging the result of lease {}", r.lease_id),
         )?;
-        let sums = TileSums::decode(rect, &r.sums)
+        // The bytes as received are dropped once decoded: held until the
+        // committer answers, they added to the memory of every result
+        // waiting in line.
+        let wire = std::mem::take(&mut r.sums);
+        let sums = r
+            .encoding
+            .decode(rect, &wire)
             .and_then(|s| s.check_samples(range.count()).map(|()| s))
             .map_err(|e| {
                 FarmError::MalformedResult(format!("result for lease {}: {e}", r.lease_id))
             });
+        drop(wire);
         let sums = match sums {
             Ok(s) => s,
             Err(e) => {
@@ -45,12 +52,26 @@ impl Scheduler {
             }
         };
         metrics::counter!("farm_rays_total").increment(r.rays);
+        if r.render_ms > 0 {
+            let samples = rect.pixel_count() as f64 * f64::from(range.count());
+            let measured = samples / (r.render_ms as f64 / 1000.0);
+            if let Some(w) = lock(&self.inner.state).workers.get_mut(&r.worker_id) {
+                // Half the last result, half the ones before: a rate that
+                // follows a change (another scene, a busier host) within a
+                // few leases without jumping on one odd render.
+                w.render_rate = if w.render_rate > 0.0 {
+                    0.5 * (w.render_rate + measured)
+                } else {
+                    measured
+                };
+            }
+        }
         if is_audit {
-            self.finish_audit(&r.worker_id, &r.lease_id, job, pass, tile, digest(&r.sums));
+            self.finish_audit(&r.worker_id, &r.lease_id, job, pass, tile, digest(&sums));
             return Ok(false);
         }
         let audit =
-            (rand::random::<f64>() < self.inner.config.audit_fraction).then(|| digest(&r.sums));
+            (rand::random::<f64>() < self.inner.config.audit_fraction).then(|| digest(&sums));
         let (reply, rx) = oneshot::channel();
         let request = MergeRequest {
             job,

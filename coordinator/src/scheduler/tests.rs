@@ -7,7 +7,7 @@ use std::time::Duration;
 use farm_core::{RenderSettings, SampleRange, Scene, SceneDesc, TileRect, render_tile};
 use farm_proto::v1;
 
-use super::{ResultSubmission, Scheduler, SchedulerConfig};
+use super::{ResultSubmission, Scheduler, SchedulerConfig, SumsEncoding};
 use crate::api::{JobSpec, JobStateView};
 use crate::auth::Tenant;
 use crate::job::JobId;
@@ -48,25 +48,45 @@ fn range(task: &v1::Task) -> SampleRange {
     SampleRange::new(s.first, s.count).unwrap()
 }
 
-/// Renders `task` for real and submits it as `worker`.
+/// Renders `task` for real and submits it as `worker`, packed, without a
+/// render time.
 async fn submit(
     scheduler: &Scheduler,
     scene: &Scene,
     worker: &str,
     task: &v1::Task,
 ) -> Result<bool, crate::error::FarmError> {
+    submit_as(scheduler, scene, worker, task, SumsEncoding::Packed, 0).await
+}
+
+/// Renders `task` for real and submits it as `worker` in `encoding`,
+/// stating `render_ms`.
+async fn submit_as(
+    scheduler: &Scheduler,
+    scene: &Scene,
+    worker: &str,
+    task: &v1::Task,
+    encoding: SumsEncoding,
+    render_ms: u64,
+) -> Result<bool, crate::error::FarmError> {
     let t = task.tile.unwrap();
     let rect = TileRect::new(t.x, t.y, t.width, t.height).unwrap();
     let settings: RenderSettings = serde_json::from_slice(&task.settings_json).unwrap();
     let sums = render_tile(scene, &settings, rect, range(task));
+    let bytes = match encoding {
+        SumsEncoding::Fixed => sums.encode(),
+        SumsEncoding::Packed => sums.pack(),
+    };
     scheduler
         .submit_result(ResultSubmission {
             worker_id: worker.into(),
             lease_id: task.lease_id.clone(),
             tile: task.tile,
             samples: task.samples,
-            sums: sums.encode(),
+            sums: bytes,
+            encoding,
             rays: 0,
+            render_ms,
         })
         .await
 }
@@ -267,5 +287,82 @@ async fn leases_grow_with_the_fleet_past_the_results_rate() {
     assert!(
         first_multi[1] > 1,
         "a 1000 s lease for the fleet: {first_multi:?}"
+    );
+}
+
+/// Leases follow the rate at which a worker's results say it rendered
+/// (samples ÷ render time), not the samples merged over a wall-clock
+/// window: 64 samples in 1 s is 64 a second, so a 4 s lease is 4 one-
+/// sample passes of the 8×8 tile; then 256 in 0.5 s moves the rate
+/// halfway to 512 a second (288), 18 passes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn leases_follow_the_render_time_results_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let scheduler = open(dir.path(), Duration::from_secs(30), Duration::from_secs(4));
+    let scene = cornell();
+    scheduler.create_job(spec()).await.unwrap();
+    let worker = scheduler.register("w".into(), 1);
+    let mut counts = Vec::new();
+    for render_ms in [1_000, 500, 0] {
+        let task = lease(&scheduler, &worker).await;
+        counts.push(range(&task).count());
+        let merged = submit_as(
+            &scheduler,
+            &scene,
+            &worker,
+            &task,
+            SumsEncoding::Packed,
+            render_ms,
+        )
+        .await;
+        assert!(merged.unwrap());
+    }
+    assert_eq!(counts, [1, 4, 18]);
+}
+
+/// Audits compare sums, not bytes: a result sent in the fixed encoding
+/// and its audit sent packed agree, and nobody is struck.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_audit_in_the_other_encoding_agrees() {
+    let dir = tempfile::tempdir().unwrap();
+    let scheduler = Scheduler::open(
+        dir.path(),
+        SchedulerConfig {
+            audit_fraction: 1.0,
+            ..SchedulerConfig::default()
+        },
+    )
+    .unwrap();
+    let scene = cornell();
+    let job = scheduler
+        .create_job(JobSpec { spp: 1, ..spec() })
+        .await
+        .unwrap();
+    let id: JobId = job.id.parse().unwrap();
+    let (a, b) = (
+        scheduler.register("a".into(), 1),
+        scheduler.register("b".into(), 1),
+    );
+    let task = lease(&scheduler, &a).await;
+    assert!(
+        submit_as(&scheduler, &scene, &a, &task, SumsEncoding::Fixed, 10)
+            .await
+            .unwrap()
+    );
+    assert_eq!(scheduler.job(id).unwrap().state, JobStateView::Done);
+    let audit = lease(&scheduler, &b).await;
+    assert_eq!(audit.samples, task.samples, "the audit re-renders the task");
+    let merged = submit_as(&scheduler, &scene, &b, &audit, SumsEncoding::Packed, 10).await;
+    assert!(!merged.unwrap(), "an audit is not merged");
+    let workers = scheduler.workers(None);
+    assert!(
+        workers
+            .iter()
+            .all(|w| w.strikes == 0 && w.audit_mismatches == 0),
+        "{:?}",
+        workers
+            .iter()
+            .map(|w| (w.strikes, w.audit_mismatches))
+            .collect::<Vec<_>>()
     );
 }

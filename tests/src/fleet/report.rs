@@ -59,6 +59,9 @@ pub struct Report {
     pub busy_fraction: f64,
     pub results: u64,
     pub results_merged: u64,
+    /// Pixel samples of the merged results: the job's total when every
+    /// sample was merged exactly once, however leases grouped passes.
+    pub samples_merged: u64,
     pub results_per_s: f64,
     pub leases: u64,
     pub leases_per_s: f64,
@@ -141,6 +144,7 @@ impl Report {
             busy_fraction: busy.as_secs_f64() / (c.workers as f64 * wall),
             results: acks().count() as u64,
             results_merged: acks().filter(|a| a.merged).count() as u64,
+            samples_merged: acks().filter(|a| a.merged).map(|a| a.samples).sum(),
             results_per_s: acks().count() as f64 / wall,
             leases: lease.len() as u64,
             leases_per_s: lease.len() as f64 / wall,
@@ -190,6 +194,7 @@ impl Report {
             "busy_fraction": r3(self.busy_fraction),
             "results": self.results,
             "results_merged": self.results_merged,
+            "samples_merged": self.samples_merged,
             "results_per_s": r3(self.results_per_s),
             "leases": self.leases,
             "leases_per_s": r3(self.leases_per_s),
@@ -239,9 +244,10 @@ impl Report {
         );
         let _ = writeln!(
             s,
-            "  {} results ({} merged) = {:.0}/s, {} leases = {:.0}/s, {} empty polls",
+            "  {} results ({} merged, {} samples) = {:.0}/s, {} leases = {:.0}/s, {} empty polls",
             self.results,
             self.results_merged,
+            self.samples_merged,
             self.results_per_s,
             self.leases,
             self.leases_per_s,

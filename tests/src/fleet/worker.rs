@@ -428,7 +428,8 @@ impl Sim {
                 first: range.first(),
                 count: range.count(),
             }),
-            sums: sums::tile_sums(seed, rect, range).encode(),
+            sums: sums::tile_sums(seed, rect, range).pack(),
+            sums_encoding: v1::SumsEncoding::Packed.into(),
             rays: samples,
             render_ms: busy.as_millis() as u64,
         };

@@ -100,6 +100,7 @@ async fn coordinator_capacity_for_64px_tile_results() -> Result<()> {
                         sums: sums.as_ref().clone(),
                         rays: 0,
                         render_ms: 0,
+                        sums_encoding: v1::SumsEncoding::Fixed.into(),
                     })
                     .await?;
                 latencies.push(t.elapsed());

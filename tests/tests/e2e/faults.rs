@@ -240,6 +240,7 @@ async fn early_pass_waits_for_its_predecessor_across_a_restart() -> Result<()> {
         sums: render_task(task),
         rays: 0,
         render_ms: 0,
+        sums_encoding: v1::SumsEncoding::Fixed.into(),
     };
     // Pass 1 first: acknowledged (stored durably) but not merged yet.
     client.submit_result(result(&me, &pass1)).await?;

@@ -41,8 +41,12 @@ async fn a_tiny_fleet_finishes_its_job_and_reports_sane_figures() -> Result<()> 
     assert_eq!(r.tasks, 48, "{report}");
     assert_eq!(r.total_samples, 128 * 96 * 64);
     assert_eq!(
-        r.results_merged, r.tasks,
-        "every task merged exactly once: {report}"
+        r.samples_merged, r.total_samples,
+        "every sample merged exactly once: {report}"
+    );
+    assert!(
+        (1..=r.tasks).contains(&r.results_merged),
+        "a merged result covers one or more tasks: {report}"
     );
     assert_eq!(
         r.refused, 0,
@@ -64,8 +68,12 @@ async fn a_tiny_fleet_finishes_its_job_and_reports_sane_figures() -> Result<()> 
         "no fleet beats its ideal time: {report}"
     );
 
-    // Each 32² result carries 68 bytes a pixel, sent at least once.
-    assert!(r.wire_bytes_per_pixel >= 68.0, "{report}");
+    // Each result is packed: at least a width byte and a 4-byte count a
+    // pixel, sent at least once, and less than the fixed encoding's 68.
+    assert!(
+        r.wire_bytes_per_pixel >= 5.0 && r.wire_bytes_per_pixel < 68.0,
+        "{report}"
+    );
     assert!(
         r.ingress_mb_per_s > 0.0 && r.results_per_s > 0.0,
         "{report}"

@@ -191,6 +191,7 @@ async fn grpc_messages_over_the_limit_are_refused_with_the_limit_named() -> Resu
             sums: vec![0; 64 * 64 * 68],
             rays: 0,
             render_ms: 0,
+            sums_encoding: v1::SumsEncoding::Fixed.into(),
         })
         .await
         .unwrap_err();

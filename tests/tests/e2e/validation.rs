@@ -32,6 +32,7 @@ fn result_for(worker: &str, task: &v1::Task, sums: Vec<u8>) -> v1::ResultRequest
         sums,
         rays: 0,
         render_ms: 0,
+        sums_encoding: v1::SumsEncoding::Fixed.into(),
     }
 }
 
