@@ -24,6 +24,8 @@ impl Scheduler {
                 samples: 0,
                 rate: RateWindow::default(),
                 render_rate: 0.0,
+                reported: false,
+                rated: Arc::new(Notify::new()),
             },
         );
         metrics::gauge!("farm_workers").set(st.workers.len() as f64);
@@ -50,26 +52,53 @@ impl Scheduler {
 
     /// Long-polls for a task for `worker` for at most `wait`.
     pub async fn lease(&self, worker: &str, wait: Duration) -> Result<Option<v1::Task>, FarmError> {
-        let deadline = tokio::time::Instant::now() + wait.min(self.inner.config.max_lease_wait);
+        let now = tokio::time::Instant::now();
+        let deadline = now + wait.min(self.inner.config.max_lease_wait);
+        // How long a worker's second lease may wait for its first result.
+        let rate_wait = (now + self.inner.config.lease_target).min(deadline);
+        let rated = lock(&self.inner.state)
+            .workers
+            .get(worker)
+            .map(|w| w.rated.clone());
         loop {
             let notified = self.inner.work_available.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            if let Some(task) = self.try_lease(worker)? {
+            let rate_known = rated.as_ref().map(|r| r.notified());
+            let mut rate_known = std::pin::pin!(rate_known);
+            if let Some(rate_known) = rate_known.as_mut().as_pin_mut() {
+                rate_known.enable();
+            }
+            let waiting_for_rate = tokio::time::Instant::now() < rate_wait;
+            if let Some(task) = self.try_lease(worker, waiting_for_rate)? {
                 return Ok(Some(task));
             }
             tokio::select! {
                 _ = &mut notified => {}
+                _ = async { rate_known.as_mut().as_pin_mut().expect("guarded").await },
+                    if rate_known.is_some() => {}
+                _ = tokio::time::sleep_until(rate_wait), if waiting_for_rate => {}
                 _ = tokio::time::sleep_until(deadline) => return Ok(None),
             }
         }
     }
 
-    fn try_lease(&self, worker: &str) -> Result<Option<v1::Task>, FarmError> {
+    /// A lease for `worker` if there is work; while `wait_for_rate`, none
+    /// for a worker whose first lease has not reported yet.
+    fn try_lease(&self, worker: &str, wait_for_rate: bool) -> Result<Option<v1::Task>, FarmError> {
         let inner = &self.inner;
         let mut guard = lock(&inner.state);
         let st = &mut *guard;
-        Self::touch_worker(st, worker)?;
+        let w = Self::touch_worker(st, worker)?;
+        // A worker rendering its first lease (this is its prefetch) waits
+        // for that lease's result, which gives it a rate, instead of
+        // taking a second single pass: 2,000 workers starting at once sent
+        // 4,000 single-pass results that held the coordinator up for
+        // seconds. It waits at most `lease_target`: a client may hold
+        // several leases before it reports.
+        if wait_for_rate && !w.reported && !w.leases.is_empty() {
+            return Ok(None);
+        }
         // Priority first; among equals, fair share: the job with the fewest
         // tasks in flight, then the one served least, then the oldest.
         let Some(job_id) = st
@@ -141,10 +170,13 @@ impl Scheduler {
             .as_secs_f64()
             .max(fleet as f64 / config.max_results_per_second.max(1.0));
         let by_rate = (rate * target / per_pass).floor();
-        // Half of the queue's fair share per worker.
+        // Half of the queue's fair share per worker, but not so short that
+        // the tail's results outrun the committer.
         let by_share = (j.queue.len() as f64 + 1.0) / (2.0 * fleet as f64);
+        let shortest = fleet as f64 / (10.0 * config.max_results_per_second.max(1.0));
+        let floor = (rate * shortest / per_pass).floor();
         by_rate
-            .min(by_share)
+            .min(by_share.max(floor))
             .min(config.max_lease_passes as f64)
             .max(1.0) as u32
     }

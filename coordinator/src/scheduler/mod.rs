@@ -54,7 +54,11 @@ pub struct SchedulerConfig {
     /// Results a second the fleet should send at most: with N workers a
     /// lease lasts at least N / this many seconds (the committer merges
     /// and commits each result, whatever its samples; a few hundred a
-    /// second on two cores, `docs/scaling.md`).
+    /// second on two cores, `docs/scaling.md`). Near a job's end leases
+    /// shrink to a share of what is left, but not below N / (10 × this)
+    /// seconds: the committer absorbs ten times this rate for the
+    /// tail's few seconds, and single-pass leases to 2,000 workers were
+    /// far more than it could take (a 16 s tail, `docs/scaling.md`).
     pub max_results_per_second: f64,
     /// Longest a lease long-poll is held open.
     pub max_lease_wait: Duration,
@@ -404,6 +408,12 @@ struct WorkerRun {
     /// line and count the time between leases, and a worker sized by them
     /// grew its leases a pass or two at a time.
     render_rate: f64,
+    /// Whether a valid result of it arrived (its rate is known, unless
+    /// the results state no render time).
+    reported: bool,
+    /// Woken by its first result: its prefetch long-poll waits for it
+    /// rather than take another single pass.
+    rated: Arc<Notify>,
 }
 
 /// Amounts over the last [`RateWindow::SPAN`].

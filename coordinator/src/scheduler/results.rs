@@ -52,10 +52,10 @@ impl Scheduler {
             }
         };
         metrics::counter!("farm_rays_total").increment(r.rays);
-        if r.render_ms > 0 {
-            let samples = rect.pixel_count() as f64 * f64::from(range.count());
-            let measured = samples / (r.render_ms as f64 / 1000.0);
-            if let Some(w) = lock(&self.inner.state).workers.get_mut(&r.worker_id) {
+        if let Some(w) = lock(&self.inner.state).workers.get_mut(&r.worker_id) {
+            if r.render_ms > 0 {
+                let samples = rect.pixel_count() as f64 * f64::from(range.count());
+                let measured = samples / (r.render_ms as f64 / 1000.0);
                 // Half the last result, half the ones before: a rate that
                 // follows a change (another scene, a busier host) within a
                 // few leases without jumping on one odd render.
@@ -64,6 +64,10 @@ impl Scheduler {
                 } else {
                     measured
                 };
+            }
+            if !w.reported {
+                w.reported = true;
+                w.rated.notify_waiters();
             }
         }
         if is_audit {

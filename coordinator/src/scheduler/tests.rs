@@ -366,3 +366,62 @@ async fn an_audit_in_the_other_encoding_agrees() {
             .collect::<Vec<_>>()
     );
 }
+
+/// A worker's second lease (its prefetch) waits for the result of its
+/// first, which gives it a rate, rather than take another single pass;
+/// it is then sized by that rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_prefetch_waits_for_the_first_result_and_is_sized_by_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let scheduler = open(dir.path(), Duration::from_secs(30), Duration::from_secs(4));
+    let scene = cornell();
+    scheduler.create_job(spec()).await.unwrap();
+    let worker = scheduler.register("w".into(), 1);
+    let first = lease(&scheduler, &worker).await;
+    assert_eq!(range(&first).count(), 1, "no rate yet: one pass");
+    let prefetch = {
+        let (scheduler, worker) = (scheduler.clone(), worker.clone());
+        tokio::spawn(async move { scheduler.lease(&worker, Duration::from_secs(5)).await })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(!prefetch.is_finished(), "it waits for the first result");
+    let merged = submit_as(
+        &scheduler,
+        &scene,
+        &worker,
+        &first,
+        SumsEncoding::Packed,
+        1_000,
+    )
+    .await;
+    assert!(merged.unwrap());
+    let task = prefetch
+        .await
+        .unwrap()
+        .unwrap()
+        .expect("a lease once the result is in");
+    // 64 samples a second for 4 s: four one-sample passes.
+    assert_eq!(range(&task).count(), 4);
+}
+
+/// It waits at most `lease_target`: a client that holds several leases
+/// before it reports still gets them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_lease_without_a_result_comes_after_the_lease_target() {
+    let dir = tempfile::tempdir().unwrap();
+    let scheduler = open(
+        dir.path(),
+        Duration::from_secs(30),
+        Duration::from_millis(200),
+    );
+    scheduler.create_job(spec()).await.unwrap();
+    let worker = scheduler.register("w".into(), 1);
+    let first = lease(&scheduler, &worker).await;
+    let second = scheduler
+        .lease(&worker, Duration::from_secs(5))
+        .await
+        .unwrap()
+        .expect("leased after the wait for a rate");
+    assert_eq!(range(&second).first(), range(&first).end());
+    assert_eq!(range(&second).count(), 1, "still no rate: one pass");
+}

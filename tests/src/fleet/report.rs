@@ -57,6 +57,9 @@ pub struct Report {
     pub wall_s: f64,
     pub ideal_s: f64,
     pub busy_fraction: f64,
+    /// The busy fraction in each tenth of the wall window, first to last:
+    /// where the idle time is (a slow start, a long tail).
+    pub busy_by_tenth: Vec<f64>,
     pub results: u64,
     pub results_merged: u64,
     /// Pixel samples of the merged results: the job's total when every
@@ -142,6 +145,17 @@ impl Report {
             wall_s: m.wall.as_secs_f64(),
             ideal_s: total_samples as f64 / (c.workers as f64 * c.samples_per_second),
             busy_fraction: busy.as_secs_f64() / (c.workers as f64 * wall),
+            busy_by_tenth: (0..10)
+                .map(|k| {
+                    let from = m.submitted + m.wall * k / 10;
+                    let to = m.submitted + m.wall * (k + 1) / 10;
+                    let busy: Duration = all()
+                        .flat_map(|t| &t.renders)
+                        .map(|r| overlap(r.start, r.busy, from, to))
+                        .sum();
+                    busy.as_secs_f64() / (c.workers as f64 * wall / 10.0)
+                })
+                .collect(),
             results: acks().count() as u64,
             results_merged: acks().filter(|a| a.merged).count() as u64,
             samples_merged: acks().filter(|a| a.merged).map(|a| a.samples).sum(),
@@ -192,6 +206,7 @@ impl Report {
             "wall_s": r3(self.wall_s),
             "ideal_s": r3(self.ideal_s),
             "busy_fraction": r3(self.busy_fraction),
+            "busy_by_tenth": self.busy_by_tenth.iter().map(|&b| r3(b)).collect::<Vec<_>>(),
             "results": self.results,
             "results_merged": self.results_merged,
             "samples_merged": self.samples_merged,
@@ -242,6 +257,12 @@ impl Report {
             "  wall {:.2} s (ideal {:.2} s), busy fraction {:.3}",
             self.wall_s, self.ideal_s, self.busy_fraction
         );
+        let tenths: Vec<String> = self
+            .busy_by_tenth
+            .iter()
+            .map(|b| format!("{b:.2}"))
+            .collect();
+        let _ = writeln!(s, "  busy by tenth of the run: {}", tenths.join(" "));
         let _ = writeln!(
             s,
             "  {} results ({} merged, {} samples) = {:.0}/s, {} leases = {:.0}/s, {} empty polls",
