@@ -31,6 +31,7 @@ use crate::job::{JobId, JobRecord, Lifecycle, now_ms, passes};
 use crate::memory::{MemoryBudget, Reservation};
 use crate::quota::{self, Quotas, SceneUsage};
 use crate::store::{Store, StoreError};
+use queue::TaskQueue;
 
 /// Built-in scene names a job may use instead of a hash.
 pub const BUILTIN_SCENES: [&str; 3] = ["cornell-box", "cornell-seed", "furnace"];
@@ -290,8 +291,8 @@ struct JobRun {
     /// Merge state per tile.
     tiles: Vec<TileRun>,
     /// Tasks ready to lease, `(pass, tile)`: the lowest pass first, which is
-    /// the progressive order.
-    queue: BTreeSet<(u32, u32)>,
+    /// the progressive order; runs of passes per tile, not tasks.
+    queue: TaskQueue,
     /// Tasks being rendered, and the lease that covers each.
     in_flight: HashMap<(u32, u32), String>,
     /// Failures reported per task, for the retry budget.
@@ -474,7 +475,7 @@ impl JobRun {
             tiles: vec![TileRun::default(); grid.len()],
             passes,
             grid,
-            queue: BTreeSet::new(),
+            queue: TaskQueue::default(),
             in_flight: HashMap::new(),
             failures: HashMap::new(),
             stats: vec![TileStats::default(); grid.len()],
@@ -506,11 +507,21 @@ impl JobRun {
             self.tasks_done +=
                 tile.merged.min(n) as u64 + tile.pending.values().map(|&c| c as u64).sum::<u64>();
             if self.record.lifecycle == Lifecycle::Active {
-                for p in tile.merged..n {
-                    let key = (p, t as u32);
-                    if !tile.pending_covers(p) && !self.in_flight.contains_key(&key) {
-                        self.queue.insert(key);
+                let t = t as u32;
+                let open =
+                    |p: u32| !tile.pending_covers(p) && !self.in_flight.contains_key(&(p, t));
+                if tile.pending.is_empty() && self.in_flight.is_empty() {
+                    self.queue.insert_run(t, tile.merged, n);
+                    continue;
+                }
+                let mut p = tile.merged;
+                while p < n {
+                    let start = p;
+                    while p < n && open(p) {
+                        p += 1;
                     }
+                    self.queue.insert_run(t, start, p);
+                    p += 1;
                 }
             }
         }
@@ -690,7 +701,7 @@ impl State {
                 && !j.is_task_done(key.0, key.1)
                 && !j.in_flight.contains_key(&key)
             {
-                j.queue.insert(key);
+                j.queue.insert(&key);
                 queued = true;
             }
         }
@@ -927,6 +938,7 @@ impl Scheduler {
 mod commit;
 mod jobs;
 mod leases;
+mod queue;
 mod results;
 mod scenes;
 mod views;

@@ -20,9 +20,13 @@ impl Scheduler {
         for j in st.jobs.values() {
             stats.queued_tasks += j.queue.len() as u64;
             stats.leased_tasks += j.in_flight.len() as u64;
-            for &(pass, tile) in &j.queue {
+            for (tile, first, end) in j.queue.runs() {
                 let pixels = j.grid.tile(tile as usize).map_or(0, |r| r.pixel_count()) as u64;
-                let samples = j.passes.get(pass as usize).map_or(0, |p| p.count()) as u64;
+                // Passes are consecutive sample ranges.
+                let samples = match (j.passes.get(first as usize), j.passes.get(end as usize - 1)) {
+                    (Some(a), Some(b)) => u64::from(b.end() - a.first()),
+                    _ => 0,
+                };
                 stats.queued_samples += pixels * samples;
             }
             let state = j.state_view();
