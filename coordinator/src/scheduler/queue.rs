@@ -49,9 +49,9 @@ impl TaskQueue {
         if first >= end {
             return;
         }
-        if !self.runs.contains_key(&tile) {
+        if let std::collections::btree_map::Entry::Vacant(e) = self.runs.entry(tile) {
             // A fresh job's runs go in whole.
-            self.runs.insert(tile, BTreeMap::from([(first, end)]));
+            e.insert(BTreeMap::from([(first, end)]));
             self.order.insert((first, tile));
             self.len += (end - first) as usize;
             return;
