@@ -140,9 +140,14 @@ impl farm_proto::Farm for FarmService {
     ) -> Result<Response<Self::FetchSceneStream>, Status> {
         let hash = request.into_inner().hash;
         let scheduler = self.scheduler.clone();
-        let bytes = tokio::task::spawn_blocking(move || scheduler.scene(&hash))
-            .await
-            .map_err(|e| Status::internal(e.to_string()))??;
+        let bytes = if scheduler.scene_is_served(&hash) {
+            scheduler.scene(&hash)?
+        } else {
+            // A store read: off the runtime.
+            tokio::task::spawn_blocking(move || scheduler.scene(&hash))
+                .await
+                .map_err(|e| Status::internal(e.to_string()))??
+        };
         let total_size = bytes.len() as u64;
         let chunks: Vec<Result<v1::SceneChunk, Status>> = if bytes.is_empty() {
             vec![Ok(v1::SceneChunk {

@@ -25,7 +25,7 @@ impl Scheduler {
                 rate: RateWindow::default(),
                 render_rate: 0.0,
                 reported: false,
-                rated: Arc::new(Notify::new()),
+                lease_news: Arc::new(Notify::new()),
             },
         );
         metrics::gauge!("farm_workers").set(st.workers.len() as f64);
@@ -56,18 +56,18 @@ impl Scheduler {
         let deadline = now + wait.min(self.inner.config.max_lease_wait);
         // How long a worker's second lease may wait for its first result.
         let rate_wait = (now + self.inner.config.lease_target).min(deadline);
-        let rated = lock(&self.inner.state)
+        let news = lock(&self.inner.state)
             .workers
             .get(worker)
-            .map(|w| w.rated.clone());
+            .map(|w| w.lease_news.clone());
         loop {
             let notified = self.inner.work_available.notified();
             tokio::pin!(notified);
             notified.as_mut().enable();
-            let rate_known = rated.as_ref().map(|r| r.notified());
-            let mut rate_known = std::pin::pin!(rate_known);
-            if let Some(rate_known) = rate_known.as_mut().as_pin_mut() {
-                rate_known.enable();
+            let lease_news = news.as_ref().map(|n| n.notified());
+            let mut lease_news = std::pin::pin!(lease_news);
+            if let Some(lease_news) = lease_news.as_mut().as_pin_mut() {
+                lease_news.enable();
             }
             let waiting_for_rate = tokio::time::Instant::now() < rate_wait;
             if let Some(task) = self.try_lease(worker, waiting_for_rate)? {
@@ -75,8 +75,8 @@ impl Scheduler {
             }
             tokio::select! {
                 _ = &mut notified => {}
-                _ = async { rate_known.as_mut().as_pin_mut().expect("guarded").await },
-                    if rate_known.is_some() => {}
+                _ = async { lease_news.as_mut().as_pin_mut().expect("guarded").await },
+                    if lease_news.is_some() => {}
                 _ = tokio::time::sleep_until(rate_wait), if waiting_for_rate => {}
                 _ = tokio::time::sleep_until(deadline) => return Ok(None),
             }
@@ -117,14 +117,13 @@ impl Scheduler {
         else {
             return Ok(self.try_audit(st, worker));
         };
-        let lease_id = format!("{}-{}", inner.epoch, st.next_lease);
-        st.next_lease += 1;
-        let rate = st.workers.get(worker).map_or(0.0, |w| {
-            if w.render_rate > 0.0 {
+        let (rate, holds_a_lease) = st.workers.get(worker).map_or((0.0, false), |w| {
+            let rate = if w.render_rate > 0.0 {
                 w.render_rate
             } else {
                 w.rate.per_second(Instant::now())
-            }
+            };
+            (rate, !w.leases.is_empty())
         });
         let fleet = st
             .workers
@@ -132,6 +131,15 @@ impl Scheduler {
             .filter(|w| !w.quarantined)
             .count()
             .max(1);
+        // In a job's last shortest leases, a worker still rendering gets
+        // no second lease to hold behind it (its long-poll waits for its
+        // result): what is left goes to workers with nothing to render,
+        // and the tail is one short lease, not two.
+        if holds_a_lease && self.in_tail(&st.jobs[&job_id], rate, fleet) {
+            return Ok(None);
+        }
+        let lease_id = format!("{}-{}", inner.epoch, st.next_lease);
+        st.next_lease += 1;
         let j = st.jobs.get_mut(&job_id).expect("picked job exists");
         let (pass, tile) = j.queue.pop_first().expect("picked job has queued tasks");
         let most = self.lease_passes(j, pass, tile, rate, fleet);
@@ -150,6 +158,25 @@ impl Scheduler {
         Ok(Some(self.grant(
             st, worker, job_id, pass, passes, tile, lease_id, false,
         )))
+    }
+
+    /// The shortest lease near a job's end, in seconds: short enough for a
+    /// short tail, long enough that `fleet` workers' results stay within
+    /// ten times [`SchedulerConfig::max_results_per_second`].
+    fn shortest_lease(&self, fleet: usize) -> f64 {
+        fleet as f64 / (10.0 * self.inner.config.max_results_per_second.max(1.0))
+    }
+
+    /// Whether what `j` has queued is less than two shortest leases for
+    /// each of `fleet` workers rendering `rate` pixel samples a second.
+    fn in_tail(&self, j: &JobRun, rate: f64, fleet: usize) -> bool {
+        let Some((tile, first, _)) = j.queue.runs().next() else {
+            return false;
+        };
+        let pixels = j.grid.tile(tile as usize).map_or(1, |r| r.pixel_count()) as f64;
+        let per_pass = pixels * j.passes.get(first as usize).map_or(1, |p| p.count()) as f64;
+        let queued_seconds = j.queue.len() as f64 * per_pass / (fleet as f64 * rate.max(1.0));
+        rate > 0.0 && queued_seconds < 2.0 * self.shortest_lease(fleet)
     }
 
     /// How many passes of `tile` from `pass` a lease should cover for a
@@ -173,8 +200,7 @@ impl Scheduler {
         // Half of the queue's fair share per worker, but not so short that
         // the tail's results outrun the committer.
         let by_share = (j.queue.len() as f64 + 1.0) / (2.0 * fleet as f64);
-        let shortest = fleet as f64 / (10.0 * config.max_results_per_second.max(1.0));
-        let floor = (rate * shortest / per_pass).floor();
+        let floor = (rate * self.shortest_lease(fleet) / per_pass).floor();
         by_rate
             .min(by_share.max(floor))
             .min(config.max_lease_passes as f64)

@@ -212,7 +212,15 @@ struct Inner {
     scene_usage: Mutex<SceneUsage>,
     /// What memory-heavy work reserves from ([`SchedulerConfig::max_memory`]).
     memory: MemoryBudget,
+    /// The scenes workers fetched last, newest first: a fleet starting on
+    /// a job fetches one scene once per worker, and 2,000 store reads on
+    /// as many blocking threads delayed the first renders.
+    served_scenes: Mutex<VecDeque<(String, Arc<Vec<u8>>)>>,
 }
+
+/// Scenes kept in [`Inner::served_scenes`], and the largest kept.
+const SERVED_SCENES: usize = 4;
+const SERVED_SCENE_MAX_BYTES: usize = 16 << 20;
 
 enum Command {
     Merge(Box<MergeRequest>),
@@ -412,9 +420,10 @@ struct WorkerRun {
     /// Whether a valid result of it arrived (its rate is known, unless
     /// the results state no render time).
     reported: bool,
-    /// Woken by its first result: its prefetch long-poll waits for it
-    /// rather than take another single pass.
-    rated: Arc<Notify>,
+    /// Woken by each of its results and whenever one of its leases ends:
+    /// a prefetch long-poll that waits for the worker's first rate, or for
+    /// its lease to end in a job's tail.
+    lease_news: Arc<Notify>,
 }
 
 /// Amounts over the last [`RateWindow::SPAN`].
@@ -668,6 +677,7 @@ impl State {
         self.active.remove(id);
         if let Some(w) = self.workers.get_mut(&lease.worker) {
             w.leases.remove(id);
+            w.lease_news.notify_waiters();
         }
         if lease.audit
             && let Some(a) = self
@@ -866,6 +876,7 @@ impl Scheduler {
         let imports = Arc::new(Semaphore::new(config.max_concurrent_imports.max(1)));
         let inner = Arc::new(Inner {
             memory: MemoryBudget::new(config.max_memory),
+            served_scenes: Mutex::new(VecDeque::new()),
             imports,
             scene_usage: Mutex::new(scene_usage),
             config,

@@ -65,10 +65,8 @@ impl Scheduler {
                     measured
                 };
             }
-            if !w.reported {
-                w.reported = true;
-                w.rated.notify_waiters();
-            }
+            w.reported = true;
+            w.lease_news.notify_waiters();
         }
         if is_audit {
             self.finish_audit(&r.worker_id, &r.lease_id, job, pass, tile, digest(&sums));

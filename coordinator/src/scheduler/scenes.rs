@@ -185,6 +185,13 @@ impl Scheduler {
                 txn.delete_scene(&hash)?;
             }
             txn.commit()?;
+            if orphan {
+                inner
+                    .served_scenes
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .retain(|(h, _)| *h != hash);
+            }
             if owned {
                 lock_usage(&inner.scene_usage).remove(tenant.as_str(), size);
             }
@@ -200,7 +207,10 @@ impl Scheduler {
         if !self.scene_visible(tenant, hash)? {
             return Err(FarmError::UnknownScene(hash.to_string()));
         }
-        self.scene(hash)
+        self.inner
+            .store
+            .scene(hash)?
+            .ok_or_else(|| FarmError::UnknownScene(hash.to_string()))
     }
 
     /// Built-in scenes (named by their hash, as job views show them) are
@@ -212,10 +222,40 @@ impl Scheduler {
         )
     }
 
-    pub fn scene(&self, hash: &str) -> Result<Vec<u8>, FarmError> {
-        self.inner
-            .store
-            .scene(hash)?
-            .ok_or_else(|| FarmError::UnknownScene(hash.to_string()))
+    /// A scene's bytes for a worker, from the few served last when there.
+    pub fn scene(&self, hash: &str) -> Result<Arc<Vec<u8>>, FarmError> {
+        let served = || {
+            self.inner
+                .served_scenes
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+        };
+        if let Some((_, bytes)) = served().iter().find(|(h, _)| h == hash) {
+            return Ok(bytes.clone());
+        }
+        let bytes = Arc::new(
+            self.inner
+                .store
+                .scene(hash)?
+                .ok_or_else(|| FarmError::UnknownScene(hash.to_string()))?,
+        );
+        if bytes.len() <= SERVED_SCENE_MAX_BYTES {
+            let mut served = served();
+            if !served.iter().any(|(h, _)| h == hash) {
+                served.push_front((hash.to_string(), bytes.clone()));
+                served.truncate(SERVED_SCENES);
+            }
+        }
+        Ok(bytes)
+    }
+
+    /// Whether `hash` would be served without a store read.
+    pub fn scene_is_served(&self, hash: &str) -> bool {
+        let served = self
+            .inner
+            .served_scenes
+            .lock()
+            .unwrap_or_else(|e| e.into_inner());
+        served.iter().any(|(h, _)| h == hash)
     }
 }

@@ -425,3 +425,59 @@ async fn a_second_lease_without_a_result_comes_after_the_lease_target() {
     assert_eq!(range(&second).first(), range(&first).end());
     assert_eq!(range(&second).count(), 1, "still no rate: one pass");
 }
+
+/// In a job's tail (less queued than two shortest leases per worker), a
+/// worker still rendering gets no second lease to hold behind its first:
+/// the rest goes to workers with nothing to render. Once its lease ends,
+/// it gets work again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_the_tail_a_rendering_worker_gets_no_second_lease() {
+    let dir = tempfile::tempdir().unwrap();
+    // Shortest lease: 2 workers / (10 × 0.05 results/s) = 4 s, far more
+    // than the whole job at the rate below.
+    let scheduler = Scheduler::open(
+        dir.path(),
+        SchedulerConfig {
+            lease_target: Duration::from_millis(1),
+            max_results_per_second: 0.05,
+            max_lease_passes: 8,
+            audit_fraction: 0.0,
+            ..SchedulerConfig::default()
+        },
+    )
+    .unwrap();
+    let scene = cornell();
+    scheduler.create_job(spec()).await.unwrap();
+    let (a, b) = (
+        scheduler.register("a".into(), 1),
+        scheduler.register("b".into(), 1),
+    );
+    // `a` gets a rate (64 samples in 1 ms), then a lease of 8 passes.
+    let first = lease(&scheduler, &a).await;
+    let merged = submit_as(&scheduler, &scene, &a, &first, SumsEncoding::Packed, 1).await;
+    assert!(merged.unwrap());
+    let held = lease(&scheduler, &a).await;
+    assert_eq!(range(&held).count(), 8);
+    let second = scheduler
+        .lease(&a, Duration::from_millis(300))
+        .await
+        .unwrap();
+    assert!(second.is_none(), "no second lease in the tail: {second:?}");
+    // `b`, with nothing to render, still gets work.
+    assert!(
+        scheduler
+            .lease(&b, Duration::from_millis(300))
+            .await
+            .unwrap()
+            .is_some()
+    );
+    let merged = submit_as(&scheduler, &scene, &a, &held, SumsEncoding::Packed, 1).await;
+    assert!(merged.unwrap());
+    assert!(
+        scheduler
+            .lease(&a, Duration::from_millis(300))
+            .await
+            .unwrap()
+            .is_some()
+    );
+}
