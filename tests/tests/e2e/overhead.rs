@@ -5,7 +5,9 @@
 //! Ignored by default (a measurement); run with
 //! `cargo test -p farm-tests --test e2e overhead:: -- --ignored --nocapture`.
 //! `FARM_OVERHEAD_SIZE` (default 256) and `FARM_OVERHEAD_SPP` (default 32)
-//! set the cornell-box render; the figure is 512 and 256.
+//! set the cornell-box render; the figures are 512² at 64 spp and
+//! 256² at 256 spp. `FARM_OVERHEAD_ROUNDS` (default 3) alternating rounds
+//! of each; the best of each is the figure.
 
 use std::time::Instant;
 
@@ -56,26 +58,17 @@ async fn farm_overhead_against_local_render() -> Result<()> {
     };
     let samples = size as f64 * size as f64 * spp as f64;
 
-    let local = {
-        let r = render.clone();
-        tokio::task::spawn_blocking(move || -> Result<(f64, f64)> {
-            let scene = Scene::build(&SceneDesc::builtin(r.scene).unwrap())?;
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()?;
-            let job = ImageJob {
-                spp: r.spp,
-                pass_spp: r.pass_spp,
-                tile_size: r.tile_size,
-            };
-            let (t, cpu) = (Instant::now(), cpu_seconds());
-            pool.install(|| render_image(&scene, &r.settings(), &job, &|_, _| {}));
-            Ok((t.elapsed().as_secs_f64(), cpu_seconds() - cpu))
-        })
-        .await??
-    };
-    let (local, local_cpu) = local;
-
+    // Rounds alternate local and farm renders, so both meet the same
+    // moments of a shared machine; the best round of each is the figure
+    // (the least disturbed), the median is printed beside it.
+    let rounds = env_u32("FARM_OVERHEAD_ROUNDS", 3).max(1);
+    let scene = Scene::build(&SceneDesc::builtin(render.scene).unwrap())?;
+    let scene = std::sync::Arc::new(scene);
+    let pool = std::sync::Arc::new(
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?,
+    );
     let farm = InProcessCoordinator::start(|c| {
         c.local_workers = 1;
         c.local_worker_threads = threads;
@@ -86,17 +79,44 @@ async fn farm_overhead_against_local_render() -> Result<()> {
     while api.workers().await?.as_array().unwrap().is_empty() {
         tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
-    let (t, cpu) = (Instant::now(), cpu_seconds());
-    let id = api.submit_render(&render).await?;
-    api.wait_done(&id).await?;
-    let farm_s = t.elapsed().as_secs_f64();
-    let farm_cpu = cpu_seconds() - cpu;
+    let (mut local, mut farmed) = (Vec::new(), Vec::new());
+    for _ in 0..rounds {
+        let (r, scene, pool) = (render.clone(), scene.clone(), pool.clone());
+        local.push(
+            tokio::task::spawn_blocking(move || -> (f64, f64) {
+                let job = ImageJob {
+                    spp: r.spp,
+                    pass_spp: r.pass_spp,
+                    tile_size: r.tile_size,
+                };
+                let (t, cpu) = (Instant::now(), cpu_seconds());
+                pool.install(|| render_image(&scene, &r.settings(), &job, &|_, _| {}));
+                (t.elapsed().as_secs_f64(), cpu_seconds() - cpu)
+            })
+            .await?,
+        );
+        let (t, cpu) = (Instant::now(), cpu_seconds());
+        let id = api.submit_render(&render).await?;
+        api.wait_done(&id).await?;
+        farmed.push((t.elapsed().as_secs_f64(), cpu_seconds() - cpu));
+    }
+    let best =
+        |v: &[(f64, f64)], f: fn(&(f64, f64)) -> f64| v.iter().map(f).fold(f64::INFINITY, f64::min);
+    let median = |v: &[(f64, f64)], f: fn(&(f64, f64)) -> f64| {
+        let mut x: Vec<f64> = v.iter().map(f).collect();
+        x.sort_by(f64::total_cmp);
+        x[x.len() / 2]
+    };
+    let (wall, cpu): (fn(&(f64, f64)) -> f64, fn(&(f64, f64)) -> f64) = (|r| r.0, |r| r.1);
+    let (local_s, farm_s) = (best(&local, wall), best(&farmed, wall));
     println!(
-        "overhead: cornell-box {size}x{size} {spp} spp, {threads} threads: local {:.0} samples/s ({local:.2} s), farm --local-workers 1 {:.0} samples/s ({farm_s:.2} s) = {:.1} % of local",
-        samples / local,
+        "overhead: cornell-box {size}x{size} {spp} spp, {threads} threads, best of {rounds} alternating rounds: local {:.0} samples/s ({local_s:.2} s), farm --local-workers 1 {:.0} samples/s ({farm_s:.2} s) = {:.1} % of local (median rounds: {:.1} %)",
+        samples / local_s,
         samples / farm_s,
-        100.0 * local / farm_s
+        100.0 * local_s / farm_s,
+        100.0 * median(&local, wall) / median(&farmed, wall),
     );
+    let (local_cpu, farm_cpu) = (best(&local, cpu), best(&farmed, cpu));
     println!(
         "  per CPU second (robust on a shared machine): local {:.0} samples/cpu-s, farm {:.0} samples/cpu-s = {:.1} % of local",
         samples / local_cpu,
