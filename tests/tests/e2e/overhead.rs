@@ -33,6 +33,9 @@ fn cpu_seconds() -> f64 {
     (ticks(11) + ticks(12)) / 100.0
 }
 
+/// One render's (wall seconds, CPU seconds).
+type Round = (f64, f64);
+
 fn env_u32(name: &str, default: u32) -> u32 {
     std::env::var(name)
         .ok()
@@ -107,7 +110,8 @@ async fn farm_overhead_against_local_render() -> Result<()> {
         x.sort_by(f64::total_cmp);
         x[x.len() / 2]
     };
-    let (wall, cpu): (fn(&(f64, f64)) -> f64, fn(&(f64, f64)) -> f64) = (|r| r.0, |r| r.1);
+    let wall: fn(&Round) -> f64 = |r| r.0;
+    let cpu: fn(&Round) -> f64 = |r| r.1;
     let (local_s, farm_s) = (best(&local, wall), best(&farmed, wall));
     println!(
         "overhead: cornell-box {size}x{size} {spp} spp, {threads} threads, best of {rounds} alternating rounds: local {:.0} samples/s ({local_s:.2} s), farm --local-workers 1 {:.0} samples/s ({farm_s:.2} s) = {:.1} % of local (median rounds: {:.1} %)",
