@@ -784,15 +784,16 @@ mod tests {
     use super::*;
     use farm_core::TileRect;
 
+    /// Sums of several widths, so the packed encoding is exercised.
     fn sample_sums(rect: TileRect) -> TileSums {
-        let mut bytes = Vec::new();
-        for i in 0..rect.pixel_count() as i128 {
-            for v in [i << 47, 3, 0, (i * i) << 40] {
-                bytes.extend_from_slice(&v.to_le_bytes());
-            }
-            bytes.extend_from_slice(&(i as u32 * 7).to_le_bytes());
-        }
-        TileSums::decode(rect, &bytes).unwrap()
+        let pixels = (0..rect.pixel_count() as i128)
+            .map(|i| farm_core::PixelSums {
+                rgb: [i << 47, 3, 0],
+                lum2: (i * i) << 40,
+                count: i as u32 * 7,
+            })
+            .collect();
+        TileSums::from_pixels(rect, pixels).unwrap()
     }
 
     #[test]
