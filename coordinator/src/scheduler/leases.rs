@@ -89,14 +89,22 @@ impl Scheduler {
         let inner = &self.inner;
         let mut guard = lock(&inner.state);
         let st = &mut *guard;
-        let w = Self::touch_worker(st, worker)?;
+        let (reported, holds_a_lease, rate) = {
+            let w = Self::touch_worker(st, worker)?;
+            let rate = if w.render_rate > 0.0 {
+                w.render_rate
+            } else {
+                w.rate.per_second(Instant::now())
+            };
+            (w.reported, !w.leases.is_empty(), rate)
+        };
         // A worker rendering its first lease (this is its prefetch) waits
         // for that lease's result, which gives it a rate, instead of
         // taking a second single pass: 2,000 workers starting at once sent
         // 4,000 single-pass results that held the coordinator up for
         // seconds. It waits at most `lease_target`: a client may hold
         // several leases before it reports.
-        if wait_for_rate && !w.reported && !w.leases.is_empty() {
+        if wait_for_rate && !reported && holds_a_lease {
             return Ok(None);
         }
         // Priority first; among equals, fair share: the job with the fewest
@@ -117,14 +125,6 @@ impl Scheduler {
         else {
             return Ok(self.try_audit(st, worker));
         };
-        let (rate, holds_a_lease) = st.workers.get(worker).map_or((0.0, false), |w| {
-            let rate = if w.render_rate > 0.0 {
-                w.render_rate
-            } else {
-                w.rate.per_second(Instant::now())
-            };
-            (rate, !w.leases.is_empty())
-        });
         let fleet = st
             .workers
             .values()
