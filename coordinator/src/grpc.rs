@@ -140,13 +140,12 @@ impl farm_proto::Farm for FarmService {
     ) -> Result<Response<Self::FetchSceneStream>, Status> {
         let hash = request.into_inner().hash;
         let scheduler = self.scheduler.clone();
-        let bytes = if scheduler.scene_is_served(&hash) {
-            scheduler.scene(&hash)?
-        } else {
+        let bytes = match scheduler.served_scene(&hash) {
+            Some(bytes) => bytes,
             // A store read: off the runtime.
-            tokio::task::spawn_blocking(move || scheduler.scene(&hash))
+            None => tokio::task::spawn_blocking(move || scheduler.scene(&hash))
                 .await
-                .map_err(|e| Status::internal(e.to_string()))??
+                .map_err(|e| Status::internal(e.to_string()))??,
         };
         let total_size = bytes.len() as u64;
         let chunks: Vec<Result<v1::SceneChunk, Status>> = if bytes.is_empty() {

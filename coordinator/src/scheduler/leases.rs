@@ -173,10 +173,12 @@ impl Scheduler {
         let Some((tile, first, _)) = j.queue.runs().next() else {
             return false;
         };
-        let pixels = j.grid.tile(tile as usize).map_or(1, |r| r.pixel_count()) as f64;
-        let per_pass = pixels * j.passes.get(first as usize).map_or(1, |p| p.count()) as f64;
-        let queued_seconds = j.queue.len() as f64 * per_pass / (fleet as f64 * rate.max(1.0));
-        rate > 0.0 && queued_seconds < 2.0 * self.shortest_lease(fleet)
+        if rate <= 0.0 {
+            return false;
+        }
+        let queued_seconds =
+            j.queue.len() as f64 * j.pass_samples(first, tile) / (fleet as f64 * rate);
+        queued_seconds < 2.0 * self.shortest_lease(fleet)
     }
 
     /// How many passes of `tile` from `pass` a lease should cover for a
@@ -187,8 +189,7 @@ impl Scheduler {
     /// tail stays short. A worker without a rate yet gets one pass.
     fn lease_passes(&self, j: &JobRun, pass: u32, tile: u32, rate: f64, fleet: usize) -> u32 {
         let config = &self.inner.config;
-        let pixels = j.grid.tile(tile as usize).map_or(1, |r| r.pixel_count()) as f64;
-        let per_pass = pixels * j.passes[pass as usize].count() as f64;
+        let per_pass = j.pass_samples(pass, tile);
         // Long enough that the fleet's results stay within what the
         // committer absorbs: N workers at one result per T seconds send
         // N / T results a second.

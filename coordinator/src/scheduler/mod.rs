@@ -558,6 +558,13 @@ impl JobRun {
         SampleRange::new(first.first(), last.end() - first.first()).expect("passes are ranges")
     }
 
+    /// Pixel samples of one pass of one tile (at least 1).
+    fn pass_samples(&self, pass: u32, tile: u32) -> f64 {
+        let pixels = self.grid.tile(tile as usize).map_or(1, |r| r.pixel_count());
+        let samples = self.passes.get(pass as usize).map_or(1, |p| p.count());
+        (pixels as f64 * f64::from(samples)).max(1.0)
+    }
+
     fn tasks_total(&self) -> u64 {
         self.targets.iter().map(|&n| n as u64).sum()
     }

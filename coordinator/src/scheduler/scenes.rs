@@ -186,11 +186,7 @@ impl Scheduler {
             }
             txn.commit()?;
             if orphan {
-                inner
-                    .served_scenes
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .retain(|(h, _)| *h != hash);
+                inner.served().retain(|(h, _)| *h != hash);
             }
             if owned {
                 lock_usage(&inner.scene_usage).remove(tenant.as_str(), size);
@@ -222,16 +218,20 @@ impl Scheduler {
         )
     }
 
-    /// A scene's bytes for a worker, from the few served last when there.
+    /// Scene `hash` if it is among the few served last (no store read).
+    pub fn served_scene(&self, hash: &str) -> Option<Arc<Vec<u8>>> {
+        let served = self.inner.served();
+        served
+            .iter()
+            .find(|(h, _)| h == hash)
+            .map(|(_, b)| b.clone())
+    }
+
+    /// A scene's bytes for a worker, from the few served last when there,
+    /// else from the store (a blocking read), kept for the next fetch.
     pub fn scene(&self, hash: &str) -> Result<Arc<Vec<u8>>, FarmError> {
-        let served = || {
-            self.inner
-                .served_scenes
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-        };
-        if let Some((_, bytes)) = served().iter().find(|(h, _)| h == hash) {
-            return Ok(bytes.clone());
+        if let Some(bytes) = self.served_scene(hash) {
+            return Ok(bytes);
         }
         let bytes = Arc::new(
             self.inner
@@ -240,7 +240,7 @@ impl Scheduler {
                 .ok_or_else(|| FarmError::UnknownScene(hash.to_string()))?,
         );
         if bytes.len() <= SERVED_SCENE_MAX_BYTES {
-            let mut served = served();
+            let mut served = self.inner.served();
             if !served.iter().any(|(h, _)| h == hash) {
                 served.push_front((hash.to_string(), bytes.clone()));
                 served.truncate(SERVED_SCENES);
@@ -248,14 +248,11 @@ impl Scheduler {
         }
         Ok(bytes)
     }
+}
 
-    /// Whether `hash` would be served without a store read.
-    pub fn scene_is_served(&self, hash: &str) -> bool {
-        let served = self
-            .inner
-            .served_scenes
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        served.iter().any(|(h, _)| h == hash)
+impl Inner {
+    /// The scenes workers fetched last ([`Inner::served_scenes`]).
+    fn served(&self) -> MutexGuard<'_, VecDeque<(String, Arc<Vec<u8>>)>> {
+        self.served_scenes.lock().unwrap_or_else(|e| e.into_inner())
     }
 }
